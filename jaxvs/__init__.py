@@ -1,0 +1,32 @@
+"""jaxvs: perception-control coupled visual servoing as pure, jittable JAX functions.
+
+Modules (one concept each; see README.md):
+  so3, se3    rotation and rigid-motion groups, exp/log, Jacobians
+  camera      pinhole projection and its Jacobian
+  ekf         keypoint EKF on SE(3): init, predict, update
+  control     probabilistic PBVS: velocity, velocity covariance, entropy, slow-down
+"""
+
+from jaxvs import camera, control, ekf, se3, so3
+from jaxvs.control import (
+    entropy,
+    pbvs_velocity,
+    scale_velocity,
+    velocity_covariance,
+)
+from jaxvs.ekf import EKFState
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EKFState",
+    "camera",
+    "control",
+    "ekf",
+    "entropy",
+    "pbvs_velocity",
+    "scale_velocity",
+    "se3",
+    "so3",
+    "velocity_covariance",
+]

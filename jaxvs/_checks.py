@@ -1,0 +1,59 @@
+"""Argument checks shared by the public functions.
+
+Shapes are static under ``jax.jit``, so these checks run at trace time as well as in eager calls:
+a wrong shape or a non-floating dtype raises ``ValueError`` naming the argument and what was
+expected. Values (NaN, inf, points behind the camera) are never checked here: inside jit they are
+handled by masks and reported in status fields.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+
+
+def _fmt(shape: Sequence[int | str | None]) -> str:
+    return "(" + ", ".join("..." if s is None else str(s) for s in shape) + ")"
+
+
+def as_float(x, name: str, shape: Sequence[int | str | None], *, batch: bool = False):
+    """Return ``x`` as a floating JAX array after checking its trailing shape.
+
+    Args:
+      x: array-like input.
+      name: argument name used in error messages.
+      shape: expected trailing shape; an int fixes a dimension, a string names a dimension that
+        must agree with other arguments (checked by the caller), ``None`` accepts any size.
+      batch: if True, any number of leading batch dimensions is accepted.
+    """
+    arr = jnp.asarray(x)
+    if not (jnp.issubdtype(arr.dtype, jnp.floating)):
+        raise ValueError(f"{name} must be a floating-point array, got dtype {arr.dtype}")
+    nd = len(shape)
+    ok = arr.ndim >= nd if batch else arr.ndim == nd
+    if ok:
+        tail = arr.shape[arr.ndim - nd :]
+        ok = all(not isinstance(s, int) or s == d for s, d in zip(shape, tail, strict=True))
+    if not ok:
+        expected = ("(..., " + _fmt(shape)[1:]) if batch and nd else _fmt(shape)
+        raise ValueError(f"{name} must have shape {expected}, got {tuple(arr.shape)}")
+    return arr
+
+
+def same_dim(name_a: str, a: int, name_b: str, b: int, what: str = "N") -> None:
+    """Raise if two named dimensions disagree."""
+    if a != b:
+        raise ValueError(f"{name_a} and {name_b} must agree on {what}: got {a} and {b}")
+
+
+def positive_scalar(x, name: str) -> None:
+    """Reject a concrete non-positive Python/NumPy scalar (traced values pass through)."""
+    if isinstance(x, (int, float)) and not x > 0:
+        raise ValueError(f"{name} must be > 0, got {x}")
+
+
+def choice(value: str, name: str, options: Sequence[str]) -> str:
+    if value not in options:
+        raise ValueError(f"{name} must be one of {list(options)}, got {value!r}")
+    return value

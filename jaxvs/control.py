@@ -1,0 +1,117 @@
+"""Probabilistic PBVS (paper Section V): velocity, its covariance, entropy and uncertainty scaling.
+
+PBVS law, eye-in-hand, ViSP's ``vpFeatureTranslation(cdMc)`` + ``vpFeatureThetaU(cdRc)`` with the
+current interaction matrix::
+
+    T_cdc = T_cdo T_co^-1,    v_c = -lambda [C_cdc^T t_cdc, theta u],    theta u = log(C_cdc).
+
+The velocity covariance propagates the EKF posterior through the law, ``Sigma_v = J P J^T`` with
+``J = d v_c / d dx`` at the estimate, taken with ``jax.jacfwd`` through the filter's own injection
+(``t + dt``, ``exp(dphi^) C``). Its differential entropy is
+``h = 0.5 ln((2 pi e)^6 det Sigma_v)`` nats, computed from a Cholesky factor.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jaxvs import _linalg as la
+from jaxvs import ekf, se3, so3
+from jaxvs._checks import as_float
+
+__all__ = [
+    "pbvs_velocity",
+    "pbvs_velocity_from_state",
+    "velocity_jacobian",
+    "velocity_covariance",
+    "entropy",
+    "entropy_scale",
+    "smooth_entropy_scale",
+    "scale_velocity",
+]
+
+
+def pbvs_velocity(T_co, T_cdo, gain):
+    """PBVS camera twist (6,) ``-gain [C_cdc^T t_cdc, log(C_cdc)]`` (m/s, rad/s for gain in 1/s).
+
+    Args:
+      T_co: current object pose in the camera frame (4, 4).
+      T_cdo: desired object pose in the desired camera frame (4, 4).
+      gain: ``lambda > 0``, 1/s.
+    """
+    T_co = as_float(T_co, "T_co", (4, 4))
+    T_cdo = as_float(T_cdo, "T_cdo", (4, 4))
+    T_cdc = T_cdo @ se3.inverse(T_co)
+    C, t = se3.to_rt(T_cdc)
+    return -gain * jnp.concatenate([C.T @ t, so3.log(C)])
+
+
+def _velocity_of_error(state: ekf.EKFState, T_cdo, gain):
+    def v(dx):
+        t, C = ekf.retract(state.t, state.C, dx)
+        return pbvs_velocity(se3.from_rt(C, t), T_cdo, gain)
+
+    return v
+
+
+def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
+    """:func:`pbvs_velocity` at the filter's estimate."""
+    return pbvs_velocity(ekf.pose(state), T_cdo, gain)
+
+
+def velocity_jacobian(state: ekf.EKFState, T_cdo, gain):
+    """``J = d v_c / d dx`` (6, 6) at the estimate, by ``jax.jacfwd`` through the injection."""
+    zero = jnp.zeros((6,), state.t.dtype)
+    return jax.jacfwd(_velocity_of_error(state, T_cdo, gain))(zero)
+
+
+def velocity_covariance(state: ekf.EKFState, T_cdo, gain):
+    """Velocity covariance ``Sigma_v = J P J^T`` (6, 6), (m/s, rad/s)^2."""
+    J = velocity_jacobian(state, T_cdo, gain)
+    return la.sandwich(J, state.P)
+
+
+def entropy(Sigma):
+    """Differential entropy ``0.5 ln((2 pi e)^n det Sigma)`` of a Gaussian, nats.
+
+    ``Sigma`` (..., n, n) SPD; the log-determinant comes from a Cholesky factor. A matrix that is
+    not numerically positive definite gets ``+inf`` (unknown counts as maximally uncertain, so
+    the uncertainty-aware scaling slows down), never NaN.
+    """
+    Sigma = as_float(Sigma, "Sigma", (None, None), batch=True)
+    n = Sigma.shape[-1]
+    logdet = la.logdet_spd(la.symmetrize(Sigma))
+    h = 0.5 * (n * math.log(2 * math.pi * math.e) + logdet)
+    return jnp.where(jnp.isfinite(h), h, jnp.inf)
+
+
+def entropy_scale(h, threshold, slow_factor=0.1):
+    """The paper's rule: ``slow_factor`` when ``h > threshold`` (nats), else 1."""
+    return jnp.where(h > threshold, slow_factor, 1.0)
+
+
+def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):
+    """Smooth variant: ``slow + (1 - slow) sigmoid((threshold - h) / width)``; ``width`` in nats.
+
+    Continuous in ``h`` (no velocity jumps when the entropy hovers at the threshold); tends to
+    the hard rule as ``width -> 0``.
+    """
+    s = jax.nn.sigmoid((threshold - h) / width)
+    return slow_factor + (1.0 - slow_factor) * s
+
+
+def scale_velocity(v_c, h, threshold, slow_factor=0.1, smooth_width=None):
+    """Uncertainty-aware velocity: ``(v_c * s, s)`` with ``s`` from the entropy ``h``.
+
+    ``smooth_width=None`` uses the paper's hard threshold, a number (nats) the smooth variant.
+    """
+    v_c = as_float(v_c, "v_c", (6,), batch=True)
+    if smooth_width is None:
+        s = entropy_scale(h, threshold, slow_factor)
+    else:
+        s = smooth_entropy_scale(h, threshold, smooth_width, slow_factor)
+    s = jnp.asarray(s, v_c.dtype)
+    return v_c * s[..., None], s

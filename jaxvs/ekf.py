@@ -40,8 +40,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from jaxvs import camera, se3, so3
 from jaxvs import _linalg as la
+from jaxvs import camera, se3, so3
 from jaxvs._checks import as_float, choice, same_dim
 
 __all__ = [
@@ -347,7 +347,9 @@ def update(
         t_new, C_new = retract(t_new, C_new, step)
 
     n_used = jnp.sum(used)
-    finite = jnp.all(jnp.isfinite(P_post)) & jnp.all(jnp.isfinite(t_new)) & jnp.all(jnp.isfinite(C_new))
+    finite = (
+        jnp.all(jnp.isfinite(P_post)) & jnp.all(jnp.isfinite(t_new)) & jnp.all(jnp.isfinite(C_new))
+    )
     applied = (n_used > 0) & finite
     new = EKFState(
         t=jnp.where(applied, t_new, state.t),

@@ -173,10 +173,22 @@ def _quaternion(C):
     best = jnp.argmax(d, axis=-1)
     # The chosen entry is >= 1 (the four sum to 4); guard the others against sqrt of <= 0.
     s = 2.0 * jnp.sqrt(jnp.where(d > 0.25, d, jnp.ones_like(d)))  # 4 * component
-    q_w = jnp.stack([s[..., 0] / 4, (r21 - r12) / s[..., 0], (r02 - r20) / s[..., 0], (r10 - r01) / s[..., 0]], -1)
-    q_x = jnp.stack([(r21 - r12) / s[..., 1], s[..., 1] / 4, (r01 + r10) / s[..., 1], (r02 + r20) / s[..., 1]], -1)
-    q_y = jnp.stack([(r02 - r20) / s[..., 2], (r01 + r10) / s[..., 2], s[..., 2] / 4, (r12 + r21) / s[..., 2]], -1)
-    q_z = jnp.stack([(r10 - r01) / s[..., 3], (r02 + r20) / s[..., 3], (r12 + r21) / s[..., 3], s[..., 3] / 4], -1)
+    q_w = jnp.stack(
+        [s[..., 0] / 4, (r21 - r12) / s[..., 0], (r02 - r20) / s[..., 0], (r10 - r01) / s[..., 0]],
+        -1,
+    )
+    q_x = jnp.stack(
+        [(r21 - r12) / s[..., 1], s[..., 1] / 4, (r01 + r10) / s[..., 1], (r02 + r20) / s[..., 1]],
+        -1,
+    )
+    q_y = jnp.stack(
+        [(r02 - r20) / s[..., 2], (r01 + r10) / s[..., 2], s[..., 2] / 4, (r12 + r21) / s[..., 2]],
+        -1,
+    )
+    q_z = jnp.stack(
+        [(r10 - r01) / s[..., 3], (r02 + r20) / s[..., 3], (r12 + r21) / s[..., 3], s[..., 3] / 4],
+        -1,
+    )
     b = best[..., None]
     q = jnp.where(b == 0, q_w, jnp.where(b == 1, q_x, jnp.where(b == 2, q_y, q_z)))
     return jnp.where(q[..., :1] < 0, -q, q)

@@ -1,0 +1,309 @@
+"""Evaluation metrics (paper Section VI-C; CONVENTIONS.md, "Evaluation protocol").
+
+Pose metrics take object poses in camera frames, ``T_co`` (..., 4, 4), and broadcast over leading
+batch dimensions; lengths are in metres, angles in radians, velocities in m/s and rad/s.
+
+- ``ADD = mean_i |T_est X_i - T_gt X_i|`` and ``ADD-S = mean_i min_j |T_est X_i - T_gt X_j|``
+  (Hinterstoisser et al. 2012; BOP) over model points ``X`` (N, 3).
+- ``T_cdc = T_cdo T_co^-1`` (current camera to desired camera): ``TE = |t_cdc|``,
+  ``RE = |log(C_cdc)|``.
+- ``LR`` = camera-centre path length over the straight-line distance from start to desired
+  (the camera-centre path of the geodesic PBVS law of CONVENTIONS.md is that straight line).
+- ``SR``: a trial succeeds when its final velocity is near zero and
+  ``ADD(T_co_final, T_cdo) < add_frac * diameter``; SR comes with a Wilson score interval.
+
+Everything but :func:`summarize` (which builds a JSON-friendly dict of Python floats) is
+jittable and returns no NaN for finite inputs; a non-finite pose or point gives a NaN metric
+(never a silent 0) and a failed :func:`success`.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvs import se3, so3
+from jaxvs._checks import as_float, same_dim
+
+__all__ = [
+    "add",
+    "add_s",
+    "translation_error",
+    "rotation_error",
+    "camera_centre",
+    "path_length",
+    "length_ratio",
+    "success",
+    "wilson_interval",
+    "pearson",
+    "summarize",
+    "V_TOL_LIN",
+    "V_TOL_ANG",
+]
+
+V_TOL_LIN = 5e-3
+"""Default final translational speed below which a trial counts as stopped, m/s."""
+V_TOL_ANG = 2e-2
+"""Default final angular speed below which a trial counts as stopped, rad/s (about 1.1 deg/s)."""
+
+
+def _safe_sqrt(sq):
+    """``sqrt`` of a non-negative array with a zero (not NaN) gradient at 0; NaN stays NaN."""
+    zero = sq == 0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
+
+
+def _norm(x, axis=-1):
+    """Euclidean norm with a zero (not NaN) gradient at the origin."""
+    return _safe_sqrt(jnp.sum(x * x, axis=axis))
+
+
+def _model_points(T_est, T_gt, points):
+    T_est = as_float(T_est, "T_est", (4, 4), batch=True)
+    T_gt = as_float(T_gt, "T_gt", (4, 4), batch=True)
+    points = as_float(points, "points", ("N", 3))
+    dtype = jnp.result_type(T_est, T_gt, points)
+    points = points.astype(dtype)
+    p_est = se3.transform(T_est.astype(dtype)[..., None, :, :], points)  # (..., N, 3)
+    p_gt = se3.transform(T_gt.astype(dtype)[..., None, :, :], points)
+    return p_est, p_gt
+
+
+def add(T_est, T_gt, points):
+    """ADD (...,), m: ``mean_i |T_est X_i - T_gt X_i|`` over model points ``points`` (N, 3)."""
+    p_est, p_gt = _model_points(T_est, T_gt, points)
+    return jnp.mean(_norm(p_est - p_gt), axis=-1)
+
+
+def add_s(T_est, T_gt, points):
+    """ADD-S (...,), m: ``mean_i min_j |T_est X_i - T_gt X_j|`` (symmetric objects).
+
+    O(N^2) memory and time (all pairwise distances); subsample dense meshes beforehand.
+    """
+    p_est, p_gt = _model_points(T_est, T_gt, points)
+    d2 = jnp.sum(jnp.square(p_est[..., :, None, :] - p_gt[..., None, :, :]), axis=-1)
+    return jnp.mean(_safe_sqrt(jnp.min(d2, axis=-1)), axis=-1)
+
+
+def _T_cdc(T_co, T_cdo):
+    T_co = as_float(T_co, "T_co", (4, 4), batch=True)
+    T_cdo = as_float(T_cdo, "T_cdo", (4, 4), batch=True)
+    dtype = jnp.result_type(T_co, T_cdo)
+    return T_cdo.astype(dtype) @ se3.inverse(T_co.astype(dtype))
+
+
+def translation_error(T_co, T_cdo):
+    """TE (...,), m: ``|t_cdc|`` with ``T_cdc = T_cdo T_co^-1``."""
+    return _norm(_T_cdc(T_co, T_cdo)[..., :3, 3])
+
+
+def rotation_error(T_co, T_cdo):
+    """RE (...,), rad in ``[0, pi]``: ``|log(C_cdc)|`` (so3.log) with ``T_cdc = T_cdo T_co^-1``."""
+    return _norm(so3.log(_T_cdc(T_co, T_cdo)[..., :3, :3]))
+
+
+def camera_centre(T_co):
+    """Camera centre in the object frame, ``-C_co^T t_co`` (..., 3), m (translation of T_oc)."""
+    return se3.inverse(as_float(T_co, "T_co", (4, 4), batch=True))[..., :3, 3]
+
+
+def path_length(positions, mask=None):
+    """Length (scalar), m, of the polyline through ``positions`` (T, 3).
+
+    ``sum_k |p_{k+1} - p_k|``. With ``mask`` (T,) bool, only the samples where it is True are
+    joined, in order (a masked sample is skipped, not a break: the polyline goes from the last
+    valid sample to the next one), so padded, frozen or non-finite steps after an episode ended
+    add nothing. Fewer than two valid samples give 0.
+    """
+    positions = as_float(positions, "positions", ("T", 3))
+    T = positions.shape[0]
+    if mask is None:
+        mask = jnp.ones((T,), bool)
+    else:
+        mask = jnp.asarray(mask)
+        if mask.shape != (T,):
+            raise ValueError(f"mask must have shape ({T},), got {tuple(mask.shape)}")
+        mask = mask.astype(bool)
+    if T < 2:
+        return jnp.zeros((), positions.dtype)
+    p = jnp.where(mask[:, None], positions, 0.0)
+    idx = jnp.where(mask, jnp.arange(T), -1)
+    last = jax.lax.cummax(idx)  # index of the latest valid sample at or before k
+    prev = last[:-1]  # latest valid sample strictly before k + 1
+    seg = _norm(p[1:] - p[jnp.maximum(prev, 0)])
+    use = mask[1:] & (prev >= 0)
+    return jnp.sum(jnp.where(use, seg, 0.0))
+
+
+def length_ratio(positions, p_start, p_desired, mask=None, *, eps=1e-9):
+    """LR (scalar): :func:`path_length` over ``max(|p_desired - p_start|, eps)``.
+
+    ``positions`` (T, 3) camera centres in a fixed frame (e.g. :func:`camera_centre`),
+    ``p_start``, ``p_desired`` (3,) in the same frame. The denominator is clamped at ``eps``
+    (1e-9 m) so that the value is finite: a pure rotation (start and desired centres equal) gives
+    a huge ratio for any translation and 0 for none, which callers should treat as undefined.
+    """
+    p_start = as_float(p_start, "p_start", (3,))
+    p_desired = as_float(p_desired, "p_desired", (3,))
+    length = path_length(positions, mask)
+    straight = jnp.maximum(_norm(p_desired - p_start), eps)
+    return (length / straight).astype(length.dtype)
+
+
+def success(
+    v_final,
+    T_co_final,
+    T_cdo,
+    points,
+    diameter,
+    v_tol_lin=V_TOL_LIN,
+    v_tol_ang=V_TOL_ANG,
+    add_frac=0.1,
+):
+    """Servo success (...,) bool: stopped and accurate (paper Section VI-C).
+
+    ``|v_final[:3]| < v_tol_lin`` (m/s) and ``|v_final[3:]| < v_tol_ang`` (rad/s) and
+    ``ADD(T_co_final, T_cdo) < add_frac * diameter`` (m). The ADD compares where the model
+    points appear in the final camera with where they appear in the desired camera, i.e. the
+    final camera pose against the desired one. Non-finite inputs give False.
+
+    The defaults (5 mm/s, 0.02 rad/s) correspond, for gains of 0.5-1 1/s, to residual errors of
+    5-10 mm and 1-2 degrees, the scale of the 10 % ADD gate for objects of 5-10 cm.
+    """
+    v_final = as_float(v_final, "v_final", (6,), batch=True)
+    add_err = add(T_co_final, T_cdo, points)
+    lin = _norm(v_final[..., :3])
+    ang = _norm(v_final[..., 3:])
+    return (lin < v_tol_lin) & (ang < v_tol_ang) & (add_err < add_frac * diameter)
+
+
+def _normal_quantile(confidence):
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    return NormalDist().inv_cdf(0.5 + 0.5 * confidence)
+
+
+def _wilson_centre_half(p, n, z, sqrt):
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2.0 * n)) / denom
+    half = z / denom * sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n))
+    return centre, half
+
+
+def wilson_interval(successes, trials, confidence=0.95):
+    """Wilson score interval ``(low, high)`` for a binomial proportion ``successes / trials``.
+
+    With ``p = k / n`` and ``z`` the ``(1 + confidence) / 2`` normal quantile::
+
+        centre = (p + z^2 / (2n)) / (1 + z^2 / n),
+        half   = z / (1 + z^2 / n) sqrt(p (1 - p) / n + z^2 / (4 n^2)).
+
+    ``confidence`` is a Python float (static). ``successes`` and ``trials`` may be Python
+    numbers, NumPy or JAX arrays (elementwise, jittable); ``trials == 0`` gives ``(0, 1)``.
+    The interval is clipped to ``[0, 1]``.
+    """
+    z = _normal_quantile(confidence)
+    k = jnp.asarray(successes, dtype=jnp.result_type(float))
+    n_raw = jnp.asarray(trials, dtype=k.dtype)
+    empty = n_raw <= 0
+    n = jnp.where(empty, 1.0, n_raw)
+    centre, half = _wilson_centre_half(jnp.clip(k / n, 0.0, 1.0), n, z, jnp.sqrt)
+    # The bounds are exactly 0 at k = 0 and 1 at k = n (rounding would leave ~1e-18).
+    low = jnp.where(empty | (k <= 0), 0.0, jnp.clip(centre - half, 0.0, 1.0))
+    high = jnp.where(empty | (k >= n), 1.0, jnp.clip(centre + half, 0.0, 1.0))
+    return low, high
+
+
+def pearson(a, b, mask=None):
+    """Pearson correlation (scalar) of samples ``a``, ``b`` (n,), jittable.
+
+    ``r = sum (a - ma)(b - mb) / sqrt(sum (a - ma)^2 sum (b - mb)^2)`` over the entries where
+    ``mask`` (n,) is True and both values are finite. Returns 0 (not NaN) when either sample has
+    no variance or fewer than two entries are used; clipped to ``[-1, 1]``.
+    """
+    a = as_float(a, "a", ("n",))
+    b = as_float(b, "b", ("n",))
+    same_dim("a", a.shape[0], "b", b.shape[0], "n")
+    dtype = jnp.result_type(a, b)
+    a, b = a.astype(dtype), b.astype(dtype)
+    n = a.shape[0]
+    if mask is None:
+        mask = jnp.ones((n,), bool)
+    else:
+        mask = jnp.asarray(mask)
+        if mask.shape != (n,):
+            raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
+        mask = mask.astype(bool)
+    use = mask & jnp.isfinite(a) & jnp.isfinite(b)
+    w = use.astype(dtype)
+    count = jnp.sum(w)
+    c = jnp.maximum(count, 1.0)
+    a0 = jnp.where(use, a, 0.0)
+    b0 = jnp.where(use, b, 0.0)
+    da = jnp.where(use, a0 - jnp.sum(a0) / c, 0.0)
+    db = jnp.where(use, b0 - jnp.sum(b0) / c, 0.0)
+    saa, sbb, sab = jnp.sum(da * da), jnp.sum(db * db), jnp.sum(da * db)
+    # A constant sample has saa ~ 0 only up to the rounding of its mean: a variance below
+    # count * (8 eps max|a|)^2 counts as none.
+    eps = jnp.finfo(dtype).eps
+    floor_a = count * jnp.square(8 * eps * jnp.max(jnp.abs(a0)))
+    floor_b = count * jnp.square(8 * eps * jnp.max(jnp.abs(b0)))
+    defined = (count >= 2) & (saa > floor_a) & (sbb > floor_b)
+    denom = jnp.sqrt(jnp.where(defined, saa, 1.0)) * jnp.sqrt(jnp.where(defined, sbb, 1.0))
+    return jnp.where(defined, jnp.clip(sab / denom, -1.0, 1.0), 0.0)
+
+
+def _mean_std(x, ddof):
+    if x.size == 0:
+        return None, None
+    std = float(np.std(x, ddof=ddof)) if x.size > ddof else None
+    return float(np.mean(x)), std
+
+
+def summarize(success, te, re, lr, confidence=0.95, ddof=0):
+    """Summary of B trials as a JSON-friendly dict of Python numbers (not jittable).
+
+    Args:
+      success: (B,) bool per trial.
+      te, re, lr: (B,) final translation error (m), rotation error (rad) and length ratio.
+      confidence: level of the Wilson interval for SR.
+      ddof: delta degrees of freedom of the standard deviations (0: population, NumPy's
+        default; 1: sample).
+
+    Returns:
+      ``{"n_trials", "n_success", "sr", "sr_ci", "te_mean", "te_std", "re_mean", "re_std",
+      "lr_mean", "lr_std"}``: SR as a fraction in [0, 1] with its Wilson interval
+      ``sr_ci = [low, high]``; the TE / RE / LR statistics over the successful trials only (as
+      the paper reports them), in SI units (m, rad; the paper's tables use mm and degrees).
+      A statistic that is undefined (no successful trial, or a std with ``n_success <= ddof``)
+      is ``None``; ``sr`` and ``sr_ci`` are ``None`` when ``B == 0``. Non-finite values of
+      successful trials are kept (they would show a bug, not hide it).
+    """
+    success = np.asarray(success).astype(bool).reshape(-1)
+    B = success.shape[0]
+    arrays = {}
+    for name, x in (("te", te), ("re", re), ("lr", lr)):
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape[0] != B:
+            raise ValueError(f"{name} must have shape ({B},) like success, got {x.shape}")
+        arrays[name] = x
+    k = int(success.sum())
+    z = _normal_quantile(confidence)
+    ci = None
+    if B:  # in Python floats (float64), whatever JAX's default dtype
+        centre, half = _wilson_centre_half(k / B, B, z, math.sqrt)
+        ci = [
+            0.0 if k == 0 else max(centre - half, 0.0),
+            1.0 if k == B else min(centre + half, 1.0),
+        ]
+    out = {"n_trials": B, "n_success": k, "sr": k / B if B else None, "sr_ci": ci}
+    for name, x in arrays.items():
+        mean, std = _mean_std(x[success], ddof)
+        out[f"{name}_mean"] = mean
+        out[f"{name}_std"] = std
+    return out

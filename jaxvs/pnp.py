@@ -1,0 +1,277 @@
+"""Uncertainty-weighted PnP (PVNet's "uncertainty-driven PnP"), jittable with fixed shapes.
+
+Minimises the sum of (robustified) Mahalanobis reprojection errors
+
+    E(T) = sum_i rho( (z_i - project(K, C X_i + t))^T Q_i^-1 (z_i - project(K, C X_i + t)) )
+
+over ``T = (t, C)`` by Levenberg-Marquardt on SE(3) with the same left-perturbation error state
+as the EKF (``t + dt``, ``exp(dphi^) C``), so the returned covariance (the inverse Gauss-Newton
+Hessian ``(sum_i w_i H_i^T Q_i^-1 H_i)^-1`` at the solution) can initialise the filter directly.
+
+Initialisation when ``init`` is None: a normalised DLT (closed form, from the smallest eigenvector
+of the 12x12 DLT normal matrix, projected onto SO(3)) plus four canonical starts (identity and
+the three half-turns, at the depth implied by the image spread). LM runs from every start (vmapped)
+and the lowest cost wins, so 4 and 5 points (where the DLT is under-determined) still work.
+With ``init`` given (e.g. the previous frame's pose), it is one more start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from jaxvs import _linalg as la
+from jaxvs import camera, ekf, se3, so3
+from jaxvs._checks import as_float, choice, same_dim
+
+__all__ = ["PnPInfo", "solve", "dlt", "reprojection_cost"]
+
+Robust = Literal["none", "huber", "cauchy"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PnPInfo:
+    """Result details (a pytree).
+
+    Attributes:
+      ok: a pose was found: at least 4 valid keypoints, finite result, all used points in front.
+      n_valid: keypoints used (mask, finite pixel and covariance, SPD covariance).
+      cost: final robust cost ``sum rho(d_i^2)`` (unitless, Mahalanobis).
+      rmse_px: root-mean-square reprojection error over the valid keypoints, pixels.
+      cov: (6, 6) pose covariance over ``[dt, dphi]`` (inverse Gauss-Newton Hessian).
+      weights: (N,) final robust weights (0 for invalid keypoints).
+    """
+
+    ok: jax.Array
+    n_valid: jax.Array
+    cost: jax.Array
+    rmse_px: jax.Array
+    cov: jax.Array
+    weights: jax.Array
+
+
+def _robust_weight(d2, robust: str, scale):
+    """IRLS weight ``rho'(d2)`` and cost ``rho(d2)`` for squared Mahalanobis distances ``d2``."""
+    if robust == "none":
+        return jnp.ones_like(d2), d2
+    k2 = scale * scale
+    if robust == "huber":
+        d = jnp.sqrt(jnp.maximum(d2, 1e-30))
+        inlier = d2 <= k2
+        w = jnp.where(inlier, 1.0, scale / d)
+        rho = jnp.where(inlier, d2, 2.0 * scale * d - k2)
+        return w, rho
+    # Cauchy
+    w = 1.0 / (1.0 + d2 / k2)
+    return w, k2 * jnp.log1p(d2 / k2)
+
+
+def reprojection_cost(t, C, z, W, X_o, K, valid, robust: str = "none", scale=2.0, min_depth=1e-3):
+    """Robust cost, residuals and Jacobians of a pose; points behind the camera cost ``inf``."""
+    uv, p_c, H = ekf.measurement_jacobian(t, C, X_o, K)
+    e = jnp.where(valid[:, None], z - uv, 0.0)
+    d2 = (e[:, :, None] * W * e[:, None, :]).sum((1, 2))
+    w, rho = _robust_weight(d2, robust, scale)
+    w = jnp.where(valid, w, 0.0)
+    behind = jnp.any(valid & (p_c[:, 2] <= min_depth))
+    cost = jnp.where(behind, jnp.inf, jnp.sum(jnp.where(valid, rho, 0.0)))
+    return cost, e, H, w
+
+
+def dlt(xy, X_o, valid):
+    """Closed-form pose from normalised image points ``xy`` (N, 2) and model points ``X_o`` (N, 3).
+
+    Normalised DLT (Hartley): centre and scale the model points, take the smallest eigenvector of
+    ``A^T A`` (12x12, rows of invalid points zeroed), fix the sign so the points lie in front,
+    project the 3x3 block onto SO(3) by SVD. Needs >= 6 valid non-coplanar points to be exact.
+    Returns ``(t (3,), C (3, 3))``.
+    """
+    dtype = X_o.dtype
+    wv = valid.astype(dtype)
+    nv = jnp.maximum(wv.sum(), 1.0)
+    c = (X_o * wv[:, None]).sum(0) / nv
+    sigma = jnp.sqrt((jnp.sum((X_o - c) ** 2, -1) * wv).sum() / nv) + 1e-12
+    Xn = (X_o - c) / sigma
+    Xh = jnp.concatenate([Xn, jnp.ones_like(Xn[:, :1])], -1)  # (N, 4)
+    zero = jnp.zeros_like(Xh)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    r1 = jnp.concatenate([Xh, zero, -x * Xh], -1)
+    r2 = jnp.concatenate([zero, Xh, -y * Xh], -1)
+    A = jnp.concatenate([r1, r2], 0) * jnp.concatenate([wv, wv])[:, None]  # (2N, 12)
+    _, vecs = jnp.linalg.eigh(A.T @ A)
+    Pm = vecs[:, 0].reshape(3, 4)
+    depth = Pm[2] @ Xh.T  # (N,)
+    Pm = jnp.where(jnp.sum(depth * wv) < 0, -Pm, Pm)
+    U, S, Vt = jnp.linalg.svd(Pm[:, :3])
+    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(jnp.linalg.det(U @ Vt))))
+    R = U @ D @ Vt
+    s = jnp.mean(S) + 1e-30
+    t = Pm[:, 3] * sigma / s - R @ c
+    ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    return jnp.where(ok, t, jnp.array([0, 0, 1.0], dtype)), jnp.where(
+        ok, R, jnp.eye(3, dtype=dtype)
+    )
+
+
+def _canonical_starts(xy, X_o, valid):
+    """Identity and three half-turns, placed at the depth implied by the image spread."""
+    dtype = X_o.dtype
+    wv = valid.astype(dtype)
+    nv = jnp.maximum(wv.sum(), 1.0)
+    c3 = (X_o * wv[:, None]).sum(0) / nv
+    c2 = (xy * wv[:, None]).sum(0) / nv
+    r3 = jnp.sqrt((jnp.sum((X_o - c3) ** 2, -1) * wv).sum() / nv)
+    r2 = jnp.sqrt((jnp.sum((xy - c2) ** 2, -1) * wv).sum() / nv)
+    Z = jnp.clip(r3 / jnp.maximum(r2, 1e-6) * jnp.sqrt(2.0 / 3.0), 0.05, 10.0)
+    centre = Z * jnp.concatenate([c2, jnp.ones((1,), dtype)])
+    Cs = jnp.stack(
+        [
+            jnp.eye(3, dtype=dtype),
+            jnp.diag(jnp.array([1.0, -1.0, -1.0], dtype)),
+            jnp.diag(jnp.array([-1.0, 1.0, -1.0], dtype)),
+            jnp.diag(jnp.array([-1.0, -1.0, 1.0], dtype)),
+        ]
+    )
+    ts = centre[None] - la.matvec(Cs, c3[None])
+    return ts, Cs
+
+
+def _lm(t, C, z, W, X_o, K, valid, robust, scale, iterations, min_depth):
+    """Levenberg-Marquardt with IRLS weights, fixed iteration count."""
+    dtype = t.dtype
+    eye6 = jnp.eye(6, dtype=dtype)
+
+    def normal(t, C):
+        cost, e, H, w = reprojection_cost(t, C, z, W, X_o, K, valid, robust, scale, min_depth)
+        WH = la.matmul(W, H) * w[:, None, None]
+        A = (H[:, :, :, None] * WH[:, :, None, :]).sum((0, 1))
+        b = (WH * e[:, :, None]).sum((0, 1))
+        return cost, A, b
+
+    def body(_, carry):
+        t, C, mu, cost, A, b = carry
+        damp = A + mu * (jnp.diag(jnp.diagonal(A)) + 1e-9 * eye6)
+        step = la.matvec(la.spd_inverse(damp), b)
+        step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+        t_n, C_n = ekf.retract(t, C, step)
+        cost_n, A_n, b_n = normal(t_n, C_n)
+        better = cost_n < cost
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return (
+            pick(t_n, t),
+            pick(C_n, C),
+            jnp.where(better, mu * 0.3, mu * 10.0),
+            pick(cost_n, cost),
+            pick(A_n, A),
+            pick(b_n, b),
+        )
+
+    cost, A, b = normal(t, C)
+    carry = (t, C, jnp.asarray(1e-3, dtype), cost, A, b)
+    t, C, _, cost, A, _ = jax.lax.fori_loop(0, iterations, body, carry)
+    return t, C, cost, A
+
+
+def solve(
+    z,
+    Q,
+    X_o,
+    K,
+    init=None,
+    mask=None,
+    *,
+    robust: Robust = "none",
+    robust_scale: float = 2.0,
+    iterations: int = 15,
+    min_depth: float = 1e-3,
+    canonical_starts: bool = True,
+):
+    """Pose ``T_co`` (4, 4) from keypoints; returns ``(T_co, PnPInfo)``.
+
+    Args:
+      z: measured pixels (N, 2).
+      Q: pixel covariances (N, 2, 2), px^2 (use ``sigma^2 I`` for an unweighted PnP).
+      X_o: model keypoints (N, 3), m.
+      K: intrinsics (3, 3).
+      init: optional initial pose (4, 4) (e.g. the previous frame's), an extra LM start.
+      mask: (N,) bool, False for missing keypoints.
+      robust: ``"none"``, ``"huber"`` or ``"cauchy"`` on the Mahalanobis distance.
+      robust_scale: the kernel's scale in Mahalanobis units (2.0 ~ a 2-sigma inlier band).
+      iterations: LM iterations per start (static).
+      min_depth: a start whose valid points fall at ``Z <= min_depth`` (m) is rejected.
+      canonical_starts: also start from the identity and three half-turns (needed for 4-5
+        points without ``init``); a tracker with a good ``init`` may turn them off (static).
+
+    With fewer than 4 valid keypoints or a failed solve, ``info.ok`` is False and the pose is
+    ``init`` if given, else the identity: never NaN.
+    """
+    z = as_float(z, "z", ("N", 2))
+    dtype = z.dtype
+    Q = as_float(Q, "Q", ("N", 2, 2)).astype(dtype)
+    X_o = as_float(X_o, "X_o", ("N", 3)).astype(dtype)
+    K = as_float(K, "K", (3, 3)).astype(dtype)
+    n = z.shape[0]
+    same_dim("z", n, "Q", Q.shape[0])
+    same_dim("z", n, "X_o", X_o.shape[0])
+    choice(robust, "robust", ("none", "huber", "cauchy"))
+    mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask).astype(bool)
+    if mask.shape != (n,):
+        raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
+    if init is not None:
+        init = as_float(init, "init", (4, 4)).astype(dtype)
+
+    finite = jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(Q), (-1, -2))
+    detQ = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] * Q[:, 1, 0]
+    valid = mask & finite & (Q[:, 0, 0] > 0) & (detQ > 0)
+    z = jnp.where(valid[:, None], z, 0.0)
+    Q = jnp.where(valid[:, None, None], Q, jnp.eye(2, dtype=dtype))
+    W, _ = la.inv2(Q)
+    xy = jnp.where(valid[:, None], camera.normalize(K, z), 0.0)
+
+    t0, C0 = dlt(xy, X_o, valid)
+    ts, Cs = t0[None], C0[None]
+    if canonical_starts or init is None:
+        tc, Cc = _canonical_starts(xy, X_o, valid)
+        ts = jnp.concatenate([ts, tc])
+        Cs = jnp.concatenate([Cs, Cc])
+    if init is not None:
+        Ci, ti = se3.to_rt(init)
+        ts = jnp.concatenate([ti[None], ts])
+        Cs = jnp.concatenate([Ci[None], Cs])
+
+    run = lambda t, C: _lm(  # noqa: E731
+        t, C, z, W, X_o, K, valid, robust, robust_scale, iterations, min_depth
+    )
+    t_all, C_all, cost_all, A_all = jax.vmap(run)(ts, Cs)
+    cost_all = jnp.where(jnp.isfinite(cost_all), cost_all, jnp.inf)
+    best = jnp.argmin(cost_all)
+    t, C, cost, A = t_all[best], C_all[best], cost_all[best], A_all[best]
+    # Re-orthonormalise (LM composes many small rotations).
+    C = so3.exp(so3.log(C))
+
+    cov = la.spd_inverse(A + 1e-12 * jnp.eye(6, dtype=dtype))
+    n_valid = jnp.sum(valid)
+    _, e, _, w = reprojection_cost(t, C, z, W, X_o, K, valid, robust, robust_scale, min_depth)
+    rmse = jnp.sqrt(jnp.sum(e * e) / jnp.maximum(n_valid, 1))
+    ok = (
+        (n_valid >= 4)
+        & jnp.isfinite(cost)
+        & jnp.all(jnp.isfinite(t))
+        & jnp.all(jnp.isfinite(C))
+        & jnp.all(jnp.isfinite(cov))
+    )
+    fallback = init if init is not None else jnp.eye(4, dtype=dtype)
+    T = jnp.where(ok, se3.from_rt(C, t), fallback)
+    info = PnPInfo(
+        ok=ok,
+        n_valid=n_valid,
+        cost=jnp.where(ok, cost, jnp.inf),
+        rmse_px=jnp.where(ok, rmse, jnp.inf),
+        cov=jnp.where(ok, cov, jnp.eye(6, dtype=dtype)),
+        weights=w,
+    )
+    return T, info

@@ -1,0 +1,502 @@
+"""Servo strategies behind one contract, and the closed-loop episode engine.
+
+A strategy is a ``Controller(init, step)`` pair of pure functions (optax's pattern):
+
+- ``init(T_cdo, measurement) -> state``: from the desired pose and the first frame;
+- ``step(state, measurement) -> (state, v_c, extras)``: one frame in, one camera twist out
+  (6,) ``[v_p, w]`` m/s, rad/s, camera frame), with :class:`Extras` (velocity covariance and its
+  entropy where the method has them).
+
+Three values of that type reproduce the paper's comparison (Section VI-B), all fed by the same
+keypoints: :func:`ibvs_controller`, :func:`pbvs_controller` (per-frame uncertainty-weighted PnP)
+and :func:`ekf_controller` (the paper's method: EKF fused with the motion prior of the last command,
+probabilistic PBVS, entropy-based slow-down).
+
+An episode (:func:`episode`) is a ``lax.scan`` over time of: measurement -> controller step ->
+world step, with a real servo's stop logic (converged when the twist stays below tolerance for a
+window of steps, a step cap, everything frozen after convergence). :func:`run` vmaps it over
+trials: a batch of episodes is one jitted call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
+from jaxvs.detector import Measurement
+from jaxvs.worlds import World
+
+__all__ = [
+    "Controller",
+    "Extras",
+    "EpisodeConfig",
+    "Episode",
+    "Slowdown",
+    "ekf_controller",
+    "pbvs_controller",
+    "ibvs_controller",
+    "make_controller",
+    "episode",
+    "run",
+    "score",
+    "METHODS",
+]
+
+METHODS = ("ibvs", "pbvs", "ekf")
+
+
+class Controller(NamedTuple):
+    """A servo strategy: ``init(T_cdo, measurement) -> state`` and
+    ``step(state, measurement) -> (state, v_c, extras)``."""
+
+    init: Callable[[jax.Array, Measurement], Any]
+    step: Callable[[Any, Measurement], tuple[Any, jax.Array, Extras]]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Extras:
+    """Per-step outputs beside the twist.
+
+    Attributes:
+      Sigma_v: (6, 6) velocity covariance (zeros where the method has none, e.g. IBVS).
+      entropy: its differential entropy, nats (0 where the method has none).
+      scale: the uncertainty-aware velocity factor applied (1 when the slow-down is off).
+      T_co_est: (4, 4) the pose estimate the law used (PnP for PBVS/IBVS, the EKF for ekf).
+      ok: the step produced a velocity from data (False: zero velocity for lack of keypoints).
+      n_used: keypoints that entered the estimate.
+    """
+
+    Sigma_v: jax.Array
+    entropy: jax.Array
+    scale: jax.Array
+    T_co_est: jax.Array
+    ok: jax.Array
+    n_used: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Slowdown:
+    """Uncertainty-aware velocity reduction (paper Section V).
+
+    ``threshold`` (nats) on the entropy of ``Sigma_v``; above it the velocity is multiplied by
+    ``slow_factor``. ``smooth_width`` (nats) switches to the smooth variant
+    :func:`jaxvs.control.smooth_entropy_scale`.
+    """
+
+    threshold: float
+    slow_factor: float = 0.1
+    smooth_width: float | None = None
+
+    def apply(self, v, h):
+        return control.scale_velocity(v, h, self.threshold, self.slow_factor, self.smooth_width)
+
+
+def _no_slowdown(v, h):
+    return v, jnp.ones((), v.dtype)
+
+
+def _velocity_and_covariance(t, C, P, T_cdo, gain):
+    state = ekf.EKFState(t=t, C=C, P=P)
+    v = control.pbvs_velocity_from_state(state, T_cdo, gain)
+    Sigma = control.velocity_covariance(state, T_cdo, gain)
+    return v, Sigma, control.entropy(Sigma)
+
+
+# --------------------------------------------------------------------------------------------
+# EKF-PBVS (the paper's method)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class EKFControllerState:
+    filter: ekf.EKFState
+    v_prev: jax.Array
+    T_cdo: jax.Array
+    initialised: jax.Array
+
+
+def ekf_controller(
+    X_o,
+    K,
+    dt: float,
+    *,
+    gain: float = 1.0,
+    sigma_v: float = 0.01,
+    sigma_w: float = 0.02,
+    propagation: ekf.Propagation = "consistent",
+    gate: float | None = None,
+    iterations: int = 1,
+    slowdown: Slowdown | None = None,
+    P0_floor=(1e-3, 1e-3, 1e-3, 0.02, 0.02, 0.02),
+) -> Controller:
+    """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
+    estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
+    motion prior: the coupling of the paper).
+
+    Args:
+      X_o: model keypoints (N, 3), m. K: intrinsics (3, 3). dt: frame period, s.
+      gain: PBVS gain lambda, 1/s.
+      sigma_v, sigma_w: velocity-noise standard deviations (m/s, rad/s) of the motion prior.
+      propagation, gate, iterations: see :func:`jaxvs.ekf.predict` and :func:`jaxvs.ekf.update`.
+      slowdown: the uncertainty-aware reduction, or None (off, as the paper's Table I).
+      P0_floor: standard deviations (m, rad) added in quadrature to the PnP covariance that
+        initialises the filter.
+    """
+    X_o = jnp.asarray(X_o)
+    K = jnp.asarray(K, X_o.dtype)
+    floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
+    scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
+
+    def init(T_cdo, meas: Measurement):
+        T, info = pnp.solve(meas.z, meas.Q, X_o, K, mask=meas.mask)
+        fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
+        P0 = jnp.where(info.ok, info.cov + jnp.diag(floor), fallback_P)
+        return EKFControllerState(
+            filter=ekf.init(T, P0),
+            v_prev=jnp.zeros((6,), X_o.dtype),
+            T_cdo=jnp.asarray(T_cdo, X_o.dtype),
+            initialised=info.ok,
+        )
+
+    def step(cs: EKFControllerState, meas: Measurement):
+        pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
+        post, info = ekf.update(
+            pred, meas.z, meas.Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
+        )
+        v, Sigma, h = _velocity_and_covariance(post.t, post.C, post.P, cs.T_cdo, gain)
+        v, s = scale_fn(v, h)
+        go = cs.initialised
+        v = jnp.where(go, v, 0.0)
+        new = EKFControllerState(filter=post, v_prev=v, T_cdo=cs.T_cdo, initialised=go)
+        extras = Extras(
+            Sigma_v=Sigma,
+            entropy=h,
+            scale=s,
+            T_co_est=ekf.pose(post),
+            ok=go & info.applied,
+            n_used=info.n_used,
+        )
+        return new, v, extras
+
+    return Controller(init=init, step=step)
+
+
+# --------------------------------------------------------------------------------------------
+# PBVS on per-frame PnP
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PnPControllerState:
+    T_prev: jax.Array
+    T_cdo: jax.Array
+    aux: Any
+
+
+def _pnp_init(X_o, K, robust):
+    def init(meas):
+        T, info = pnp.solve(meas.z, meas.Q, X_o, K, mask=meas.mask, robust=robust)
+        return T, info
+
+    return init
+
+
+def _pnp_track(X_o, K, robust, warm_start):
+    def track(T_prev, meas):
+        init = T_prev if warm_start else None
+        return pnp.solve(
+            meas.z,
+            meas.Q,
+            X_o,
+            K,
+            init=init,
+            mask=meas.mask,
+            robust=robust,
+            canonical_starts=not warm_start,
+        )
+
+    return track
+
+
+def pbvs_controller(
+    X_o,
+    K,
+    *,
+    gain: float = 1.0,
+    robust: pnp.Robust = "none",
+    warm_start: bool = True,
+    slowdown: Slowdown | None = None,
+) -> Controller:
+    """PBVS on a per-frame uncertainty-weighted PnP pose (the paper's PBVS+PVNet baseline).
+
+    ``warm_start``: each frame's LM also starts from the previous frame's pose (as
+    ``cv2.solvePnP(useExtrinsicGuess=True)``); the closed-form DLT start is always tried, so every
+    frame's pose is still estimated from that frame's keypoints alone. The velocity covariance is
+    the PnP covariance pushed through the law (not in the paper; reported, and used only if a
+    ``slowdown`` is given). A frame where PnP fails gives zero velocity.
+    """
+    X_o = jnp.asarray(X_o)
+    K = jnp.asarray(K, X_o.dtype)
+    first = _pnp_init(X_o, K, robust)
+    track = _pnp_track(X_o, K, robust, warm_start)
+    scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
+
+    def init(T_cdo, meas):
+        T, _ = first(meas)
+        return PnPControllerState(T_prev=T, T_cdo=jnp.asarray(T_cdo, X_o.dtype), aux=())
+
+    def step(cs: PnPControllerState, meas):
+        T, info = track(cs.T_prev, meas)
+        C, t = se3.to_rt(T)
+        v, Sigma, h = _velocity_and_covariance(t, C, info.cov, cs.T_cdo, gain)
+        v, s = scale_fn(v, h)
+        v = jnp.where(info.ok, v, 0.0)
+        T_keep = jnp.where(info.ok, T, cs.T_prev)
+        extras = Extras(
+            Sigma_v=Sigma, entropy=h, scale=s, T_co_est=T, ok=info.ok, n_used=info.n_valid
+        )
+        return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=()), v, extras
+
+    return Controller(init=init, step=step)
+
+
+# --------------------------------------------------------------------------------------------
+# IBVS
+
+
+def ibvs_controller(
+    X_o,
+    K,
+    *,
+    gain: float = 1.0,
+    mode: ibvs.Mode = "current",
+    robust: pnp.Robust = "none",
+    warm_start: bool = True,
+) -> Controller:
+    """IBVS on the keypoints (the paper's IBVS+PVNet baseline), ViSP's three interaction matrices.
+
+    ``s*`` projects the model keypoints with ``T_cdo``; the current depths (modes ``"current"``
+    and ``"mean"``) come from the per-frame PnP pose, the desired ones from ``T_cdo``.
+    """
+    X_o = jnp.asarray(X_o)
+    K = jnp.asarray(K, X_o.dtype)
+    first = _pnp_init(X_o, K, robust)
+    track = _pnp_track(X_o, K, robust, warm_start)
+    need_depth = mode != "desired"
+
+    def init(T_cdo, meas):
+        T_cdo = jnp.asarray(T_cdo, X_o.dtype)
+        uv_star, Z_star = ibvs.desired_pixels(T_cdo, X_o, K)
+        T, _ = first(meas)
+        return PnPControllerState(T_prev=T, T_cdo=T_cdo, aux=(uv_star, Z_star))
+
+    def step(cs: PnPControllerState, meas):
+        uv_star, Z_star = cs.aux
+        if need_depth:
+            T, pinfo = track(cs.T_prev, meas)
+            Z = ibvs.depths(T, X_o)
+            T_keep = jnp.where(pinfo.ok, T, cs.T_prev)
+            depth_ok = pinfo.ok
+        else:
+            T, T_keep, Z, depth_ok = cs.T_prev, cs.T_prev, Z_star, jnp.array(True)
+        v, info = ibvs.velocity_pixels(meas.z, uv_star, Z, Z_star, K, gain, mode, meas.mask)
+        ok = info.ok & depth_ok
+        v = jnp.where(ok, v, 0.0)
+        zero6 = jnp.zeros((6, 6), X_o.dtype)
+        extras = Extras(
+            Sigma_v=zero6,
+            entropy=jnp.zeros((), X_o.dtype),
+            scale=jnp.ones((), X_o.dtype),
+            T_co_est=T,
+            ok=ok,
+            n_used=info.n_used,
+        )
+        return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=cs.aux), v, extras
+
+    return Controller(init=init, step=step)
+
+
+def make_controller(method: str, X_o, K, dt: float, **kwargs) -> Controller:
+    """``"ibvs"``, ``"pbvs"`` or ``"ekf"`` with keyword options of the matching factory."""
+    if method == "ekf":
+        return ekf_controller(X_o, K, dt, **kwargs)
+    if method == "pbvs":
+        return pbvs_controller(X_o, K, **kwargs)
+    if method == "ibvs":
+        return ibvs_controller(X_o, K, **kwargs)
+    raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Episode engine
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Episode length and stop logic.
+
+    Attributes:
+      steps: step cap (frames).
+      dt: frame period, s (30 Hz, the paper's RealSense).
+      v_tol_lin, v_tol_ang: convergence tolerances on ``|v_p|`` (m/s) and ``|w|`` (rad/s).
+      window: consecutive steps under tolerance that declare convergence.
+    """
+
+    steps: int = 300
+    dt: float = 1.0 / 30.0
+    v_tol_lin: float = metrics.V_TOL_LIN
+    v_tol_ang: float = metrics.V_TOL_ANG
+    window: int = 10
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """A recorded episode. Per step (leading axis T): ``T_co`` (T, 4, 4) true pose when the frame
+    was taken, ``v`` (T, 6) commanded twist, ``Sigma_v`` (T, 6, 6), ``entropy`` (T,), ``scale``
+    (T,), ``est_te`` (T,) m and ``est_re`` (T,) rad errors of the controller's pose estimate,
+    ``n_used`` (T,), ``ok`` (T,), ``active`` (T,) False once converged (frozen). Final:
+    ``T_co_final`` (4, 4), ``v_final`` (6,) the last twist computed, ``converged`` and
+    ``steps_run`` (frames before convergence or the cap)."""
+
+    T_co: jax.Array
+    v: jax.Array
+    Sigma_v: jax.Array
+    entropy: jax.Array
+    scale: jax.Array
+    est_te: jax.Array
+    est_re: jax.Array
+    n_used: jax.Array
+    ok: jax.Array
+    active: jax.Array
+    T_co_final: jax.Array
+    v_final: jax.Array
+    converged: jax.Array
+    steps_run: jax.Array
+
+
+def _tree_where(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def episode(
+    key,
+    trial,
+    world: World,
+    detect: Callable[[jax.Array, jax.Array], Measurement],
+    controller: Controller,
+    cfg: EpisodeConfig = EpisodeConfig(),
+) -> Episode:
+    """One closed-loop episode (a ``lax.scan`` over ``cfg.steps`` frames).
+
+    Args:
+      key: PRNG key (the measurement noise of every frame derives from it).
+      trial: a :class:`jaxvs.trials.Trial` (initial ``T_co``, desired ``T_cdo``).
+      world: a :class:`jaxvs.worlds.World`.
+      detect: ``detect(key, T_co) -> Measurement``, the keypoint detector of the true pose.
+      controller: a :class:`Controller`.
+      cfg: :class:`EpisodeConfig`.
+    """
+    k0, k_run = jax.random.split(key)
+    w0 = world.reset(trial)
+    cs0 = controller.init(trial.T_cdo, detect(k0, world.T_co(w0)))
+    dtype = trial.T_co.dtype
+    zero6 = jnp.zeros((6,), dtype)
+
+    def body(carry, k):
+        w, cs, count, done, v_last = carry
+        T_true = world.T_co(w)
+        meas = detect(k, T_true)
+        cs_n, v, ex = controller.step(cs, meas)
+        small = (jnp.linalg.norm(v[:3]) < cfg.v_tol_lin) & (jnp.linalg.norm(v[3:]) < cfg.v_tol_ang)
+        count_n = jnp.where(small & ex.ok, count + 1, 0)
+        stop = done | (count_n >= cfg.window)
+        w_n = world.step(w, jnp.where(stop, zero6, v), cfg.dt)
+        carry_n = (
+            _tree_where(done, w, w_n),
+            _tree_where(done, cs, cs_n),
+            jnp.where(done, count, count_n),
+            stop,
+            jnp.where(done, v_last, v),
+        )
+        C_est, t_est = se3.to_rt(ex.T_co_est)
+        C_true, t_true = se3.to_rt(T_true)
+        rec = dict(
+            T_co=T_true,
+            v=jnp.where(done, zero6, v),
+            Sigma_v=ex.Sigma_v,
+            entropy=ex.entropy,
+            scale=ex.scale,
+            est_te=jnp.linalg.norm(t_est - t_true),
+            est_re=jnp.linalg.norm(so3.log(C_est @ C_true.T)),
+            n_used=ex.n_used,
+            ok=ex.ok,
+            active=~done,
+        )
+        return carry_n, rec
+
+    init = (w0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), zero6)
+    (w, _, _, done, v_last), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
+    return Episode(
+        **rec,
+        T_co_final=world.T_co(w),
+        v_final=v_last,
+        converged=done,
+        steps_run=jnp.sum(rec["active"]),
+    )
+
+
+def run(
+    key,
+    trials,
+    world: World,
+    detect: Callable[[jax.Array, jax.Array], Measurement],
+    controller: Controller,
+    cfg: EpisodeConfig = EpisodeConfig(),
+) -> Episode:
+    """Episodes for a batch of trials (leading axis B), vmapped: one key per trial from ``key``."""
+    B = trials.T_co.shape[0]
+    keys = jax.random.split(key, B)
+    return jax.vmap(lambda k, tr: episode(k, tr, world, detect, controller, cfg))(keys, trials)
+
+
+def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConfig(), add_frac=0.1):
+    """Per-trial metrics of one episode (vmap for a batch): a dict of scalars.
+
+    ``success`` (stopped and ADD < ``add_frac`` x diameter), ``te`` (m) and ``re`` (rad) of the
+    final ``T_cdc``, ``lr`` (camera-centre path over the straight line from start to desired),
+    ``add`` (m), ``path`` (m), ``converged``, ``steps``.
+    """
+    positions = metrics.camera_centre(ep.T_co)
+    p_final = metrics.camera_centre(ep.T_co_final)
+    positions = jnp.concatenate([positions, p_final[None]], 0)
+    mask = jnp.concatenate([ep.active, jnp.array([True])])
+    p_desired = metrics.camera_centre(trial.T_cdo)
+    path = metrics.path_length(positions, mask)
+    lr = metrics.length_ratio(positions, positions[0], p_desired, mask)
+    ok = metrics.success(
+        ep.v_final,
+        ep.T_co_final,
+        trial.T_cdo,
+        points,
+        diameter,
+        cfg.v_tol_lin,
+        cfg.v_tol_ang,
+        add_frac,
+    )
+    return dict(
+        success=ok & ep.converged,
+        te=metrics.translation_error(ep.T_co_final, trial.T_cdo),
+        re=metrics.rotation_error(ep.T_co_final, trial.T_cdo),
+        lr=lr,
+        add=metrics.add(ep.T_co_final, trial.T_cdo, points),
+        path=path,
+        converged=ep.converged,
+        steps=ep.steps_run,
+    )

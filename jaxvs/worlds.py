@@ -1,0 +1,57 @@
+"""Worlds the episode engine can servo in: ``World(reset, step, T_co)``, pure functions.
+
+- ``reset(trial) -> state``: the world at the trial's initial pose.
+- ``step(state, v_c, dt) -> state``: apply a camera twist ``v_c = [v_p, w]`` (6,) (m/s, rad/s,
+  camera frame) for ``dt`` seconds.
+- ``T_co(state) -> (4, 4)``: the true object pose in the camera frame (what a sensor sees).
+
+``free_camera`` is the kinematic free-flying camera of ViSP's ``vpSimulatorCamera``: the twist is
+integrated exactly on SE(3), ``T_wc <- T_wc exp(v_c dt)``, i.e. ``T_co <- exp(-v_c dt) T_co`` for a
+static object. (The EKF's motion model is the first-order version of this, ``t' = R t - v_p dt``;
+the difference, ``(J_l(-w dt) - I) v_p dt``, is second order in ``dt`` and is left to the process
+noise, exactly as on a real robot.) Optional per-axis velocity limits clamp the command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxvs import se3
+
+__all__ = ["World", "FreeCameraState", "free_camera"]
+
+
+class World(NamedTuple):
+    reset: Callable[[Any], Any]
+    step: Callable[[Any, jax.Array, Any], Any]
+    T_co: Callable[[Any], jax.Array]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FreeCameraState:
+    """The free camera's state: the true ``T_co`` (4, 4)."""
+
+    T_co: jax.Array
+
+
+def free_camera(max_linear: float | None = None, max_angular: float | None = None) -> World:
+    """Kinematic free-flying camera; optional per-axis limits (m/s, rad/s) clamp each command."""
+
+    def reset(trial):
+        return FreeCameraState(T_co=trial.T_co)
+
+    def step(state, v_c, dt):
+        if max_linear is not None:
+            v_c = v_c.at[:3].set(jnp.clip(v_c[:3], -max_linear, max_linear))
+        if max_angular is not None:
+            v_c = v_c.at[3:].set(jnp.clip(v_c[3:], -max_angular, max_angular))
+        T = se3.exp(-v_c * dt) @ state.T_co
+        return FreeCameraState(T_co=T)
+
+    return World(reset=reset, step=step, T_co=lambda s: s.T_co)

@@ -1,0 +1,281 @@
+"""Properties of the evaluation metrics (jaxvs.metrics, paper Section VI-C)."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from jaxvs import metrics, se3, so3
+
+POINTS = np.random.default_rng(0).uniform(-0.05, 0.05, (30, 3))
+
+# Jitted once per shape: hypothesis calls these many times, and eager dispatch is slow.
+_add = jax.jit(metrics.add)
+_add_s = jax.jit(metrics.add_s)
+_te = jax.jit(metrics.translation_error)
+_re = jax.jit(metrics.rotation_error)
+_centre = jax.jit(metrics.camera_centre)
+_lr = jax.jit(metrics.length_ratio)
+_pearson = jax.jit(metrics.pearson)
+_path_length = jax.jit(metrics.path_length)
+_success = jax.jit(metrics.success)
+_exp = jax.jit(se3.exp)
+_from_rot = jax.jit(lambda phi: se3.from_rt(so3.exp(phi), jnp.zeros(3, phi.dtype)))
+
+
+def _pose(seed, trans=0.1, rot=1.0):
+    rng = np.random.default_rng(seed)
+    xi = np.concatenate([rng.uniform(-trans, trans, 3), rng.uniform(-rot, rot, 3)])
+    return np.asarray(_exp(xi))
+
+
+_poses = st.integers(0, 2**31 - 1).map(_pose)
+
+
+@settings(max_examples=20, deadline=None)
+@given(T=_poses)
+def test_identical_poses_give_zero_errors(T):
+    assert float(_add(T, T, POINTS)) == pytest.approx(0.0, abs=1e-15)
+    assert float(_add_s(T, T, POINTS)) == pytest.approx(0.0, abs=1e-15)
+    assert float(_te(T, T)) == pytest.approx(0.0, abs=1e-12)
+    assert float(_re(T, T)) == pytest.approx(0.0, abs=1e-7)
+
+
+@settings(max_examples=20, deadline=None)
+@given(T=_poses, offset=hnp.arrays(np.float64, 3, elements=st.floats(-0.2, 0.2)))
+def test_add_of_a_translation_offset_is_the_offset_norm(T, offset):
+    T_shift = T.copy()
+    T_shift[:3, 3] += offset
+    expected = np.linalg.norm(offset)
+    assert float(_add(T_shift, T, POINTS)) == pytest.approx(expected, abs=1e-12)
+
+
+def test_add_s_is_zero_under_a_symmetry_rotation_while_add_is_not():
+    # A square of points is symmetric under a quarter turn about its normal.
+    square = np.array(
+        [[0.05, 0.05, 0.0], [-0.05, 0.05, 0.0], [-0.05, -0.05, 0.0], [0.05, -0.05, 0.0]]
+    )
+    T_gt = np.asarray(se3.from_rt(np.eye(3), np.array([0.0, 0.0, 0.3])))
+    T_sym = T_gt @ np.asarray(se3.from_rt(so3.exp(np.array([0.0, 0.0, np.pi / 2])), np.zeros(3)))
+    assert float(_add_s(T_sym, T_gt, square)) == pytest.approx(0.0, abs=1e-12)
+    assert float(_add(T_sym, T_gt, square)) == pytest.approx(0.1, abs=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(T_a=_poses, T_b=_poses)
+def test_add_s_never_exceeds_add(T_a, T_b):
+    assert float(_add_s(T_a, T_b, POINTS)) <= float(_add(T_a, T_b, POINTS)) + 1e-15
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    T=_poses,
+    axis=hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)).filter(
+        lambda a: np.linalg.norm(a) > 1e-3
+    ),
+    angle=st.floats(0.0, 3.1),
+)
+def test_rotation_error_recovers_a_known_angle(T, axis, angle):
+    # Current camera rotated about its centre by `angle` from the desired one.
+    R = np.asarray(_from_rot(angle * axis / np.linalg.norm(axis)))
+    T_co = R @ T
+    assert float(_re(T_co, T)) == pytest.approx(angle, abs=1e-9)
+    assert float(_te(T_co, T)) == pytest.approx(0.0, abs=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(T_co=_poses, T_cdo=_poses)
+def test_translation_error_is_the_distance_between_camera_centres(T_co, T_cdo):
+    d = np.linalg.norm(_centre(T_co) - _centre(T_cdo))
+    assert float(_te(T_co, T_cdo)) == pytest.approx(d, abs=1e-12)
+
+
+def test_path_length_of_a_known_polyline():
+    p = np.array([[0.0, 0, 0], [3, 0, 0], [3, 4, 0], [3, 4, 12]])
+    assert float(_path_length(p)) == pytest.approx(19.0, abs=1e-12)
+    assert float(_path_length(p[:1])) == 0.0
+
+
+def test_path_length_mask_joins_the_valid_samples_only():
+    p = np.array(
+        [[0.0, 0, 0], [np.nan, 0, 0], [3, 0, 0], [3, 4, 0], [100, 100, 100], [np.inf, 0, 0]]
+    )
+    mask = np.array([True, False, True, True, False, False])
+    assert float(_path_length(p, mask)) == pytest.approx(7.0, abs=1e-12)
+    assert float(_path_length(p, np.zeros(6, bool))) == 0.0
+    # Leading masked samples start the path at the first valid one.
+    mask2 = np.array([False, False, True, True, False, False])
+    assert float(_path_length(p, mask2)) == pytest.approx(4.0, abs=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    a=hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)),
+    b=hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)),
+)
+def test_length_ratio_is_one_for_a_straight_path(a, b):
+    assume(np.linalg.norm(a - b) > 1e-3)
+    t = np.linspace(0.0, 1.0, 50)[:, None] ** 2  # non-uniform steps along the segment
+    path = a + t * (b - a)
+    assert float(_lr(path, a, b)) == pytest.approx(1.0, abs=1e-9)
+
+
+@settings(max_examples=20, deadline=None)
+@given(path=hnp.arrays(np.float64, (10, 3), elements=st.floats(-1, 1)))
+def test_length_ratio_is_at_least_one_from_start_to_desired(path):
+    assume(np.linalg.norm(path[-1] - path[0]) > 1e-3)
+    assert float(_lr(path, path[0], path[-1])) >= 1.0 - 1e-12
+
+
+def test_length_ratio_is_finite_without_displacement():
+    path = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.0, 0, 0]])
+    lr = float(_lr(path, path[0], path[0]))
+    assert np.isfinite(lr) and lr == pytest.approx(0.02 / 1e-9)
+    assert float(_lr(np.zeros((3, 3)), np.zeros(3), np.zeros(3))) == 0.0
+
+
+def test_success_requires_stopping_and_an_accurate_pose():
+    T_cdo = np.asarray(se3.from_rt(np.eye(3), np.array([0.0, 0.0, 0.15])))
+    diameter = 0.1
+    near = T_cdo.copy()
+    near[:3, 3] += [0.005, 0.0, 0.0]  # ADD 5 mm < 10 mm
+    far = T_cdo.copy()
+    far[:3, 3] += [0.02, 0.0, 0.0]  # ADD 20 mm
+    still = np.zeros(6)
+    moving_lin = np.array([0.01, 0, 0, 0, 0, 0])
+    moving_ang = np.array([0, 0, 0, 0, 0, 0.05])
+    assert bool(_success(still, near, T_cdo, POINTS, diameter))
+    assert not bool(_success(still, far, T_cdo, POINTS, diameter))
+    assert not bool(_success(moving_lin, near, T_cdo, POINTS, diameter))
+    assert not bool(_success(moving_ang, near, T_cdo, POINTS, diameter))
+    assert not bool(_success(np.full(6, np.nan), near, T_cdo, POINTS, diameter))
+    batch = _success(np.stack([still, moving_lin]), np.stack([near, near]), T_cdo, POINTS, diameter)
+    np.testing.assert_array_equal(batch, [True, False])
+
+
+def test_wilson_interval_matches_the_reference_for_25_of_30():
+    low, high = metrics.wilson_interval(25, 30)
+    # Hand computation with z = 1.959964 (and scipy.stats.binomtest(...).proportion_ci("wilson")).
+    assert float(low) == pytest.approx(0.6643565, abs=1e-6)
+    assert float(high) == pytest.approx(0.9266346, abs=1e-6)
+    scipy_stats = pytest.importorskip("scipy.stats")
+    ref = scipy_stats.binomtest(25, 30).proportion_ci(confidence_level=0.95, method="wilson")
+    assert float(low) == pytest.approx(ref.low, abs=1e-12)
+    assert float(high) == pytest.approx(ref.high, abs=1e-12)
+
+
+def test_wilson_interval_edge_cases_stay_in_the_unit_interval():
+    k = jnp.array([0, 30, 0, 7])
+    n = jnp.array([30, 30, 0, 10])
+    low, high = jax.jit(metrics.wilson_interval)(k, n)
+    assert float(low[0]) == 0.0 and 0.0 < float(high[0]) < 0.2
+    assert float(high[1]) == 1.0 and 0.8 < float(low[1]) < 1.0
+    assert (float(low[2]), float(high[2])) == (0.0, 1.0)
+    assert float(low[3]) < 0.7 < float(high[3])
+    with pytest.raises(ValueError, match="confidence"):
+        metrics.wilson_interval(1, 2, confidence=1.5)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    a=hnp.arrays(np.float64, 12, elements=st.floats(-10, 10)),
+    b=hnp.arrays(np.float64, 12, elements=st.floats(-10, 10)),
+)
+def test_pearson_matches_numpy_corrcoef(a, b):
+    assume(np.std(a) > 1e-3 and np.std(b) > 1e-3)
+    assert float(_pearson(a, b)) == pytest.approx(np.corrcoef(a, b)[0, 1], abs=1e-10)
+
+
+def test_pearson_with_a_mask_equals_the_subset():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=20), rng.normal(size=20)
+    mask = rng.uniform(size=20) < 0.6
+    a_g = np.where(mask, a, np.nan)  # masked entries may be anything
+    r = jax.jit(metrics.pearson)(a_g, b, mask)
+    assert float(r) == pytest.approx(np.corrcoef(a[mask], b[mask])[0, 1], abs=1e-12)
+
+
+def test_pearson_without_variance_is_zero():
+    a = np.full(8, 0.1)
+    b = np.arange(8.0)
+    assert float(_pearson(a, b)) == 0.0
+    assert float(_pearson(b, b, np.eye(8, dtype=bool)[0])) == 0.0  # a single sample
+    assert float(_pearson(b, 2.0 * b + 1.0)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_summarize_averages_over_successful_trials_only():
+    ok = np.array([True, False, True, True, False])
+    te = np.array([0.001, 5.0, 0.003, 0.002, np.nan])
+    re = np.array([0.01, 1.0, 0.03, 0.02, 2.0])
+    lr = np.array([1.1, 9.0, 1.3, 1.2, 0.0])
+    out = metrics.summarize(ok, te, re, lr)
+    assert out["n_trials"] == 5 and out["n_success"] == 3
+    assert out["sr"] == pytest.approx(0.6)
+    low, high = metrics.wilson_interval(3, 5)
+    assert out["sr_ci"] == [pytest.approx(float(low)), pytest.approx(float(high))]
+    assert out["te_mean"] == pytest.approx(0.002) and out["te_std"] == pytest.approx(
+        np.std([1, 3, 2]) * 1e-3
+    )
+    assert out["re_mean"] == pytest.approx(0.02) and out["lr_mean"] == pytest.approx(1.2)
+    assert out["lr_std"] == pytest.approx(np.std([1.1, 1.3, 1.2]))
+
+
+def test_summarize_without_success_reports_none():
+    out = metrics.summarize(np.zeros(4, bool), np.ones(4), np.ones(4), np.ones(4))
+    assert out["n_success"] == 0 and out["sr"] == 0.0 and out["sr_ci"][0] == 0.0
+    for key in ("te_mean", "te_std", "re_mean", "re_std", "lr_mean", "lr_std"):
+        assert out[key] is None
+    empty = metrics.summarize(np.zeros(0, bool), [], [], [])
+    assert empty["sr"] is None and empty["sr_ci"] is None
+
+
+def test_pose_metrics_broadcast_over_batches_and_match_a_loop():
+    Ts = np.stack([_pose(i) for i in range(6)])
+    T_gt = _pose(99)
+    for fn, one in ((metrics.add, _add), (metrics.add_s, _add_s)):
+        batched = jax.jit(fn)(Ts, T_gt, POINTS)  # leading batch dimensions broadcast
+        assert batched.shape == (6,)
+        np.testing.assert_allclose(batched, [one(T, T_gt, POINTS) for T in Ts], rtol=1e-12)
+    for fn, one in ((metrics.translation_error, _te), (metrics.rotation_error, _re)):
+        batched = jax.jit(jax.vmap(fn, in_axes=(0, None)))(Ts, T_gt)
+        np.testing.assert_allclose(batched, [one(T, T_gt) for T in Ts], rtol=1e-12)
+
+
+def test_float32_in_float32_out():
+    T = _pose(3).astype(np.float32)
+    T_gt = _pose(4).astype(np.float32)
+    P = POINTS.astype(np.float32)
+    for value in (
+        _add(T, T_gt, P),
+        _add_s(T, T_gt, P),
+        _te(T, T_gt),
+        _re(T, T_gt),
+        _path_length(P),
+        _lr(P, P[0], P[-1]),
+        _pearson(P[:, 0], P[:, 1]),
+    ):
+        assert value.dtype == jnp.float32
+
+
+def _raises_naming(name, fn, *args):
+    with pytest.raises(ValueError) as exc:
+        fn(*args)
+    assert re.search(rf"\b{name}\b", str(exc.value)), str(exc.value)
+
+
+def test_bad_shapes_raise_naming_the_argument():
+    T = _pose(0)
+    _raises_naming("points", metrics.add, T, T, POINTS[:, :2])
+    _raises_naming("T_gt", metrics.add_s, T, T[:3], POINTS)
+    _raises_naming("T_cdo", metrics.translation_error, T, T[:, :3])
+    _raises_naming("positions", metrics.path_length, POINTS[:, :2])
+    _raises_naming("mask", metrics.path_length, POINTS, np.ones(3, bool))
+    _raises_naming("p_desired", metrics.length_ratio, POINTS, POINTS[0], POINTS[1, :2])
+    _raises_naming("v_final", metrics.success, np.zeros(5), T, T, POINTS, 0.1)
+    _raises_naming("b", metrics.pearson, np.ones(4), np.ones(5))
+    _raises_naming("te", metrics.summarize, np.ones(3, bool), np.ones(2), np.ones(3), np.ones(3))

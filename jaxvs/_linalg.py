@@ -32,48 +32,35 @@ def symmetrize(p):
     return 0.5 * (p + jnp.swapaxes(p, -1, -2))
 
 
-def _stack(rows):
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
-
-
 def cholesky(a):
-    """Lower Cholesky factor of an SPD matrix (..., n, n), unrolled.
+    """Lower Cholesky factor of an SPD matrix (..., n, n), column by column, unrolled.
 
     A matrix that is not positive definite gives NaN entries (as ``jnp.linalg.cholesky``);
     callers that must not produce NaN test ``jnp.isfinite`` on the diagonal.
     """
     n = a.shape[-1]
-    low = [[None] * n for _ in range(n)]
+    below = jnp.arange(n)
+    cols = []
     for j in range(n):
-        s = a[..., j, j]
+        v = a[..., :, j]
         for k in range(j):
-            s = s - low[j][k] * low[j][k]
-        d = jnp.sqrt(s)
-        low[j][j] = d
-        inv_d = 1.0 / d
-        for i in range(j + 1, n):
-            s = a[..., i, j]
-            for k in range(j):
-                s = s - low[i][k] * low[j][k]
-            low[i][j] = s * inv_d
-    zero = jnp.zeros_like(a[..., 0, 0])
-    return _stack([[low[i][j] if j <= i else zero for j in range(n)] for i in range(n)])
+            v = v - cols[k] * cols[k][..., j : j + 1]
+        d = jnp.sqrt(v[..., j : j + 1])
+        cols.append(jnp.where(below >= j, v / d, 0.0))
+    return jnp.stack(cols, axis=-1)
 
 
 def tril_inverse(low):
-    """Inverse of a lower-triangular matrix (..., n, n) by forward substitution, unrolled."""
+    """Inverse of a lower-triangular matrix (..., n, n) by forward substitution, row by row."""
     n = low.shape[-1]
-    inv = [[None] * n for _ in range(n)]
+    eye = jnp.eye(n, dtype=low.dtype)
+    rows = []
     for i in range(n):
-        inv[i][i] = 1.0 / low[..., i, i]
-    for j in range(n):
-        for i in range(j + 1, n):
-            s = low[..., i, j] * inv[j][j]
-            for k in range(j + 1, i):
-                s = s + low[..., i, k] * inv[k][j]
-            inv[i][j] = -s * inv[i][i]
-    zero = jnp.zeros_like(low[..., 0, 0])
-    return _stack([[inv[i][j] if j <= i else zero for j in range(n)] for i in range(n)])
+        r = jnp.broadcast_to(eye[i], low.shape[:-1])
+        for k in range(i):
+            r = r - low[..., i, k : k + 1] * rows[k]
+        rows.append(r / low[..., i, i : i + 1])
+    return jnp.stack(rows, axis=-2)
 
 
 def spd_inverse(a):
@@ -100,5 +87,8 @@ def inv2(a):
     """Closed-form inverse of 2x2 matrices (..., 2, 2) and their determinants."""
     a00, a01, a10, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
     det = a00 * a11 - a01 * a10
-    inv = _stack([[a11, -a01], [-a10, a00]]) / det[..., None, None]
+    inv = (
+        jnp.stack([jnp.stack([a11, -a01], axis=-1), jnp.stack([-a10, a00], axis=-1)], axis=-2)
+        / det[..., None, None]
+    )
     return inv, det

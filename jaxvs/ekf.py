@@ -26,10 +26,10 @@ Two propagations are offered:
   ``P' = F P F^T + diag(sigma_v^2 I, sigma_w^2 I) dt`` (``G = I``; the sigmas squared, as
   CONVENTIONS.md says, and the noise scaled by ``dt`` as the paper writes it).
 
-The update is computed in information form, ``P+ = (P^-1 + H^T W H)^-1`` with ``W = Q^-1``
-block-diagonal, through Cholesky factors: algebraically the Joseph-form posterior for
-independent keypoints, symmetric by construction and positive definite whenever the prior is,
-at 6x6 instead of (2N)x(2N) cost.
+The update is computed in square-root information form: ``P+ = (P^-1 + H^T W H)^-1`` with
+``W = Q^-1`` block-diagonal, evaluated as ``B B^T`` from Cholesky factors (see :func:`update`).
+Algebraically it is the Joseph-form posterior for independent keypoints; it is symmetric
+positive semi-definite by construction and costs 6x6 instead of (2N)x(2N) factorisations.
 """
 
 from __future__ import annotations
@@ -322,7 +322,16 @@ def update(
     W, _ = la.inv2(Q_s)
     W = jnp.where(used[:, None, None], W, 0.0)
 
-    P_inv = la.spd_inverse(state.P)
+    # Square-root information form: with P = L L^T and M = I + L^T A L = Lm Lm^T (M >= I, so
+    # well conditioned), P+ = (P^-1 + A)^-1 = L M^-1 L^T = B B^T with B = L Lm^-T: symmetric
+    # positive semi-definite by construction, no inverse of P itself.
+    L = la.cholesky(state.P)
+    eye6 = jnp.eye(6, dtype=dtype)
+
+    def posterior(A):
+        M = eye6 + la.matmul(la.matmul(L.T, A), L)
+        B = la.matmul(L, la.tril_inverse(la.cholesky(M)).T)
+        return la.matmul(B, B.T)
 
     def normal_equations(H, eps):
         WH = la.matmul(W, H)  # (N, 2, 6)
@@ -331,18 +340,21 @@ def update(
         return A, b
 
     A, b = normal_equations(H, eps)
-    P_post = la.spd_inverse(P_inv + A)
+    P_post = posterior(A)
     dx = la.matvec(P_post, b)
     nis = jnp.sum(_quad(W, eps)) - b @ dx
     t_new, C_new = retract(state.t, state.C, dx)
 
+    if iterations > 1:
+        L_inv = la.tril_inverse(L)
+        P_inv = la.matmul(L_inv.T, L_inv)
     for _ in range(iterations - 1):
         uv_j, _, H_j = measurement_jacobian(t_new, C_new, X_o, K)
         H_j = jnp.where(used[:, None, None], H_j, 0.0)
         eps_j = jnp.where(used[:, None], z_s - uv_j, zero2)
         A_j, b_j = normal_equations(H_j, eps_j)
         e_prior = jnp.concatenate([t_new - state.t, so3.log(C_new @ state.C.T)])
-        P_post = la.spd_inverse(P_inv + A_j)
+        P_post = posterior(A_j)
         step = la.matvec(P_post, b_j - la.matvec(P_inv, e_prior))
         t_new, C_new = retract(t_new, C_new, step)
 

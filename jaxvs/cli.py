@@ -1,0 +1,148 @@
+"""The ``jaxvs`` command line: ``jaxvs demo`` (more subcommands arrive with their issues)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _enable_compilation_cache() -> None:
+    """Persistent XLA cache (``$JAXVS_CACHE`` or ~/.cache/jaxvs/xla): later runs skip compiling."""
+    import jax
+
+    path = os.environ.get(
+        "JAXVS_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "jaxvs", "xla")
+    )
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except (OSError, AttributeError):  # read-only home or an old jax: compile every time
+        pass
+
+
+def demo_keypoints():
+    """Nine keypoints (N, 3), m, of an asymmetric 6 x 4 x 3 cm L-shaped part (8 corners-ish + centre).
+
+    A stand-in until the object library lands; the EKF needs only 2D-3D correspondences.
+    """
+    import numpy as np
+
+    return np.array(
+        [
+            [-0.030, -0.020, 0.000],
+            [0.030, -0.020, 0.000],
+            [0.030, 0.020, 0.000],
+            [-0.030, 0.020, 0.000],
+            [-0.030, -0.020, 0.030],
+            [-0.010, -0.020, 0.030],
+            [-0.010, 0.020, 0.015],
+            [0.020, 0.010, 0.010],
+            [0.000, 0.000, 0.010],
+        ]
+    )
+
+
+def cmd_demo(args) -> int:
+    _enable_compilation_cache()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxvs import camera, detector, metrics, servo, trials, worlds
+
+    X_o = jnp.asarray(demo_keypoints(), jnp.float32)
+    K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)  # RealSense D435 colour, 640x480
+    noise = detector.SyntheticNoise(
+        sigma_px=args.noise_px, p_outlier=args.outlier_rate, p_dropout=args.dropout_rate
+    )
+    cfg = servo.EpisodeConfig(steps=args.steps)
+    key_trial, key_run = jax.random.split(jax.random.PRNGKey(args.seed))
+    trial = trials.sample(key_trial, X_o, K)
+    world = worlds.free_camera()
+    controller = servo.make_controller(args.method, X_o, K, cfg.dt, gain=args.gain)
+
+    def detect(k, T_co):
+        return detector.synthetic(k, T_co, X_o, K, noise)
+
+    run = jax.jit(lambda k, tr: servo.episode(k, tr, world, detect, controller, cfg))
+    print(
+        f"jaxvs demo: {args.method} on a free-flying camera, {args.steps} steps at 30 Hz, seed {args.seed}"
+    )
+    t0 = time.perf_counter()
+    ep = jax.block_until_ready(run(key_run, trial))
+    elapsed = time.perf_counter() - t0
+    te0 = float(metrics.translation_error(trial.T_co, trial.T_cdo))
+    re0 = float(np.rad2deg(metrics.rotation_error(trial.T_co, trial.T_cdo)))
+    sc = servo.score(ep, trial, X_o, diameter=0.08, cfg=cfg)
+    print(f"initial error:  translation {te0 * 1000:7.1f} mm   rotation {re0:6.1f} deg")
+    print(
+        f"final error:    translation {float(sc['te']) * 1000:7.2f} mm   rotation "
+        f"{float(np.rad2deg(sc['re'])):6.2f} deg"
+    )
+    print(
+        f"converged: {bool(sc['converged'])} after {int(sc['steps'])} steps   "
+        f"path-length ratio {float(sc['lr']):.3f}   success: {bool(sc['success'])}"
+    )
+    print(f"(compile + run {elapsed:.1f} s)")
+    if args.plot:
+        _plot_episode(ep, trial, cfg, args.plot)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
+def _plot_episode(ep, trial, cfg, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from jaxvs import metrics
+
+    n = int(ep.steps_run)
+    tt = np.arange(n) * cfg.dt
+    te = np.asarray(metrics.translation_error(ep.T_co[:n], trial.T_cdo)) * 1000
+    re = np.rad2deg(np.asarray(metrics.rotation_error(ep.T_co[:n], trial.T_cdo)))
+    v = np.asarray(ep.v[:n])
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(tt, te, label="translation (mm)")
+    ax[0].plot(tt, re, label="rotation (deg)")
+    ax[0].set_xlabel("time (s)")
+    ax[0].set_title("pose error")
+    ax[0].legend()
+    for i, name in enumerate(["vx", "vy", "vz", "wx", "wy", "wz"]):
+        ax[1].plot(tt, v[:, i], label=name)
+    ax[1].set_xlabel("time (s)")
+    ax[1].set_title("camera velocity (m/s, rad/s)")
+    ax[1].legend(ncol=2, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxvs", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="one closed-loop episode on a free-flying camera")
+    d.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--steps", type=int, default=300)
+    d.add_argument("--gain", type=float, default=1.0, help="control gain lambda, 1/s")
+    d.add_argument("--noise-px", type=float, default=1.0, help="keypoint noise std, px")
+    d.add_argument("--outlier-rate", type=float, default=0.0)
+    d.add_argument("--dropout-rate", type=float, default=0.0)
+    d.add_argument("--plot", default=None, help="write pose error and velocity to this PNG")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -83,6 +83,8 @@ def entropy(Sigma):
     """
     Sigma = as_float(Sigma, "Sigma", (None, None), batch=True)
     n = Sigma.shape[-1]
+    if Sigma.shape[-2] != n:
+        raise ValueError(f"Sigma must be square (..., n, n), got {tuple(Sigma.shape)}")
     logdet = la.logdet_spd(la.symmetrize(Sigma))
     h = 0.5 * (n * math.log(2 * math.pi * math.e) + logdet)
     return jnp.where(jnp.isfinite(h), h, jnp.inf)
@@ -90,7 +92,10 @@ def entropy(Sigma):
 
 def entropy_scale(h, threshold, slow_factor=0.1):
     """The paper's rule: ``slow_factor`` when ``h > threshold`` (nats), else 1."""
-    return jnp.where(h > threshold, slow_factor, 1.0)
+    h = jnp.asarray(h)
+    dtype = h.dtype if jnp.issubdtype(h.dtype, jnp.floating) else jnp.result_type(float)
+    slow = jnp.asarray(slow_factor, dtype)
+    return jnp.where(h > threshold, slow, jnp.ones_like(slow))
 
 
 def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):

@@ -300,6 +300,7 @@ def update(
         mask = mask.astype(bool)
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+    gate_d2 = None if gate is None else chi2_2dof(gate)
 
     uv, p_c, H = measurement_jacobian(state.t, state.C, X_o, K)
     valid, n_masked, n_invalid = _valid_keypoints(z, Q, p_c, mask, min_depth)
@@ -317,7 +318,7 @@ def update(
     if gate is None:
         used = valid
     else:
-        used = valid & (maha <= chi2_2dof(gate))
+        used = valid & (maha <= gate_d2)
     n_gated = jnp.sum(valid & ~used)
     W, _ = la.inv2(Q_s)
     W = jnp.where(used[:, None, None], W, 0.0)

@@ -1,0 +1,116 @@
+"""Shared fixtures for the filter and control tests: a RealSense-like camera, a small object, a pose.
+
+Everything here is plain NumPy (float64) so that tests choose the dtype they feed to ``jaxvs``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# Intel RealSense D435 colour stream at 640x480 (approximately).
+WIDTH, HEIGHT = 640, 480
+K = np.array([[615.0, 0.0, 320.0], [0.0, 615.0, 240.0], [0.0, 0.0, 1.0]])
+
+# Nine model keypoints of a 5 x 4 x 3 cm box: its centre and eight corners (non-coplanar), metres.
+X_O = np.array(
+    [
+        [0.0, 0.0, 0.0],
+        [0.025, 0.02, 0.015],
+        [-0.025, 0.02, 0.015],
+        [0.025, -0.02, 0.015],
+        [-0.025, -0.02, 0.015],
+        [0.025, 0.02, -0.015],
+        [-0.025, 0.02, -0.015],
+        [0.025, -0.02, -0.015],
+        [-0.025, -0.02, -0.015],
+    ]
+)
+N_KP = X_O.shape[0]
+
+# The object about 0.3 m in front of the camera, slightly off-axis and tilted.
+ROTVEC_CO = np.array([0.3, -0.2, 0.4])
+T_CO = np.eye(4)
+T_CO[:3, :3] = Rotation.from_rotvec(ROTVEC_CO).as_matrix()
+T_CO[:3, 3] = [0.01, -0.008, 0.3]
+
+# The desired object pose in the desired camera frame (about 0.15 m above the object).
+T_CDO = np.eye(4)
+T_CDO[:3, :3] = Rotation.from_rotvec([0.05, 0.1, -0.2]).as_matrix()
+T_CDO[:3, 3] = [0.0, 0.005, 0.15]
+
+
+def rot(rotvec) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (SciPy, independent of ``jaxvs.so3``)."""
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
+
+
+def rotvec(C) -> np.ndarray:
+    """Axis-angle vector ``theta u`` of a rotation matrix (SciPy)."""
+    return Rotation.from_matrix(np.asarray(C, dtype=float)).as_rotvec()
+
+
+def hat(w) -> np.ndarray:
+    w = np.asarray(w, dtype=float)
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def pose(C, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = C
+    T[:3, 3] = t
+    return T
+
+
+def random_spd(
+    rng: np.random.Generator, n: int, cond: float = 100.0, scale: float = 1.0
+) -> np.ndarray:
+    """A random symmetric positive definite ``n x n`` matrix with condition number ``cond``."""
+    A = rng.standard_normal((n, n))
+    U, _ = np.linalg.qr(A)
+    eig = scale * np.geomspace(1.0, 1.0 / cond, n)
+    S = (U * eig) @ U.T
+    return 0.5 * (S + S.T)
+
+
+def pixel_covariances(
+    rng: np.random.Generator, n: int, lo: float = 0.5, hi: float = 2.0
+) -> np.ndarray:
+    """``n`` random anisotropic 2x2 pixel covariances, standard deviations in ``[lo, hi]`` px."""
+    sd = rng.uniform(lo, hi, (n, 2))
+    ang = rng.uniform(0.0, np.pi, n)
+    c, s = np.cos(ang), np.sin(ang)
+    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    return (R * (sd**2)[:, None, :]) @ np.swapaxes(R, -1, -2)
+
+
+def prior_covariance(sd_t: float = 0.005, sd_r: float = 0.03) -> np.ndarray:
+    """A diagonal 6x6 prior over ``[dt, dphi]`` (m, rad standard deviations)."""
+    return np.diag([sd_t**2] * 3 + [sd_r**2] * 3)
+
+
+def project(K_, T, X) -> np.ndarray:
+    """Pixels of the model points ``X`` (N, 3) seen with pose ``T`` (NumPy reference)."""
+    p = X @ T[:3, :3].T + T[:3, 3]
+    uv = p[:, :2] / p[:, 2:3]
+    return uv @ K_[:2, :2].T + K_[:2, 2]
+
+
+def perturb(T, dx) -> np.ndarray:
+    """Left perturbation of a pose by ``dx = [dt, dphi]``: ``(t + dt, exp(dphi^) C)``."""
+    dx = np.asarray(dx, dtype=float)
+    return pose(rot(dx[3:]) @ T[:3, :3], T[:3, 3] + dx[:3])
+
+
+def pose_error(T_true, T_est) -> np.ndarray:
+    """``[t_true - t, log(C_true C^T)]`` (NumPy/SciPy reference of ``ekf.error``)."""
+    return np.concatenate([T_true[:3, 3] - T_est[:3, 3], rotvec(T_true[:3, :3] @ T_est[:3, :3].T)])
+
+
+def block_diag(blocks) -> np.ndarray:
+    blocks = np.asarray(blocks)
+    n, m = blocks.shape[0], blocks.shape[1]
+    out = np.zeros((n * m, n * m))
+    for i in range(n):
+        out[i * m : (i + 1) * m, i * m : (i + 1) * m] = blocks[i]
+    return out

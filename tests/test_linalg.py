@@ -1,0 +1,147 @@
+"""Specification of jaxvs._linalg: the unrolled small-matrix routines agree with NumPy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_spd
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxvs import _linalg as la
+
+SETTINGS = settings(max_examples=40, deadline=None)
+DTYPES = [np.float32, np.float64]
+# Relative tolerances per dtype for well-conditioned (cond <= 100) inputs.
+RTOL = {np.float32: 2e-4, np.float64: 1e-11}
+
+_cholesky = jax.jit(la.cholesky)
+_tril_inverse = jax.jit(la.tril_inverse)
+_spd_inverse = jax.jit(la.spd_inverse)
+_logdet = jax.jit(la.logdet_spd)
+_inv_logdet = jax.jit(la.spd_inverse_and_logdet)
+_sandwich = jax.jit(la.sandwich)
+
+sizes = st.sampled_from([1, 2, 3, 6])  # a few static shapes: each one is compiled once
+seeds = st.integers(0, 2**32 - 1)
+dtypes = st.sampled_from(DTYPES)
+
+
+def _spd(seed, n, dtype, cond=100.0):
+    return random_spd(np.random.default_rng(seed), n, cond=cond).astype(dtype)
+
+
+@SETTINGS
+@given(seed=seeds, n=sizes, dtype=dtypes)
+def test_cholesky_equals_numpy_lower_factor(seed, n, dtype):
+    A = _spd(seed, n, dtype)
+    L = np.asarray(_cholesky(A))
+    assert L.dtype == dtype
+    np.testing.assert_allclose(
+        L, np.linalg.cholesky(A.astype(np.float64)), rtol=RTOL[dtype], atol=RTOL[dtype]
+    )
+    assert np.all(np.triu(L, 1) == 0)
+
+
+@SETTINGS
+@given(seed=seeds, n=sizes, dtype=dtypes)
+def test_tril_inverse_equals_numpy_inverse(seed, n, dtype):
+    L = np.linalg.cholesky(_spd(seed, n, np.float64)).astype(dtype)
+    Li = np.asarray(_tril_inverse(L))
+    assert Li.dtype == dtype
+    ref = np.linalg.inv(L.astype(np.float64))
+    np.testing.assert_allclose(Li, ref, rtol=RTOL[dtype], atol=RTOL[dtype] * np.abs(ref).max())
+    assert np.all(np.triu(Li, 1) == 0)
+
+
+@SETTINGS
+@given(seed=seeds, n=sizes, dtype=dtypes)
+def test_spd_inverse_equals_numpy_inverse_and_is_symmetric(seed, n, dtype):
+    A = _spd(seed, n, dtype)
+    Ai = np.asarray(_spd_inverse(A))
+    assert Ai.dtype == dtype
+    ref = np.linalg.inv(A.astype(np.float64))
+    np.testing.assert_allclose(Ai, ref, rtol=0, atol=10 * RTOL[dtype] * np.abs(ref).max())
+    np.testing.assert_array_equal(Ai, Ai.T)
+
+
+@SETTINGS
+@given(seed=seeds, n=sizes, dtype=dtypes)
+def test_logdet_spd_equals_numpy_slogdet(seed, n, dtype):
+    A = _spd(seed, n, dtype) * 1e-3  # a scale far from 1, as velocity covariances are
+    sign, ref = np.linalg.slogdet(A.astype(np.float64))
+    assert sign > 0
+    got = _logdet(A)
+    assert got.dtype == dtype
+    np.testing.assert_allclose(float(got), ref, rtol=RTOL[dtype], atol=n * RTOL[dtype])
+
+
+@SETTINGS
+@given(seed=seeds, n=sizes, dtype=dtypes)
+def test_spd_inverse_and_logdet_agree_with_separate_routines(seed, n, dtype):
+    A = _spd(seed, n, dtype)
+    inv, logdet = _inv_logdet(A)
+    np.testing.assert_allclose(np.asarray(inv), np.asarray(_spd_inverse(A)), rtol=RTOL[dtype])
+    np.testing.assert_allclose(float(logdet), float(_logdet(A)), rtol=RTOL[dtype], atol=RTOL[dtype])
+
+
+def test_routines_accept_leading_batch_dimensions():
+    rng = np.random.default_rng(0)
+    A = np.stack([random_spd(rng, 6) for _ in range(12)]).reshape(3, 4, 6, 6)
+    np.testing.assert_allclose(
+        np.asarray(la.cholesky(A)), np.linalg.cholesky(A), rtol=1e-11, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        np.asarray(la.spd_inverse(A)), np.linalg.inv(A), rtol=1e-9, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        np.asarray(la.logdet_spd(A)), np.linalg.slogdet(A)[1], rtol=1e-11, atol=1e-11
+    )
+
+
+def test_cholesky_of_a_non_positive_definite_matrix_is_not_finite():
+    A = np.diag([1.0, -1.0, 2.0])
+    assert not np.all(np.isfinite(np.asarray(la.cholesky(A))))
+    assert not np.isfinite(float(la.logdet_spd(A)))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_matmul_matvec_sandwich_symmetrize_equal_numpy(dtype):
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((2, 6, 6)).astype(dtype)
+    b = rng.standard_normal((2, 6, 4)).astype(dtype)
+    x = rng.standard_normal((2, 6)).astype(dtype)
+    p = np.stack([random_spd(rng, 6) for _ in range(2)]).astype(dtype)
+    tol = RTOL[dtype] * 10
+    np.testing.assert_allclose(np.asarray(la.matmul(a, b)), a @ b, rtol=tol, atol=tol)
+    np.testing.assert_allclose(
+        np.asarray(la.matvec(a, x)), (a @ x[..., None])[..., 0], rtol=tol, atol=tol
+    )
+    S = np.asarray(_sandwich(a, p))
+    np.testing.assert_allclose(S, a @ p @ np.swapaxes(a, -1, -2), rtol=tol, atol=tol)
+    np.testing.assert_array_equal(S, np.swapaxes(S, -1, -2))
+    sym = np.asarray(la.symmetrize(a))
+    np.testing.assert_array_equal(sym, np.swapaxes(sym, -1, -2))
+    np.testing.assert_allclose(sym, 0.5 * (a + np.swapaxes(a, -1, -2)), rtol=tol)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_inv2_equals_numpy_inverse_and_determinant(dtype):
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((5, 2, 2)).astype(dtype) + 3 * np.eye(2, dtype=dtype)
+    inv, det = la.inv2(a)
+    assert inv.dtype == dtype and det.dtype == dtype
+    np.testing.assert_allclose(
+        np.asarray(inv), np.linalg.inv(a.astype(np.float64)), rtol=RTOL[dtype] * 10
+    )
+    np.testing.assert_allclose(
+        np.asarray(det), np.linalg.det(a.astype(np.float64)), rtol=RTOL[dtype] * 10
+    )
+
+
+def test_spd_inverse_under_vmap_equals_per_matrix_calls():
+    rng = np.random.default_rng(3)
+    A = np.stack([random_spd(rng, 6) for _ in range(5)])
+    batched = np.asarray(jax.jit(jax.vmap(la.spd_inverse))(A))
+    looped = np.stack([np.asarray(la.spd_inverse(jnp.asarray(a))) for a in A])
+    np.testing.assert_allclose(batched, looped, rtol=1e-12, atol=1e-14)

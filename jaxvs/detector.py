@@ -9,6 +9,8 @@ reported with an over-confident covariance, dropouts), all as a pure function of
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +18,18 @@ import jax.numpy as jnp
 from jaxvs import camera, se3
 from jaxvs._checks import as_float
 
-__all__ = ["Measurement", "SyntheticNoise", "synthetic", "project_model"]
+__all__ = [
+    "Measurement",
+    "SyntheticNoise",
+    "synthetic",
+    "project_model",
+    "Detector",
+    "stateless",
+    "Conditions",
+    "NORMAL",
+    "ADVERSE",
+    "scene_detector",
+]
 
 
 @jax.tree_util.register_dataclass
@@ -96,3 +109,185 @@ def synthetic(key, T_co, X_o, K, noise: SyntheticNoise = SyntheticNoise()) -> Me
     z = jnp.where(mask[:, None], z, 0.0)
     Q = jnp.broadcast_to(jnp.eye(2, dtype=dtype) * noise.sigma_px**2, (n, 2, 2))
     return Measurement(z=z, Q=Q, mask=mask, frame_ok=frame_ok & jnp.any(mask))
+
+
+# --------------------------------------------------------------------------------------------
+# A stateful detector with scene-dependent failure modes (normal and adverse conditions)
+
+
+class Detector(NamedTuple):
+    """A keypoint detector as a pair of pure functions (state for temporally correlated failures).
+
+    ``init(key, scenario) -> state``; ``measure(state, key, T_co) -> (state, Measurement)``.
+    """
+
+    init: Callable[[jax.Array, Any], Any]
+    measure: Callable[[Any, jax.Array, jax.Array], tuple[Any, Measurement]]
+
+
+def stateless(fn: Callable[[jax.Array, jax.Array], Measurement]) -> Detector:
+    """Wrap ``fn(key, T_co) -> Measurement`` as a :class:`Detector` with no state."""
+    return Detector(init=lambda key, scenario: (), measure=lambda s, key, T_co: (s, fn(key, T_co)))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Conditions:
+    """Per-trial rates of the scene detector (a pytree of scalars, so conditions are data and one
+    compiled program serves them all). Defaults: :data:`NORMAL`; see :data:`ADVERSE`.
+
+    Attributes:
+      sigma_px: median keypoint noise standard deviation, px.
+      sigma_spread: log-normal spread of each keypoint's noise scale, frame to frame.
+      anisotropy: largest axis ratio of a keypoint's noise ellipse (random orientation); the
+        reported covariance is the true one (a calibrated detector, PVNet-like ellipses).
+      p_dropout: probability a keypoint is missing.
+      p_outlier: probability a keypoint is a gross outlier (uniform in the image) reported with
+        its nominal covariance (over-confident).
+      p_occluded_missing: an occluded keypoint is missing with this probability, else reported
+        displaced by ``occluded_offset_px`` x U(0.3, 1) in a random direction with the nominal
+        covariance (voting on the occluder's pixels produces a confident wrong answer).
+      occluded_offset_px: scale of the displacement of occluded keypoints, px.
+      p_burst_start: per-frame probability that a lighting-change burst starts.
+      burst_frames: mean burst length, frames (geometric).
+      burst_noise_factor: noise multiplier during a burst (reported covariance not inflated).
+      burst_outlier: outlier probability during a burst.
+      p_clutter: probability a keypoint is attracted to the scene's distractor (reported at the
+        distractor's projection plus noise: temporally consistent spurious keypoints).
+      p_frame_drop: probability a frame is dropped (no keypoints).
+    """
+
+    sigma_px: float = 1.0
+    sigma_spread: float = 0.3
+    anisotropy: float = 2.0
+    p_dropout: float = 0.01
+    p_outlier: float = 0.0
+    p_occluded_missing: float = 0.5
+    occluded_offset_px: float = 40.0
+    p_burst_start: float = 0.0
+    burst_frames: float = 15.0
+    burst_noise_factor: float = 4.0
+    burst_outlier: float = 0.2
+    p_clutter: float = 0.0
+    p_frame_drop: float = 0.0
+
+    def astype(self, dtype) -> Conditions:
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
+
+
+NORMAL = Conditions()
+"""Controlled settings: 1 px median noise, 1 % dropouts, no occlusion, bursts or clutter."""
+
+ADVERSE = Conditions(
+    sigma_px=1.5,
+    p_dropout=0.03,
+    p_outlier=0.02,
+    p_burst_start=0.02,
+    p_clutter=0.05,
+    p_frame_drop=0.05,
+)
+"""Adverse settings: occluders in the scene, lighting bursts, clutter, dropped frames."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SceneDetectorState:
+    burst_left: jax.Array
+    conditions: Conditions
+    occluders: Any
+    distractor: jax.Array
+
+
+def _noise_covariances(key, n, cond: Conditions, scale, dtype):
+    """Per-keypoint anisotropic covariances ``R diag(a^2, b^2) R^T`` (n, 2, 2)."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    s = cond.sigma_px * scale * jnp.exp(cond.sigma_spread * jax.random.normal(k1, (n,), dtype))
+    ratio = 1.0 + (cond.anisotropy - 1.0) * jax.random.uniform(k2, (n,), dtype)
+    a, b = s * jnp.sqrt(ratio), s / jnp.sqrt(ratio)
+    th = jax.random.uniform(k3, (n,), dtype, 0.0, jnp.pi)
+    c, si = jnp.cos(th), jnp.sin(th)
+    R = jnp.stack([jnp.stack([c, -si], -1), jnp.stack([si, c], -1)], -2)
+    D = jnp.stack([jnp.stack([a * a, 0 * a], -1), jnp.stack([0 * a, b * b], -1)], -2)
+    return R @ D @ jnp.swapaxes(R, -1, -2)
+
+
+def scene_detector(
+    X_o, K, width: int = 640, height: int = 480, min_depth: float = 0.02
+) -> Detector:
+    """The synthetic stand-in for the keypoint network under a scenario's conditions.
+
+    The scenario (e.g. :func:`jaxvs.scenarios.sample`) supplies ``conditions``
+    (:class:`Conditions`), ``occluders`` (:class:`jaxvs.raycast.Boxes`, object frame) and a
+    ``distractor`` point (3,) (object frame). Keypoints hidden by an occluder (ray cast from the
+    camera centre) are missing or confidently wrong; lighting bursts are a two-state Markov
+    process carried in the detector state.
+    """
+    from jaxvs import raycast  # local: raycast is only needed for scene detectors
+
+    X_o = jnp.asarray(X_o)
+    dtype = X_o.dtype
+    K = jnp.asarray(K, dtype)
+    n = X_o.shape[0]
+    size = jnp.array([width, height], dtype)
+
+    def init(key, scenario):
+        return SceneDetectorState(
+            burst_left=jnp.zeros((), jnp.int32),
+            conditions=scenario.conditions.astype(dtype),
+            occluders=scenario.occluders,
+            distractor=jnp.asarray(scenario.distractor, dtype),
+        )
+
+    def measure(st: SceneDetectorState, key, T_co):
+        c = st.conditions
+        ks = jax.random.split(key, 12)
+        # Lighting bursts: start with p_burst_start, last a geometric number of frames.
+        start = (st.burst_left <= 0) & (jax.random.uniform(ks[0]) < c.p_burst_start)
+        length = jnp.ceil(
+            jnp.log(jax.random.uniform(ks[1], (), dtype, 1e-6, 1.0))
+            / jnp.log1p(-1.0 / c.burst_frames)
+        ).astype(jnp.int32)
+        burst_left = jnp.where(start, jnp.maximum(length, 1), jnp.maximum(st.burst_left - 1, 0))
+        in_burst = burst_left > 0
+
+        uv, depth = project_model(T_co, X_o, K)
+        Q = _noise_covariances(ks[2], n, c, 1.0, dtype)
+        noise_scale = jnp.where(in_burst, c.burst_noise_factor, 1.0)
+        Lq = jnp.linalg.cholesky(Q)
+        z = uv + noise_scale * (Lq @ jax.random.normal(ks[3], (n, 2, 1), dtype))[..., 0]
+
+        # Occlusion by the scene's boxes (object frame).
+        C, t = se3.to_rt(T_co)
+        centre_o = -C.T @ t
+        hidden = raycast.occluded(centre_o, X_o, st.occluders)
+        hidden_missing = hidden & (jax.random.uniform(ks[4], (n,)) < c.p_occluded_missing)
+        ang = jax.random.uniform(ks[5], (n,), dtype, 0.0, 2 * jnp.pi)
+        mag = c.occluded_offset_px * jax.random.uniform(ks[6], (n,), dtype, 0.3, 1.0)
+        shift = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1) * mag[:, None]
+        z = jnp.where((hidden & ~hidden_missing)[:, None], uv + shift, z)
+
+        # Clutter: keypoints pulled to the distractor's projection.
+        uv_d = camera.project(K, C @ st.distractor + t)
+        clutter = jax.random.uniform(ks[7], (n,)) < c.p_clutter
+        z = jnp.where(
+            clutter[:, None], uv_d + c.sigma_px * jax.random.normal(ks[8], (n, 2), dtype), z
+        )
+
+        # Gross outliers (more during bursts).
+        p_out = jnp.where(in_burst, jnp.maximum(c.p_outlier, c.burst_outlier), c.p_outlier)
+        outlier = jax.random.uniform(ks[9], (n,)) < p_out
+        z = jnp.where(outlier[:, None], jax.random.uniform(ks[10], (n, 2), dtype) * size, z)
+
+        seen = (depth > min_depth) & camera.in_image(
+            jnp.where(depth[:, None] > 0, uv, -1.0), width, height
+        )
+        dropped = jax.random.uniform(ks[11], (n + 1,))
+        present = seen & ~hidden_missing & (dropped[:n] >= c.p_dropout)
+        frame_ok = dropped[n] >= c.p_frame_drop
+        reported = present & frame_ok & camera.in_image(z, width, height)
+        z = jnp.where(reported[:, None], z, 0.0)
+        Q = jnp.where(reported[:, None, None], Q, jnp.eye(2, dtype=dtype))
+        meas = Measurement(z=z, Q=Q, mask=reported, frame_ok=frame_ok & jnp.any(reported))
+        return SceneDetectorState(burst_left, st.conditions, st.occluders, st.distractor), meas
+
+    return Detector(init=init, measure=measure)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
-from jaxvs.detector import Measurement
+from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
 
 __all__ = [
@@ -389,7 +389,7 @@ def episode(
     key,
     trial,
     world: World,
-    detect: Callable[[jax.Array, jax.Array], Measurement],
+    detect: Detector | Callable[[jax.Array, jax.Array], Measurement],
     controller: Controller,
     cfg: EpisodeConfig = EpisodeConfig(),
 ) -> Episode:
@@ -399,20 +399,23 @@ def episode(
       key: PRNG key (the measurement noise of every frame derives from it).
       trial: a :class:`jaxvs.trials.Trial` (initial ``T_co``, desired ``T_cdo``).
       world: a :class:`jaxvs.worlds.World`.
-      detect: ``detect(key, T_co) -> Measurement``, the keypoint detector of the true pose.
+      detect: a :class:`jaxvs.detector.Detector` (``init(key, trial)`` sees the whole trial or
+        scenario), or a stateless ``detect(key, T_co) -> Measurement`` of the true pose.
       controller: a :class:`Controller`.
       cfg: :class:`EpisodeConfig`.
     """
-    k0, k_run = jax.random.split(key)
+    det = detect if isinstance(detect, Detector) else stateless(detect)
+    k0, k_run, k_det = jax.random.split(key, 3)
     w0 = world.reset(trial)
-    cs0 = controller.init(trial.T_cdo, detect(k0, world.T_co(w0)))
+    ds0, meas0 = det.measure(det.init(k_det, trial), k0, world.T_co(w0))
+    cs0 = controller.init(trial.T_cdo, meas0)
     dtype = trial.T_co.dtype
     zero6 = jnp.zeros((6,), dtype)
 
     def body(carry, k):
-        w, cs, count, done, v_last = carry
+        w, ds, cs, count, done, v_last = carry
         T_true = world.T_co(w)
-        meas = detect(k, T_true)
+        ds_n, meas = det.measure(ds, k, T_true)
         cs_n, v, ex = controller.step(cs, meas)
         small = (jnp.linalg.norm(v[:3]) < cfg.v_tol_lin) & (jnp.linalg.norm(v[3:]) < cfg.v_tol_ang)
         count_n = jnp.where(small & ex.ok, count + 1, 0)
@@ -420,6 +423,7 @@ def episode(
         w_n = world.step(w, jnp.where(stop, zero6, v), cfg.dt)
         carry_n = (
             _tree_where(done, w, w_n),
+            _tree_where(done, ds, ds_n),
             _tree_where(done, cs, cs_n),
             jnp.where(done, count, count_n),
             stop,
@@ -441,8 +445,8 @@ def episode(
         )
         return carry_n, rec
 
-    init = (w0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), zero6)
-    (w, _, _, done, v_last), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
+    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), zero6)
+    (w, _, _, _, done, v_last), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
     return Episode(
         **rec,
         T_co_final=world.T_co(w),
@@ -456,7 +460,7 @@ def run(
     key,
     trials,
     world: World,
-    detect: Callable[[jax.Array, jax.Array], Measurement],
+    detect: Detector | Callable[[jax.Array, jax.Array], Measurement],
     controller: Controller,
     cfg: EpisodeConfig = EpisodeConfig(),
 ) -> Episode:

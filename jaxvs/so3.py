@@ -18,6 +18,8 @@ near and at ``t = pi``. All functions accept leading batch dimensions: ``phi`` (
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 from jaxvs._checks import as_float
@@ -35,7 +37,7 @@ __all__ = [
 
 
 def _small_angle(dtype) -> float:
-    """Angle (rad) below which the Taylor series (to t^8) replace the closed forms.
+    """Angle (rad) below which the Taylor series (to t^12) replace the closed forms.
 
     Chosen where the series' truncation error meets the closed forms' cancellation error
     (about 0.3 rad in float64, 1 rad in float32).
@@ -59,11 +61,15 @@ def _series(t2, coeffs):
     return out
 
 
-# Taylor coefficients in t^2, to t^8.
-_SIN_T = (1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880)  # sin t / t
-_ONE_MINUS_COS = (1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800)  # (1 - cos t) / t^2
-_T_MINUS_SIN = (1 / 6, -1 / 120, 1 / 5040, -1 / 362880, 1 / 39916800)  # (t - sin t) / t^3
-_JINV = (1 / 12, 1 / 720, 1 / 30240, 1 / 1209600, 1 / 47900160)  # 1/t^2 - cot(t/2)/(2t)
+# Taylor coefficients in t^2, to t^12: at the float64 switch (t = 0.3) the first omitted term is
+# below 1e-19 in each, so series and closed form agree to the last bit (to t^8 only, sin(t)/t was
+# off by 1.5e-13 there and its derivative by 5e-12).
+# sin t / t,  (1 - cos t) / t^2,  (t - sin t) / t^3,  1/t^2 - cot(t/2) / (2t):
+_SIN_T = tuple((-1) ** k / math.factorial(2 * k + 1) for k in range(7))
+_ONE_MINUS_COS = tuple((-1) ** k / math.factorial(2 * k + 2) for k in range(7))
+_T_MINUS_SIN = tuple((-1) ** k / math.factorial(2 * k + 3) for k in range(7))
+_JINV = (1 / 12, 1 / 720, 1 / 30240, 1 / 1209600, 1 / 47900160, 691 / 1307674368000)
+_JINV += (1 / 74724249600,)
 
 
 def _coef_a(t2, small, t):
@@ -79,13 +85,13 @@ def _coef_b(t2, small, t):
 
 def _coef_c(t2, small, t):
     """``(t - sin t) / t^3``."""
-    return jnp.where(small, _series(t2, _T_MINUS_SIN), (t - jnp.sin(t)) / (t * t2))
+    return jnp.where(small, _series(t2, _T_MINUS_SIN), (t - jnp.sin(t)) / (t * t * t))
 
 
 def _coef_d(t2, small, t):
     """``1/t^2 - (1 + cos t) / (2 t sin t)`` = ``1/t^2 - cot(t/2) / (2 t)``; finite at t = pi."""
     half = 0.5 * t
-    exact = 1.0 / t2 - jnp.cos(half) / (2.0 * t * jnp.sin(half))
+    exact = 1.0 / (t * t) - jnp.cos(half) / (2.0 * t * jnp.sin(half))
     return jnp.where(small, _series(t2, _JINV), exact)
 
 

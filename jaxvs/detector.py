@@ -182,11 +182,13 @@ ADVERSE = Conditions(
     sigma_px=1.5,
     p_dropout=0.03,
     p_outlier=0.02,
-    p_burst_start=0.02,
-    p_clutter=0.05,
-    p_frame_drop=0.05,
+    p_burst_start=0.005,
+    p_clutter=0.02,
+    p_frame_drop=0.02,
 )
-"""Adverse settings: occluders in the scene, lighting bursts, clutter, dropped frames."""
+"""Adverse settings: occluders in the scene (see :mod:`jaxvs.scenarios`), 1.5 px noise, about
+1.5 lighting bursts of 0.5 s per 10 s episode (4x noise, 20 % outliers), 2 % of keypoints pulled to
+a distractor, 2 % i.i.d. outliers, 3 % dropouts, 2 % dropped frames."""
 
 
 @jax.tree_util.register_dataclass

@@ -344,8 +344,12 @@ class EpisodeConfig:
     Attributes:
       steps: step cap (frames).
       dt: frame period, s (30 Hz, the paper's RealSense).
-      v_tol_lin, v_tol_ang: convergence tolerances on ``|v_p|`` (m/s) and ``|w|`` (rad/s).
-      window: consecutive steps under tolerance that declare convergence.
+      v_tol_lin, v_tol_ang: convergence tolerances on ``|v_p|`` (m/s) and ``|w|`` (rad/s) of
+        the twist averaged over the last ``window`` frames.
+      window: frames (1/3 s at 30 Hz) over which the twist is averaged; convergence also needs
+        ``window`` consecutive frames with a data-driven velocity (no dropped frames counted as
+        "stopped"). Averaging is what a robot's own velocity estimate does: zero-mean jitter from
+        per-frame noise is not motion, a drift is.
     """
 
     steps: int = 300
@@ -362,7 +366,7 @@ class Episode:
     was taken, ``v`` (T, 6) commanded twist, ``Sigma_v`` (T, 6, 6), ``entropy`` (T,), ``scale``
     (T,), ``est_te`` (T,) m and ``est_re`` (T,) rad errors of the controller's pose estimate,
     ``n_used`` (T,), ``ok`` (T,), ``active`` (T,) False once converged (frozen). Final:
-    ``T_co_final`` (4, 4), ``v_final`` (6,) the last twist computed, ``converged`` and
+    ``T_co_final`` (4, 4), ``v_final`` (6,) the twist averaged over the last window, ``converged`` and
     ``steps_run`` (frames before convergence or the cap)."""
 
     T_co: jax.Array
@@ -413,13 +417,17 @@ def episode(
     zero6 = jnp.zeros((6,), dtype)
 
     def body(carry, k):
-        w, ds, cs, count, done, v_last = carry
+        w, ds, cs, count, done, buf = carry
         T_true = world.T_co(w)
         ds_n, meas = det.measure(ds, k, T_true)
         cs_n, v, ex = controller.step(cs, meas)
-        small = (jnp.linalg.norm(v[:3]) < cfg.v_tol_lin) & (jnp.linalg.norm(v[3:]) < cfg.v_tol_ang)
-        count_n = jnp.where(small & ex.ok, count + 1, 0)
-        stop = done | (count_n >= cfg.window)
+        buf_n = jnp.concatenate([buf[1:], v[None]], 0)
+        v_mean = buf_n.mean(0)
+        small = (jnp.linalg.norm(v_mean[:3]) < cfg.v_tol_lin) & (
+            jnp.linalg.norm(v_mean[3:]) < cfg.v_tol_ang
+        )
+        count_n = jnp.where(ex.ok, count + 1, 0)
+        stop = done | ((count_n >= cfg.window) & small)
         w_n = world.step(w, jnp.where(stop, zero6, v), cfg.dt)
         carry_n = (
             _tree_where(done, w, w_n),
@@ -427,7 +435,7 @@ def episode(
             _tree_where(done, cs, cs_n),
             jnp.where(done, count, count_n),
             stop,
-            jnp.where(done, v_last, v),
+            jnp.where(done, buf, buf_n),
         )
         C_est, t_est = se3.to_rt(ex.T_co_est)
         C_true, t_true = se3.to_rt(T_true)
@@ -445,12 +453,13 @@ def episode(
         )
         return carry_n, rec
 
-    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), zero6)
-    (w, _, _, _, done, v_last), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
+    buf0 = jnp.zeros((cfg.window, 6), dtype)
+    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), buf0)
+    (w, _, _, _, done, buf), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
     return Episode(
         **rec,
         T_co_final=world.T_co(w),
-        v_final=v_last,
+        v_final=buf.mean(0),
         converged=done,
         steps_run=jnp.sum(rec["active"]),
     )

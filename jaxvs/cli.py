@@ -123,6 +123,69 @@ def _plot_episode(ep, trial, cfg, path) -> None:
     plt.close(fig)
 
 
+def cmd_evaluate(args) -> int:
+    _enable_compilation_cache()
+    import json
+
+    import jax
+    from tqdm import tqdm
+
+    from jaxvs import evaluation, plots, servo
+
+    objects_ = [o.strip().lower() for o in args.objects.split(",") if o.strip()]
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    for m in methods:
+        if m not in evaluation.METHODS:
+            print(
+                f"error: --methods: unknown method {m!r}; choose from {list(evaluation.METHODS)}",
+                file=sys.stderr,
+            )
+            return 2
+    from jaxvs import objects as objlib
+
+    for o in objects_:
+        if o not in objlib.names():
+            print(
+                f"error: --objects: unknown object {o!r}; choose from {list(objlib.names())}",
+                file=sys.stderr,
+            )
+            return 2
+    world = args.world or ("mjx" if jax.default_backend() == "gpu" else "free")
+    cfg = servo.EpisodeConfig(steps=args.steps)
+    total = len(objects_) * len(conditions) * args.trials * len(methods)
+    print(
+        f"jaxvs evaluate: {len(objects_)} objects x {len(conditions)} conditions x {args.trials} trials, "
+        f"methods {methods}, world {world}, backend {jax.default_backend()} ({len(jax.devices())} devices)"
+    )
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="trial", disable=args.quiet) as bar:
+        summary, scores, examples, batch = evaluation.evaluate(
+            jax.random.PRNGKey(args.seed),
+            objects_,
+            methods,
+            conditions,
+            args.trials,
+            world=world,
+            cfg=cfg,
+            gain=args.gain,
+            chunk=args.chunk,
+            progress=bar.update,
+        )
+    elapsed = time.perf_counter() - t0
+    summary.update(
+        seed=args.seed, world=world, steps=args.steps, gain=args.gain, seconds=round(elapsed, 1)
+    )
+    print(evaluation.format_table(summary))
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    if not args.no_plots:
+        plots.all_figures(examples, scores, batch, cfg.dt, args.out)
+    print(f"wrote {os.path.join(args.out, 'summary.json')} ({elapsed:.1f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvs", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -136,6 +199,23 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--dropout-rate", type=float, default=0.0)
     d.add_argument("--plot", default=None, help="write pose error and velocity to this PNG")
     d.set_defaults(func=cmd_demo)
+
+    e = sub.add_parser("evaluate", help="batched Monte-Carlo evaluation (the paper's Table I)")
+    e.add_argument("--objects", default="zigzag,pipe,gear,cat,connector")
+    e.add_argument("--methods", default="ibvs,pbvs,ekf")
+    e.add_argument("--conditions", default="normal,adverse")
+    e.add_argument("--trials", type=int, default=30, help="trials per object and condition")
+    e.add_argument(
+        "--world", choices=["free", "mjx"], default=None, help="default: mjx on GPU, free on CPU"
+    )
+    e.add_argument("--steps", type=int, default=300)
+    e.add_argument("--gain", type=float, default=1.0)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--chunk", type=int, default=1024, help="trials per jitted call")
+    e.add_argument("--out", default="results")
+    e.add_argument("--no-plots", action="store_true")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=cmd_evaluate)
     return p
 
 

@@ -40,7 +40,7 @@ class TrialConfig:
     width: int = 640
     height: int = 480
     margin_px: float = 10.0
-    candidates: int = 64
+    candidates: int = 512
 
 
 @jax.tree_util.register_dataclass

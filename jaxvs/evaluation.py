@@ -1,0 +1,304 @@
+"""Batched Monte-Carlo evaluation of servo strategies (the paper's Table I in simulation).
+
+Every trial of an evaluation (object, condition, initial and desired pose, scene) is data in one
+batch, so each method compiles once and runs all objects and conditions as one vmapped call per
+chunk of trials. With several local devices the trial axis of a chunk is sharded over them
+(``jax.sharding.NamedSharding`` on a 1-D mesh), so ``--trials 100000`` runs unchanged on one GPU
+or many.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvs import camera, control, detector, metrics, objects, scenarios, servo, worlds
+
+__all__ = [
+    "METHODS",
+    "Batch",
+    "make_batch",
+    "run_method",
+    "evaluate",
+    "D435_K",
+]
+
+_DEFAULT_CFG = servo.EpisodeConfig()
+
+D435_K = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
+"""RealSense D435 colour intrinsics at 640x480 (px), the paper's camera."""
+
+# name -> (controller family, options). Table I uses ibvs, pbvs, ekf.
+METHODS: dict[str, tuple[str, dict]] = {
+    "ibvs": ("ibvs", dict(mode="current")),
+    "ibvs-mean": ("ibvs", dict(mode="mean")),
+    "pbvs": ("pbvs", dict(robust="none")),
+    "pbvs-huber": ("pbvs", dict(robust="huber")),
+    "ekf": ("ekf", dict(gate=0.99)),
+    "ekf-nogate": ("ekf", dict(gate=None)),
+    "ekf-paper": ("ekf", dict(gate=None, propagation="paper")),
+}
+"""Named strategies. ``ekf`` is our default EKF-PBVS (consistent propagation, 99 % Mahalanobis
+gate); ``ekf-paper`` is the paper's literal filter (its propagation, no gating); the baselines
+``ibvs`` and ``pbvs`` are the paper's (PVNet-style uncertainty PnP without a robust kernel)."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """Trials as data (leading axis B): ``scenario`` (:class:`jaxvs.scenarios.Scenario`),
+    ``X_o`` (B, N, 3) keypoints, ``diameter`` (B,), ``points`` (B, P, 3) model points for ADD,
+    ``object_id`` (B,), ``adverse`` (B,)."""
+
+    scenario: scenarios.Scenario
+    X_o: jax.Array
+    diameter: jax.Array
+    points: jax.Array
+    object_id: jax.Array
+    adverse: jax.Array
+
+
+def _model_points(obj: objects.ObjectModel, n: int = 256) -> np.ndarray:
+    """``n`` mesh vertices (deterministic subsample) for ADD."""
+    v = np.asarray(obj.mesh.vertices)
+    idx = np.linspace(0, len(v) - 1, n).astype(int)
+    return v[idx]
+
+
+def make_batch(
+    key,
+    object_names: Sequence[str],
+    conditions: Sequence[str],
+    trials: int,
+    K=D435_K,
+    dtype=jnp.float32,
+) -> Batch:
+    """All trials of an evaluation: objects x conditions x ``trials``, in that nesting order.
+
+    The same key gives the same trials for every method (paired comparison).
+    """
+    K = jnp.asarray(K, dtype)
+    parts = []
+    for i, name in enumerate(object_names):
+        obj = objects.get(name)
+        X = jnp.asarray(obj.keypoints, dtype)
+        pts = jnp.asarray(_model_points(obj), dtype)
+        for j, cond in enumerate(conditions):
+            if cond not in scenarios.CONDITIONS:
+                raise ValueError(
+                    f"conditions must be among {list(scenarios.CONDITIONS)}, got {cond!r}"
+                )
+            k = jax.random.fold_in(jax.random.fold_in(key, i), j)
+            adverse = cond == "adverse"
+            sc = scenarios.sample_batch(k, trials, X, K, adverse)
+            parts.append(
+                Batch(
+                    scenario=sc,
+                    X_o=jnp.broadcast_to(X, (trials,) + X.shape),
+                    diameter=jnp.full((trials,), obj.diameter, dtype),
+                    points=jnp.broadcast_to(pts, (trials,) + pts.shape),
+                    object_id=jnp.full((trials,), i, jnp.int32),
+                    adverse=jnp.full((trials,), adverse),
+                )
+            )
+    return jax.tree.map(lambda *x: jnp.concatenate(x, 0), *parts)
+
+
+def _world(kind: str, dt: float, **kw):
+    if kind == "free":
+        return worlds.free_camera(
+            max_linear=kw.get("max_linear", 0.3), max_angular=kw.get("max_angular", 1.0)
+        )
+    if kind == "mjx":
+        from jaxvs import panda
+
+        return panda.panda_world(dt_control=dt)
+    raise ValueError(f"world must be 'free' or 'mjx', got {kind!r}")
+
+
+def _trial_fn(method: str, world, cfg: servo.EpisodeConfig, K, gain: float, options: dict):
+    family, preset = METHODS[method]
+    opts = {**preset, **options}
+
+    def one(key, b: Batch):
+        det = detector.scene_detector(b.X_o, K)
+        ctrl = servo.make_controller(family, b.X_o, K, cfg.dt, gain=gain, **opts)
+        ep = servo.episode(key, b.scenario, world, det, ctrl, cfg)
+        sc = servo.score(ep, b.scenario, b.points, b.diameter, cfg)
+        sc.update(_uncertainty_stats(ep, b.scenario.T_cdo, gain))
+        return ep, sc
+
+    return one
+
+
+def _uncertainty_stats(ep: servo.Episode, T_cdo, gain):
+    """Predicted velocity uncertainty ``sqrt(tr Sigma_v)`` against the actual velocity error
+    ``|v - v_true|`` (``v_true`` the law at the true pose), over the active steps."""
+    v_true = jax.vmap(lambda T: control.pbvs_velocity(T, T_cdo, gain))(ep.T_co)
+    err = jnp.linalg.norm(ep.v - v_true * ep.scale[:, None], axis=-1)
+    unc = jnp.sqrt(jnp.maximum(jnp.trace(ep.Sigma_v, axis1=-2, axis2=-1), 0.0))
+    m = ep.active
+    return dict(
+        pearson_unc=metrics.pearson(unc, err, m),
+        mean_unc=jnp.sum(jnp.where(m, unc, 0.0)) / jnp.maximum(jnp.sum(m), 1),
+        mean_err=jnp.sum(jnp.where(m, err, 0.0)) / jnp.maximum(jnp.sum(m), 1),
+    )
+
+
+def _shard(tree, mesh):
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    spec = NamedSharding(mesh, PartitionSpec("trials"))
+    return jax.device_put(tree, spec)
+
+
+def run_method(
+    method: str,
+    batch: Batch,
+    key,
+    *,
+    world: str = "free",
+    cfg: servo.EpisodeConfig = _DEFAULT_CFG,
+    K=D435_K,
+    gain: float = 1.0,
+    chunk: int = 1024,
+    keep: int = 1,
+    options: dict | None = None,
+    progress=None,
+):
+    """Run ``method`` on every trial of ``batch``; returns ``(scores, examples)``.
+
+    ``scores``: dict of (B,) NumPy arrays (see :func:`jaxvs.servo.score`, plus the uncertainty
+    statistics). ``examples``: the first ``keep`` episodes, recorded in full (for plots).
+    Chunks of ``chunk`` trials (padded to a multiple of the device count, one compile) keep
+    memory bounded; ``progress`` is called with the number of trials done after each chunk.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
+    dtype = batch.X_o.dtype
+    K = jnp.asarray(K, dtype)
+    w = _world(world, cfg.dt)
+    one = _trial_fn(method, w, cfg, K, gain, options or {})
+    B = batch.X_o.shape[0]
+    devices = jax.devices()
+    nd = len(devices)
+    chunk = max(nd, min(chunk, int(math.ceil(B / nd)) * nd))
+    chunk = int(math.ceil(chunk / nd)) * nd
+    mesh = jax.sharding.Mesh(np.array(devices), ("trials",)) if nd > 1 else None
+
+    @jax.jit
+    def run_chunk(keys, b):
+        return jax.vmap(one)(keys, b)
+
+    keys = jax.random.split(key, B)
+    out: dict[str, list] = {}
+    examples = None
+    for start in range(0, B, chunk):
+        stop = min(start + chunk, B)
+        idx = jnp.arange(start, start + chunk) % B  # pad the last chunk by wrapping
+        b = jax.tree.map(lambda x, idx=idx: x[idx], batch)
+        k = keys[idx]
+        if mesh is not None:
+            b, k = _shard(b, mesh), _shard(k, mesh)
+        ep, sc = run_chunk(k, b)
+        n = stop - start
+        for name, val in sc.items():
+            out.setdefault(name, []).append(np.asarray(val)[:n])
+        if examples is None and keep > 0:
+            examples = jax.tree.map(lambda x: np.asarray(x[:keep]), ep)
+        if progress is not None:
+            progress(n)
+    return {k: np.concatenate(v) for k, v in out.items()}, examples
+
+
+def evaluate(
+    key,
+    object_names: Sequence[str],
+    methods: Sequence[str],
+    conditions: Sequence[str],
+    trials: int,
+    *,
+    world: str = "free",
+    cfg: servo.EpisodeConfig = _DEFAULT_CFG,
+    gain: float = 1.0,
+    chunk: int = 1024,
+    progress=None,
+):
+    """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``."""
+    k_batch, k_run = jax.random.split(key)
+    batch = make_batch(k_batch, object_names, conditions, trials)
+    obj_id = np.asarray(batch.object_id)
+    adverse = np.asarray(batch.adverse)
+    summary: dict = {
+        "objects": list(object_names),
+        "conditions": list(conditions),
+        "trials": trials,
+    }
+    per_trial, examples = {}, {}
+    for m in methods:
+        # The same run key for every method: identical measurement noise streams per trial.
+        sc, ex = run_method(
+            m, batch, k_run, world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress
+        )
+        per_trial[m], examples[m] = sc, ex
+        for cond in conditions:
+            sel = adverse == (cond == "adverse")
+            entry = _summarize(sc, sel)
+            entry["per_object"] = {
+                name: _summarize(sc, sel & (obj_id == i)) for i, name in enumerate(object_names)
+            }
+            summary.setdefault("results", {}).setdefault(cond, {})[m] = entry
+    return summary, per_trial, examples, batch
+
+
+def _summarize(sc, sel):
+    s = metrics.summarize(sc["success"][sel], sc["te"][sel], sc["re"][sel], sc["lr"][sel])
+    s["converged"] = float(np.mean(sc["converged"][sel])) if sel.any() else None
+    r = sc["pearson_unc"][sel]
+    s["pearson_unc_mean"] = float(np.mean(r)) if sel.any() else None
+    return s
+
+
+def format_table(summary) -> str:
+    """The paper's Table I layout: SR (95 % CI), TE mm, RE deg, LR, per condition and method."""
+    lines = []
+    for cond, res in summary["results"].items():
+        lines.append(f"{cond} conditions")
+        lines.append(
+            f"  {'method':<12} {'SR % [95% CI]':<22} {'TE (mm)':<16} {'RE (deg)':<16} {'LR':<14}"
+        )
+        for m, s in res.items():
+            sr = (
+                "n/a"
+                if s["sr"] is None
+                else f"{100 * s['sr']:5.1f} [{100 * s['sr_ci'][0]:4.1f}, {100 * s['sr_ci'][1]:4.1f}]"
+            )
+
+            def pm(mean, std, scale=1.0):
+                if mean is None:
+                    return "n/a"
+                return f"{mean * scale:.2f} ± {std * scale:.2f}"
+
+            te = pm(s["te_mean"], s["te_std"], 1000.0)
+            re = pm(s["re_mean"], s["re_std"], 180.0 / math.pi)
+            lr = pm(s["lr_mean"], s["lr_std"])
+            lines.append(f"  {m:<12} {sr:<22} {te:<16} {re:<16} {lr:<14}")
+        lines.append("  per-object SR %: " + ", ".join(summary["objects"]))
+        for m, s in res.items():
+            cells = [
+                "n/a" if o["sr"] is None else f"{100 * o['sr']:.0f}"
+                for o in s["per_object"].values()
+            ]
+            lines.append(f"    {m:<12} " + " ".join(f"{c:>6}" for c in cells))
+    return "\n".join(lines)
+
+
+def intrinsics() -> jax.Array:
+    """The default camera ``K`` (3, 3)."""
+    fx, _, cx = D435_K[0]
+    return camera.intrinsics(fx, D435_K[1][1], cx, D435_K[1][2])

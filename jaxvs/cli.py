@@ -216,7 +216,26 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-plots", action="store_true")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
+    _add_plugin_commands(sub)
     return p
+
+
+def _add_plugin_commands(sub) -> None:
+    """Subcommands that live with their packages: ``serve``/``keys`` (:mod:`jaxvs.bridge_cli`) and
+    ``train-keypoints``/``eval-keypoints`` (``keypoint_net.cli``, when that package is installed).
+
+    Each module exposes ``add_commands(sub)``; imports are lazy so ``jaxvs demo`` stays light.
+    """
+    import importlib
+
+    for module in ("jaxvs.bridge_cli", "keypoint_net.cli"):
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name not in (module, module.split(".")[0]):
+                raise
+            continue
+        mod.add_commands(sub)
 
 
 def main(argv=None) -> int:

@@ -9,7 +9,8 @@ as the EKF (``t + dt``, ``exp(dphi^) C``), so the returned covariance (the inver
 Hessian ``(sum_i w_i H_i^T Q_i^-1 H_i)^-1`` at the solution) can initialise the filter directly.
 
 Initialisation when ``init`` is None: a normalised DLT (closed form, from the smallest eigenvector
-of the 12x12 DLT normal matrix, projected onto SO(3)) plus four canonical starts (identity and
+of the 12x12 DLT normal matrix, projected onto SO(3)), a planar homography start (exact for
+coplanar keypoints, where the DLT is rank-deficient) plus four canonical starts (identity and
 the three half-turns, at the depth implied by the image spread). LM runs from every start (vmapped)
 and the lowest cost wins, so 4 and 5 points (where the DLT is under-determined) still work.
 With ``init`` given (e.g. the previous frame's pose), it is one more start.
@@ -27,7 +28,7 @@ from jaxvs import _linalg as la
 from jaxvs import camera, ekf, se3, so3
 from jaxvs._checks import as_float, choice, same_dim
 
-__all__ = ["PnPInfo", "solve", "dlt", "reprojection_cost"]
+__all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost"]
 
 Robust = Literal["none", "huber", "cauchy"]
 
@@ -114,6 +115,49 @@ def dlt(xy, X_o, valid):
     ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     return jnp.where(ok, t, jnp.array([0, 0, 1.0], dtype)), jnp.where(
         ok, R, jnp.eye(3, dtype=dtype)
+    )
+
+
+def homography_start(xy, X_o, valid):
+    """Closed-form pose from the plane that best fits the valid model points (planar DLT).
+
+    Fits the plane through ``X_o`` (centroid ``c``, in-plane axes ``u1, u2`` and normal ``n`` from
+    the eigenvectors of the scatter matrix), estimates the homography ``H ~ [r1 r2 t]`` from
+    in-plane coordinates to normalised image points (smallest eigenvector of the 9x9 normal
+    matrix), and decomposes it: ``r1, r2`` scaled to unit length, ``r3 = r1 x r2``, projected onto
+    SO(3), sign chosen so the points lie in front. Exact for >= 4 coplanar points, where the
+    12-parameter DLT is rank-deficient; a rough start otherwise. Returns ``(t (3,), C (3, 3))``.
+    """
+    dtype = X_o.dtype
+    wv = valid.astype(dtype)
+    nv = jnp.maximum(wv.sum(), 1.0)
+    c = (X_o * wv[:, None]).sum(0) / nv
+    d = (X_o - c) * wv[:, None]
+    _, B = jnp.linalg.eigh(d.T @ d)  # ascending: B[:, 0] is the normal
+    B = jnp.stack([B[:, 2], B[:, 1], jnp.cross(B[:, 2], B[:, 1])], axis=-1)  # [u1 u2 n], det +1
+    p = d @ B  # (N, 3) plane coordinates
+    sigma = jnp.sqrt(jnp.sum(p[:, :2] ** 2) / nv) + 1e-12
+    a, b = p[:, 0:1] / sigma, p[:, 1:2] / sigma
+    one, zero = jnp.ones_like(a), jnp.zeros_like(a)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    r1 = jnp.concatenate([a, b, one, zero, zero, zero, -x * a, -x * b, -x], -1)
+    r2 = jnp.concatenate([zero, zero, zero, a, b, one, -y * a, -y * b, -y], -1)
+    A = jnp.concatenate([r1, r2], 0) * jnp.concatenate([wv, wv])[:, None]  # (2N, 9)
+    _, vecs = jnp.linalg.eigh(A.T @ A)
+    Hm = vecs[:, 0].reshape(3, 3)
+    lam = 2.0 / (jnp.linalg.norm(Hm[:, 0]) + jnp.linalg.norm(Hm[:, 1]) + 1e-30)
+    Hm = jnp.where(Hm[2, 2] < 0, -Hm, Hm) * lam  # plane origin in front: t_z > 0
+    h1, h2 = Hm[:, 0], Hm[:, 1]
+    M = jnp.stack([h1, h2, jnp.cross(h1, h2)], axis=-1)
+    U, _, Vt = jnp.linalg.svd(M)
+    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(jnp.linalg.det(U @ Vt))))
+    C_cp = U @ D @ Vt
+    C = C_cp @ B.T
+    # H ~ [r1 r2 t_cp / sigma] since (a, b) = p / sigma; t_cp is the plane origin c in the camera.
+    t = Hm[:, 2] * sigma - C @ c
+    ok = jnp.all(jnp.isfinite(C)) & jnp.all(jnp.isfinite(t))
+    return jnp.where(ok, t, jnp.array([0, 0, 1.0], dtype)), jnp.where(
+        ok, C, jnp.eye(3, dtype=dtype)
     )
 
 
@@ -233,7 +277,8 @@ def solve(
     xy = jnp.where(valid[:, None], camera.normalize(K, z), 0.0)
 
     t0, C0 = dlt(xy, X_o, valid)
-    ts, Cs = t0[None], C0[None]
+    th, Ch = homography_start(xy, X_o, valid)
+    ts, Cs = jnp.stack([t0, th]), jnp.stack([C0, Ch])
     if canonical_starts or init is None:
         tc, Cc = _canonical_starts(xy, X_o, valid)
         ts = jnp.concatenate([ts, tc])

@@ -1,0 +1,224 @@
+"""Specification of jaxvs.detector: the Measurement pytree and the synthetic keypoint detector.
+
+The reference projection is NumPy (tests/helpers.project); statistics are over a few thousand
+PRNG keys, with tolerances of several standard errors.
+"""
+
+import functools
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import HEIGHT, T_CO, WIDTH, X_O, K, pose, project, rot
+
+from jaxvs import detector
+from jaxvs.detector import Measurement, SyntheticNoise
+
+N = X_O.shape[0]
+KEYS = jax.random.split(jax.random.PRNGKey(0), 4000)
+
+_synthetic = jax.jit(detector.synthetic, static_argnames="noise")
+_batch = jax.jit(
+    jax.vmap(detector.synthetic, in_axes=(0, None, None, None, None)), static_argnums=4
+)
+
+
+def _binomial_ok(count, n, p, n_sigma=5.0):
+    return abs(count - n * p) <= n_sigma * np.sqrt(n * p * (1 - p))
+
+
+NOISELESS = SyntheticNoise(sigma_px=0.0)
+# One noisy configuration for all the statistics (one compile): frame drops, then dropouts among
+# the kept frames, then outliers among the reported keypoints, then Gaussian noise on the rest.
+NOISY = SyntheticNoise(sigma_px=1.5, p_outlier=0.2, p_dropout=0.3, p_frame_drop=0.25)
+
+
+@functools.cache
+def noisy_batch():
+    m = jax.device_get(_batch(KEYS, T_CO, X_O, K, NOISY))
+    e = np.asarray(m.z) - project(K, T_CO, X_O)
+    return m, e
+
+
+def _outliers(m, e):
+    # Inliers lie within 8 px = 5.3 sigma (probability 7e-7 each to lie beyond); an outlier
+    # lands within 8 px of the truth with probability pi 64 / (640 480) ~ 7e-4.
+    return np.asarray(m.mask) & (np.linalg.norm(e, axis=-1) > 8.0)
+
+
+def test_noiseless_detector_returns_the_true_projection():
+    m = _synthetic(KEYS[0], T_CO, X_O, K, NOISELESS)
+    uv, depth = jax.jit(detector.project_model)(T_CO, X_O, K)
+    # Equal to rounding (the two compiled programs may fuse the projection differently).
+    np.testing.assert_allclose(np.asarray(m.z), np.asarray(uv), rtol=1e-15, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(uv), project(K, T_CO, X_O), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(depth), (X_O @ T_CO[:3, :3].T + T_CO[:3, 3])[:, 2])
+    assert np.all(np.asarray(m.mask)) and bool(m.frame_ok)
+    np.testing.assert_array_equal(np.asarray(m.Q), 0.0)
+
+
+def test_pixel_noise_has_the_configured_standard_deviation():
+    m, e = noisy_batch()
+    inl = np.asarray(m.mask) & ~_outliers(m, e)
+    ei = e[inl]  # (n, 2), ~19000 keypoints
+    sigma = NOISY.sigma_px
+    # The std is known to ~0.5 %, the mean to ~0.01 sigma.
+    np.testing.assert_allclose(ei.std(0), sigma, rtol=0.03)
+    assert np.all(np.abs(ei.mean(0)) < 0.03 * sigma)
+    assert abs(np.corrcoef(ei[:, 0], ei[:, 1])[0, 1]) < 0.03
+    # Reported covariance: sigma^2 I for every keypoint.
+    Q = np.asarray(m.Q)
+    np.testing.assert_allclose(Q, np.broadcast_to(sigma**2 * np.eye(2), Q.shape))
+
+
+def test_dropout_rate_matches_its_parameter():
+    m, _ = noisy_batch()
+    mask, frame_ok = np.asarray(m.mask), np.asarray(m.frame_ok)
+    kept = mask[frame_ok]  # all keypoints are in view: only dropouts remove them
+    p = NOISY.p_dropout
+    assert _binomial_ok(int((~kept).sum()), kept.size, p)
+    # Independent across keypoints: every keypoint drops at the same rate.
+    per_kp = (~kept).mean(0)
+    assert np.all(np.abs(per_kp - p) < 5 * np.sqrt(p * (1 - p) / kept.shape[0]))
+    # Missing keypoints carry finite placeholder values.
+    z = np.asarray(m.z)
+    assert np.all(np.isfinite(z))
+    np.testing.assert_array_equal(z[~mask], 0.0)
+
+
+def test_outlier_rate_matches_its_parameter_and_outliers_are_uniform_in_the_image():
+    m, e = noisy_batch()
+    mask = np.asarray(m.mask)
+    out = _outliers(m, e)
+    p = NOISY.p_outlier
+    assert _binomial_ok(int(out.sum()), int(mask.sum()), p * (1 - 7e-4))
+    # Outliers are reported (mask True) with the nominal, over-confident covariance.
+    Qo = np.asarray(m.Q)[out]
+    np.testing.assert_allclose(Qo, np.broadcast_to(NOISY.sigma_px**2 * np.eye(2), Qo.shape))
+    zo = np.asarray(m.z)[out]
+    assert np.all((zo >= 0) & (zo <= [WIDTH, HEIGHT]))
+    np.testing.assert_allclose(zo.mean(0), [WIDTH / 2, HEIGHT / 2], rtol=0.03)
+    np.testing.assert_allclose(zo.std(0), np.array([WIDTH, HEIGHT]) / np.sqrt(12), rtol=0.03)
+
+
+def test_frame_drop_rate_matches_its_parameter():
+    m, _ = noisy_batch()
+    mask, frame_ok = np.asarray(m.mask), np.asarray(m.frame_ok)
+    dropped = ~frame_ok
+    assert _binomial_ok(int(dropped.sum()), len(KEYS), NOISY.p_frame_drop, n_sigma=5.0)
+    assert not np.any(mask[dropped])
+    np.testing.assert_array_equal(frame_ok, mask.any(-1))
+
+
+def test_certain_frame_drop_reports_no_keypoint():
+    m = _batch(KEYS[:64], T_CO, X_O, K, SyntheticNoise(p_frame_drop=1.0))
+    assert not np.any(np.asarray(m.mask))
+    assert not np.any(np.asarray(m.frame_ok))
+    assert np.all(np.isfinite(np.asarray(m.z)))
+
+
+def test_keypoints_outside_the_image_or_behind_the_camera_are_not_reported():
+    # Nine points in the camera frame (T = I), N as the model so the compile is shared.
+    X_c = np.array(
+        [
+            [0.0, 0.0, 0.01],  # in the image, closer than min_depth (0.02 m)
+            [0.0, 0.0, 0.019],  # closer than min_depth
+            [0.0, 0.0, 0.021],  # seen
+            [0.1, 0.05, -0.5],  # behind; its formal projection (197, 178) is in the image
+            [0.0, 0.0, -0.1],  # behind, on the axis
+            [0.3, 0.0, 0.5],  # u = 689: right of the image
+            [-0.27, 0.0, 0.5],  # u = -12: left
+            [0.0, 0.2, 0.5],  # v = 486: below
+            [0.0, -0.19, 0.5],  # v = 6.3: seen
+        ]
+    )
+    expected = np.array([False, False, True, False, False, False, False, False, True])
+    m = _synthetic(KEYS[1], np.eye(4), X_c, K, NOISELESS)
+    np.testing.assert_array_equal(np.asarray(m.mask), expected)
+    assert bool(m.frame_ok)
+    assert np.all(np.isfinite(np.asarray(m.z)))
+    # The object itself across the image borders, against the NumPy reference.
+    for T in [
+        pose(rot([0.0, 0.3, 0.0]), [0.075, 0.0, 0.15]),  # right border
+        pose(rot([0.2, 0.0, 0.1]), [0.0, -0.058, 0.15]),  # top border
+    ]:
+        uv = project(K, T, X_O)
+        seen = (uv[:, 0] >= 0) & (uv[:, 0] < WIDTH) & (uv[:, 1] >= 0) & (uv[:, 1] < HEIGHT)
+        assert 0 < seen.sum() < N
+        m = _synthetic(KEYS[1], T, X_O, K, NOISELESS)
+        np.testing.assert_array_equal(np.asarray(m.mask), seen)
+
+
+def test_image_size_is_respected():
+    # A smaller image crops keypoints the 640x480 image sees.
+    T = pose(np.eye(3), [0.03, 0.0, 0.15])
+    full = _synthetic(KEYS[2], T, X_O, K, NOISELESS)
+    small = _synthetic(KEYS[2], T, X_O, K, SyntheticNoise(sigma_px=0.0, width=420))
+    uv = project(K, T, X_O)
+    assert np.all(np.asarray(full.mask))
+    np.testing.assert_array_equal(np.asarray(small.mask), uv[:, 0] < 420)
+
+
+def test_same_key_same_measurement_different_key_different_noise():
+    a = _synthetic(KEYS[5], T_CO, X_O, K, NOISY)
+    b = _synthetic(KEYS[5], T_CO, X_O, K, NOISY)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The batched detector gives the same measurement for the same key.
+    m, _ = noisy_batch()
+    for k in (5, 17):
+        a = _synthetic(KEYS[k], T_CO, X_O, K, NOISY)
+        np.testing.assert_array_equal(np.asarray(a.mask), m.mask[k])
+        np.testing.assert_allclose(np.asarray(a.z), m.z[k], rtol=1e-14, atol=1e-12)
+    # Different keys, different noise.
+    assert not np.allclose(m.z[0], m.z[1])
+
+
+def test_float32_model_gives_float32_measurements():
+    f32 = np.float32
+    m = _synthetic(KEYS[0], T_CO.astype(f32), X_O.astype(f32), K.astype(f32), NOISY)
+    assert m.z.dtype == jnp.float32 and m.Q.dtype == jnp.float32
+    assert m.mask.dtype == jnp.bool_
+    assert np.all(np.isfinite(np.asarray(m.z)))
+
+
+def test_measurement_is_a_pytree_that_vmaps():
+    m, _ = noisy_batch()
+    B = len(KEYS)
+    assert isinstance(m, Measurement)
+    assert m.z.shape == (B, N, 2) and m.Q.shape == (B, N, 2, 2)
+    assert m.mask.shape == (B, N) and m.frame_ok.shape == (B,)
+    leaves, treedef = jax.tree.flatten(m)
+    assert len(leaves) == 4
+    assert isinstance(jax.tree.unflatten(treedef, leaves), Measurement)
+
+
+def test_measurement_create_validates_and_derives_frame_ok():
+    z = project(K, T_CO, X_O)
+    Q = np.broadcast_to(np.eye(2), (N, 2, 2))
+    m = Measurement.create(z, Q)
+    assert np.all(np.asarray(m.mask)) and bool(m.frame_ok)
+    m = Measurement.create(z, Q, np.zeros(N, bool))
+    assert not bool(m.frame_ok)
+    m = Measurement.create(z.astype(np.float32), Q)
+    assert m.Q.dtype == m.z.dtype == jnp.float32
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        ((np.zeros((N, 3)), np.ones((N, 2, 2))), "z"),
+        ((np.zeros(N), np.ones((N, 2, 2))), "z"),
+        ((np.zeros((N, 2), int), np.ones((N, 2, 2))), "z"),
+        ((np.zeros((N, 2)), np.ones((N, 2))), "Q"),
+        ((np.zeros((N, 2)), np.ones((N, 3, 3))), "Q"),
+        ((np.zeros((N, 2)), np.ones((N - 1, 2, 2))), "Q"),
+        ((np.zeros((N, 2)), np.ones((N, 2, 2)), np.ones(N - 1, bool)), "mask"),
+        ((np.zeros((N, 2)), np.ones((N, 2, 2)), np.ones((N, 1), bool)), "mask"),
+    ],
+)
+def test_measurement_create_rejects_bad_shapes_naming_the_argument(args, name):
+    with pytest.raises(ValueError, match=rf"\b{re.escape(name)}\b"):
+        Measurement.create(*args)

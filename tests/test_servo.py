@@ -1,0 +1,470 @@
+"""Specification of jaxvs.servo (controllers, closed-loop episodes, stop logic, scoring) and
+jaxvs.worlds.free_camera.
+
+Episodes run in float32 (the default use) on the kinematic free camera with the synthetic
+detector (sigma = 1 px). Compiling one episode takes 15-30 s on a small CPU, so each method's
+batched episode is compiled once (``functools.cache``) and shared by every test that needs it; the
+batch holds a moderate hand-built trial, a trial whose object is behind the camera (it can never
+converge) and six trials from the paper's sampler.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from helpers import X_O, K, pose, prior_covariance, rot, rotvec
+
+from jaxvs import detector, ekf, ibvs, metrics, se3, servo, trials, worlds
+
+F32 = np.float32
+X32 = jnp.asarray(X_O, F32)
+K32 = jnp.asarray(K, F32)
+CFG = servo.EpisodeConfig(steps=200)
+NOISE = detector.SyntheticNoise(sigma_px=1.0)
+WORLD = worlds.free_camera()
+KEY = jax.random.PRNGKey(1)
+DIAMETER = float(np.max(np.linalg.norm(X_O[:, None] - X_O[None], axis=-1)))
+MODERATE, BEHIND = 0, 1  # indices of the hand-built trials in the batch
+
+
+def detect(k, T_co):
+    return detector.synthetic(k, T_co, X32, K32, NOISE)
+
+
+def _moderate_trial():
+    """Desired camera 15 cm above, start ~5 cm away and turned by 20 degrees."""
+    T_ocd = np.asarray(trials.camera_above([0.01, -0.01, 0.0], 0.15, jnp.float64))
+    T_oc = np.asarray(trials.camera_above([0.03, -0.02, 0.0], 0.19, jnp.float64))
+    axis = np.array([1.0, -0.5, 0.7])
+    T_oc = T_oc @ pose(rot(np.deg2rad(20.0) * axis / np.linalg.norm(axis)), np.zeros(3))
+    return np.linalg.inv(T_oc), np.linalg.inv(T_ocd)
+
+
+def _behind_trial():
+    """The object 30 cm behind the camera: no keypoint is ever seen."""
+    T_co = pose(np.eye(3), [0.0, 0.0, -0.3])
+    _, T_cdo = _moderate_trial()
+    return T_co, T_cdo
+
+
+@functools.cache
+def batch_trials():
+    sample = jax.jit(trials.sample_batch, static_argnums=1)
+    sampled = jax.device_get(sample(jax.random.PRNGKey(0), 6, X32, K32))
+    hand = [_moderate_trial(), _behind_trial()]
+    T_co = np.concatenate([np.array([h[0] for h in hand]), np.asarray(sampled.T_co)])
+    T_cdo = np.concatenate([np.array([h[1] for h in hand]), np.asarray(sampled.T_cdo)])
+    in_view = np.concatenate([[True, False], np.asarray(sampled.in_view)])
+    return trials.Trial(
+        T_co=jnp.asarray(T_co, F32), T_cdo=jnp.asarray(T_cdo, F32), in_view=jnp.asarray(in_view)
+    )
+
+
+def trial_at(i):
+    return jax.tree.map(lambda x: x[i], batch_trials())
+
+
+def controller(method):
+    return servo.make_controller(method, X32, K32, CFG.dt)
+
+
+@functools.cache
+def batch_episodes(method):
+    """``servo.run`` over the batch for one method (compiled once per method)."""
+    f = jax.jit(lambda k, trs: servo.run(k, trs, WORLD, detect, controller(method), CFG))
+    return jax.device_get(f(KEY, batch_trials()))
+
+
+def ep_at(ep, i):
+    return jax.tree.map(lambda x: x[i], ep)
+
+
+_score_one = jax.jit(lambda ep, tr: servo.score(ep, tr, X32, DIAMETER, CFG))
+_score_batch = jax.jit(jax.vmap(lambda ep, tr: servo.score(ep, tr, X32, DIAMETER, CFG)))
+
+
+def _score(ep, trial):
+    return jax.device_get(_score_one(ep, trial))
+
+
+# --------------------------------------------------------------------------------------------
+# Closed loop
+# --------------------------------------------------------------------------------------------
+
+
+def test_moderate_trial_is_in_view_and_sizeable():
+    T_co, T_cdo = _moderate_trial()
+    p = X_O @ T_co[:3, :3].T + T_co[:3, 3]
+    uv = p[:, :2] / p[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    assert np.all(p[:, 2] > 0.1)
+    assert np.all((uv >= 0) & (uv < [NOISE.width, NOISE.height]))
+    T_cdc = T_cdo @ np.linalg.inv(T_co)
+    te0 = np.linalg.norm(T_cdc[:3, 3])
+    re0 = np.rad2deg(np.linalg.norm(rotvec(T_cdc[:3, :3])))
+    assert 0.03 < te0 < 0.1 and 15.0 < re0 < 25.0
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_episode_converges_from_a_moderate_start(method):
+    ep = ep_at(batch_episodes(method), MODERATE)
+    sc = _score(ep, trial_at(MODERATE))
+    assert bool(ep.converged)
+    assert sc["te"] < 0.01
+    assert np.rad2deg(sc["re"]) < 2.0
+    assert bool(sc["success"])
+    assert int(ep.steps_run) < CFG.steps
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_episodes_converge_on_the_sampled_trials(method):
+    # The six sampler trials of seed 0 (rotations up to 75 degrees per axis): all converge for
+    # every method in 200 steps (this is a regression check of the closed loop, not a claim
+    # about the methods' success rates).
+    ep = batch_episodes(method)
+    tr = batch_trials()
+    sc = jax.device_get(_score_batch(ep, tr))
+    idx = np.arange(2, 8)
+    assert np.all(np.asarray(ep.converged)[idx])
+    assert np.all(np.asarray(sc["success"])[idx])
+    assert np.all(np.asarray(sc["te"])[idx] < 0.01)
+    assert np.all(np.rad2deg(np.asarray(sc["re"])[idx]) < 2.0)
+
+
+@functools.cache
+def loop_episodes(method):
+    f = jax.jit(lambda k, tr: servo.episode(k, tr, WORLD, detect, controller(method), CFG))
+    trs = batch_trials()
+    B = trs.T_co.shape[0]
+    keys = jax.random.split(KEY, B)
+    return [jax.device_get(f(keys[i], trial_at(i))) for i in range(B)]
+
+
+def test_vmapped_run_equals_per_trial_episode_loop():
+    method = "ekf"
+    ep_b = batch_episodes(method)
+    loop = loop_episodes(method)
+    for i, ep_i in enumerate(loop):
+        got = ep_at(ep_b, i)
+        assert bool(got.converged) == bool(ep_i.converged), i
+        assert int(got.steps_run) == int(ep_i.steps_run), i
+        np.testing.assert_array_equal(got.active, ep_i.active)
+        np.testing.assert_array_equal(got.n_used, ep_i.n_used)
+        np.testing.assert_allclose(got.T_co, ep_i.T_co, atol=1e-5)
+        np.testing.assert_allclose(got.v, ep_i.v, atol=1e-5)
+        np.testing.assert_allclose(got.T_co_final, ep_i.T_co_final, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Stop logic
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_after_convergence_velocity_is_zero_and_world_frozen(method):
+    ep_all = batch_episodes(method)
+    for i in np.flatnonzero(np.asarray(ep_all.converged)):
+        ep = ep_at(ep_all, i)
+        n = int(ep.steps_run)
+        active = np.asarray(ep.active)
+        # Active exactly for the first steps_run steps.
+        np.testing.assert_array_equal(active, np.arange(CFG.steps) < n)
+        assert n == int(active.sum())
+        # Convergence: the last `window` active steps all had data, and their mean twist is
+        # under tolerance; that mean is the final twist (it was not applied).
+        v = np.asarray(ep.v)
+        last = slice(n - CFG.window, n)
+        assert np.all(np.asarray(ep.ok)[last])
+        np.testing.assert_allclose(ep.v_final, v[last].mean(0), rtol=1e-5, atol=1e-7)
+        assert np.linalg.norm(v[last, :3].mean(0)) < CFG.v_tol_lin
+        assert np.linalg.norm(v[last, 3:].mean(0)) < CFG.v_tol_ang
+        # It stopped at the first step where that held (checked in float64 with a margin for
+        # the float32 rounding of the mean).
+        for k in range(CFG.window - 1, n - 1):
+            w = v[k - CFG.window + 1 : k + 1].astype(np.float64).mean(0)
+            ok_window = np.all(np.asarray(ep.ok)[k - CFG.window + 1 : k + 1])
+            clearly_small = (np.linalg.norm(w[:3]) < 0.999 * CFG.v_tol_lin) & (
+                np.linalg.norm(w[3:]) < 0.999 * CFG.v_tol_ang
+            )
+            assert not (ok_window and clearly_small), (i, k)
+        # Frozen: zero velocity recorded, and the pose no longer moves.
+        np.testing.assert_array_equal(v[n:], 0.0)
+        T = np.asarray(ep.T_co)
+        np.testing.assert_array_equal(T[n - 1 :], np.broadcast_to(T[n - 1], T[n - 1 :].shape))
+        np.testing.assert_array_equal(ep.T_co_final, T[n - 1])
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_episode_that_never_sees_the_object_does_not_converge(method):
+    ep = ep_at(batch_episodes(method), BEHIND)
+    sc = _score(ep, trial_at(BEHIND))
+    assert not bool(ep.converged)
+    assert not bool(sc["success"])
+    assert int(ep.steps_run) == CFG.steps
+    assert np.all(np.asarray(ep.active))
+    assert not np.any(np.asarray(ep.ok))
+    assert np.all(np.asarray(ep.n_used) == 0)
+    # No data, no motion: the velocity is zero and the camera stays put.
+    np.testing.assert_array_equal(ep.v, 0.0)
+    np.testing.assert_array_equal(ep.T_co_final, trial_at(BEHIND).T_co)
+
+
+# --------------------------------------------------------------------------------------------
+# Extras
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["ekf", "pbvs"])
+def test_velocity_covariance_is_symmetric_psd_with_finite_entropy(method):
+    ep = batch_episodes(method)
+    S = np.asarray(ep.Sigma_v, np.float64).reshape(-1, 6, 6)
+    h = np.asarray(ep.entropy)
+    assert np.all(np.isfinite(S))
+    assert np.all(np.isfinite(h))
+    scale = np.abs(S).max(axis=(1, 2), keepdims=True)
+    assert np.all(np.abs(S - np.swapaxes(S, -1, -2)) <= 1e-5 * scale)
+    eig = np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    assert np.all(eig >= -1e-5 * scale[:, :, 0])
+    # The entropy is that of Sigma_v (where it is positive definite in float64).
+    pd = eig.min(-1) > 1e-6 * scale[:, 0, 0]
+    _, logdet = np.linalg.slogdet(S[pd])
+    np.testing.assert_allclose(
+        h.reshape(-1)[pd], 0.5 * (6 * np.log(2 * np.pi * np.e) + logdet), atol=1e-2
+    )
+    # No slow-down configured: the scale is 1.
+    np.testing.assert_array_equal(ep.scale, 1.0)
+
+
+def test_ibvs_extras_have_no_velocity_covariance():
+    ep = batch_episodes("ibvs")
+    np.testing.assert_array_equal(ep.Sigma_v, 0.0)
+    np.testing.assert_array_equal(ep.entropy, 0.0)
+    np.testing.assert_array_equal(ep.scale, 1.0)
+
+
+@functools.cache
+def first_steps():
+    """First EKF step on one frame without slow-down and with one that is always on."""
+    tr = trial_at(MODERATE)
+    variants = {
+        "none": None,
+        "always": servo.Slowdown(threshold=-1e9, slow_factor=0.25),
+    }
+
+    def f(key):
+        meas = detect(key, tr.T_co)
+        # The state init() would give, built by hand (no PnP to compile): the true pose with a
+        # diagonal prior.
+        state0 = servo.EKFControllerState(
+            filter=ekf.init(tr.T_co, jnp.asarray(prior_covariance(), F32)),
+            v_prev=jnp.zeros(6, F32),
+            T_cdo=tr.T_cdo,
+            initialised=jnp.array(True),
+        )
+        out = {}
+        for name, sd in variants.items():
+            c = servo.ekf_controller(X32, K32, CFG.dt, slowdown=sd)
+            state, v, ex = c.step(state0, meas)
+            out[name] = (state, v, ex)
+        return out
+
+    return jax.device_get(jax.jit(f)(jax.random.PRNGKey(3)))
+
+
+def test_ekf_slowdown_above_threshold_scales_the_first_command():
+    out = first_steps()
+    _, v0, ex0 = out["none"]
+    assert np.linalg.norm(v0) > 1e-2 and bool(ex0.ok)
+    assert float(ex0.scale) == 1.0
+    state, v, ex = out["always"]
+    factor = 0.25
+    np.testing.assert_allclose(v, factor * v0, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(ex.scale, factor, rtol=1e-7)
+    # The slowed twist is the next motion prior.
+    np.testing.assert_array_equal(state.v_prev, v)
+    # The covariance and entropy are those of the unscaled law.
+    np.testing.assert_array_equal(ex.entropy, ex0.entropy)
+    np.testing.assert_array_equal(ex.Sigma_v, ex0.Sigma_v)
+
+
+def test_ibvs_desired_mode_uses_desired_depths_without_pnp():
+    # mode="desired": the interaction matrix at s* with the desired depths; no per-frame PnP,
+    # so the law is ibvs.velocity_pixels on the raw keypoints and the pose estimate is not
+    # updated.
+    tr = trial_at(MODERATE)
+    c = servo.ibvs_controller(X32, K32, mode="desired", gain=0.7)
+    uv_star, Z_star = ibvs.desired_pixels(tr.T_cdo, X32, K32)
+    T_prev = jnp.eye(4, dtype=F32)
+    state0 = servo.PnPControllerState(T_prev=T_prev, T_cdo=tr.T_cdo, aux=(uv_star, Z_star))
+
+    def f(key):
+        meas = detect(key, tr.T_co)
+        state, v, ex = c.step(state0, meas)
+        v_ref, _ = ibvs.velocity_pixels(
+            meas.z, uv_star, Z_star, Z_star, K32, 0.7, "desired", meas.mask
+        )
+        return state, v, ex, v_ref
+
+    state, v, ex, v_ref = jax.device_get(jax.jit(f)(jax.random.PRNGKey(4)))
+    assert bool(ex.ok) and np.linalg.norm(v) > 1e-2
+    np.testing.assert_allclose(v, v_ref, rtol=1e-6, atol=1e-8)
+    np.testing.assert_array_equal(ex.T_co_est, T_prev)
+    np.testing.assert_array_equal(state.T_prev, T_prev)
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring and factories
+# --------------------------------------------------------------------------------------------
+
+
+# Scoring in float64 for hand-built episodes of 10 steps (one compile).
+_score64 = jax.jit(lambda ep, tr: servo.score(ep, tr, X_O, DIAMETER))
+
+
+def _perfect_episode(T_cdo, steps=10, n_active=7, converged=True, v_final=None):
+    T = np.broadcast_to(np.asarray(T_cdo), (steps, 4, 4)).copy()
+    return servo.Episode(
+        T_co=jnp.asarray(T),
+        v=jnp.zeros((steps, 6)),
+        Sigma_v=jnp.zeros((steps, 6, 6)),
+        entropy=jnp.zeros(steps),
+        scale=jnp.ones(steps),
+        est_te=jnp.zeros(steps),
+        est_re=jnp.zeros(steps),
+        n_used=jnp.full(steps, X_O.shape[0]),
+        ok=jnp.ones(steps, bool),
+        active=jnp.arange(steps) < n_active,
+        T_co_final=jnp.asarray(T_cdo),
+        v_final=jnp.zeros(6) if v_final is None else jnp.asarray(v_final),
+        converged=jnp.asarray(converged),
+        steps_run=jnp.asarray(n_active),
+    )
+
+
+def test_score_of_a_perfect_episode():
+    _, T_cdo = _moderate_trial()
+    tr = trials.Trial(T_co=jnp.asarray(T_cdo), T_cdo=jnp.asarray(T_cdo), in_view=jnp.array(True))
+    sc = _score64(_perfect_episode(T_cdo), tr)
+    assert float(sc["te"]) < 1e-12
+    assert float(sc["re"]) < 1e-7
+    assert float(sc["add"]) < 1e-12
+    assert float(sc["path"]) == 0.0
+    assert bool(sc["success"]) and bool(sc["converged"])
+    assert int(sc["steps"]) == 7
+
+
+def test_score_fails_without_convergence_or_with_residual_velocity():
+    _, T_cdo = _moderate_trial()
+    tr = trials.Trial(T_co=jnp.asarray(T_cdo), T_cdo=jnp.asarray(T_cdo), in_view=jnp.array(True))
+    sc = _score64(_perfect_episode(T_cdo, converged=False), tr)
+    assert not bool(sc["success"])
+    v = [0.0, 0.0, 2 * metrics.V_TOL_LIN, 0.0, 0.0, 0.0]
+    sc = _score64(_perfect_episode(T_cdo, v_final=v), tr)
+    assert not bool(sc["success"])
+
+
+def test_score_path_and_length_ratio_of_a_straight_episode():
+    # The camera centre moves in a straight line from start to goal: LR = 1.
+    _, T_cdo = _moderate_trial()
+    steps = 10
+    T_oc_goal = np.linalg.inv(T_cdo)
+    T_list = []
+    for k in range(steps):
+        T_oc = T_oc_goal.copy()
+        T_oc[:3, 3] += (1 - k / (steps - 1)) * np.array([0.02, -0.03, 0.06])
+        T_list.append(np.linalg.inv(T_oc))
+    ep = _perfect_episode(T_cdo, steps=steps, n_active=steps)
+    ep = servo.Episode(**{**ep.__dict__, "T_co": jnp.asarray(np.array(T_list))})
+    tr = trials.Trial(
+        T_co=jnp.asarray(T_list[0]), T_cdo=jnp.asarray(T_cdo), in_view=jnp.array(True)
+    )
+    sc = _score64(ep, tr)
+    np.testing.assert_allclose(float(sc["path"]), np.linalg.norm([0.02, -0.03, 0.06]), rtol=1e-9)
+    np.testing.assert_allclose(float(sc["lr"]), 1.0, rtol=1e-9)
+
+
+def test_make_controller_rejects_unknown_methods():
+    with pytest.raises(ValueError, match="method"):
+        servo.make_controller("nope", X32, K32, CFG.dt)
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_make_controller_returns_a_controller(method):
+    c = servo.make_controller(method, X32, K32, CFG.dt, gain=0.5)
+    assert isinstance(c, servo.Controller)
+    assert callable(c.init) and callable(c.step)
+
+
+# --------------------------------------------------------------------------------------------
+# worlds.free_camera
+# --------------------------------------------------------------------------------------------
+
+
+def _twist_matrix(xi):
+    """4x4 se(3) matrix of ``xi = [rho, phi]`` (reference for scipy.linalg.expm)."""
+    rho, phi = xi[:3], xi[3:]
+    M = np.zeros((4, 4))
+    M[:3, :3] = [[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]]
+    M[:3, 3] = rho
+    return M
+
+
+T0 = pose(rot([0.2, -0.3, 0.1]), [0.02, -0.01, 0.3])
+
+
+def _step(world, v, dt, T=T0):
+    return np.asarray(world.T_co(world.step(world.reset(_Tr(T)), jnp.asarray(v), dt)))
+
+
+class _Tr:
+    def __init__(self, T):
+        self.T_co = jnp.asarray(T)
+
+
+def test_free_camera_translation_along_the_optical_axis_brings_the_object_closer():
+    T1 = _step(worlds.free_camera(), [0.0, 0.0, 0.1, 0.0, 0.0, 0.0], 1.0)
+    np.testing.assert_allclose(T1[:3, 3], T0[:3, 3] - [0.0, 0.0, 0.1], atol=1e-15)
+    np.testing.assert_allclose(T1[:3, :3], T0[:3, :3], atol=1e-15)
+
+
+def test_free_camera_pure_rotation_turns_the_object_the_other_way():
+    w = np.array([0.1, -0.4, 0.25])
+    dt = 0.5
+    T1 = _step(worlds.free_camera(), np.concatenate([np.zeros(3), w]), dt)
+    R = rot(-w * dt)
+    np.testing.assert_allclose(T1, pose(R @ T0[:3, :3], R @ T0[:3, 3]), atol=1e-14)
+    np.testing.assert_allclose(
+        T1, np.asarray(se3.exp(jnp.asarray(-np.r_[0, 0, 0, w] * dt))) @ T0, atol=1e-15
+    )
+
+
+def test_free_camera_integrates_a_general_twist_exactly():
+    v = np.array([0.05, -0.02, 0.1, 0.3, -0.2, 0.4])
+    dt = 0.7
+    T1 = _step(worlds.free_camera(), v, dt)
+    np.testing.assert_allclose(T1, scipy.linalg.expm(-_twist_matrix(v) * dt) @ T0, atol=1e-13)
+    # Two half steps equal one full step for a constant twist.
+    w = worlds.free_camera()
+    s = w.step(w.step(w.reset(_Tr(T0)), jnp.asarray(v), dt / 2), jnp.asarray(v), dt / 2)
+    np.testing.assert_allclose(np.asarray(w.T_co(s)), T1, atol=1e-13)
+
+
+def test_free_camera_velocity_limits_clamp_each_axis():
+    v = np.array([0.2, -0.3, 0.01, 0.5, -0.5, 0.05])
+    clipped = np.array([0.05, -0.05, 0.01, 0.1, -0.1, 0.05])
+    limited = _step(worlds.free_camera(max_linear=0.05, max_angular=0.1), v, 0.1)
+    np.testing.assert_allclose(limited, _step(worlds.free_camera(), clipped, 0.1), atol=1e-15)
+    only_lin = _step(worlds.free_camera(max_linear=0.05), v, 0.1)
+    np.testing.assert_allclose(
+        only_lin, _step(worlds.free_camera(), np.r_[clipped[:3], v[3:]], 0.1), atol=1e-15
+    )
+
+
+def test_free_camera_reset_and_accessor():
+    w = worlds.free_camera()
+    s = w.reset(_Tr(T0))
+    np.testing.assert_array_equal(np.asarray(w.T_co(s)), T0)
+    s1 = w.step(s, jnp.zeros(6), 1.0)
+    np.testing.assert_array_equal(np.asarray(w.T_co(s1)), T0)

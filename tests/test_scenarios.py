@@ -1,0 +1,161 @@
+"""Scenarios (trial + scene) and the scene detector: adverse scenes hide keypoints behind their
+occluders, lighting bursts and clutter happen at their configured rates, normal scenes have none."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvs import camera, detector, objects, raycast, scenarios, se3
+
+K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)
+X_O = jnp.asarray(objects.get("gear").keypoints)
+N = X_O.shape[0]
+
+
+@pytest.fixture(scope="module")
+def batches():
+    key = jax.random.PRNGKey(3)
+    normal = jax.jit(lambda k: scenarios.sample_batch(k, 256, X_O, K, False))(key)
+    adverse = jax.jit(lambda k: scenarios.sample_batch(k, 256, X_O, K, True))(key)
+    return normal, adverse
+
+
+def _measure_many(sc, frames, key=0, T_co=None):
+    """``frames`` measurements per scenario at a fixed pose (the scenario's initial pose)."""
+    det = detector.scene_detector(X_O, K)
+
+    def one(k, s):
+        st = det.init(k, s)
+        T = s.T_co if T_co is None else T_co
+
+        def body(st, kk):
+            st, m = det.measure(st, kk, T)
+            return st, m
+
+        _, ms = jax.lax.scan(body, st, jax.random.split(k, frames))
+        return ms
+
+    n = sc.T_co.shape[0]
+    keys = jax.random.split(jax.random.PRNGKey(key), n)
+    return jax.jit(jax.vmap(one))(keys, sc)
+
+
+def test_normal_scenes_have_no_occluders_and_adverse_scenes_have_two(batches):
+    normal, adverse = batches
+    assert not bool(jnp.any(normal.occluders.valid))
+    assert bool(jnp.all(adverse.occluders.valid))
+    assert adverse.occluders.valid.shape == (256, 2)
+
+
+def test_same_key_gives_the_same_trials_for_both_conditions(batches):
+    normal, adverse = batches
+    np.testing.assert_array_equal(normal.T_co, adverse.T_co)
+    np.testing.assert_array_equal(normal.T_cdo, adverse.T_cdo)
+
+
+def test_conditions_are_the_named_defaults(batches):
+    normal, adverse = batches
+    for field in dataclasses.fields(detector.Conditions):
+        n = np.asarray(getattr(normal.conditions, field.name))
+        a = np.asarray(getattr(adverse.conditions, field.name))
+        np.testing.assert_allclose(n, getattr(detector.NORMAL, field.name), rtol=1e-6)
+        np.testing.assert_allclose(a, getattr(detector.ADVERSE, field.name), rtol=1e-6)
+
+
+def test_occluders_stand_on_the_table_near_the_object(batches):
+    _, adverse = batches
+    c, h = np.asarray(adverse.occluders.centre), np.asarray(adverse.occluders.half)
+    assert np.all(c[..., 2] - h[..., 2] >= -1e-6)  # nothing below the table
+    r = np.linalg.norm(c[..., :2], axis=-1)
+    assert np.all(r < 0.15)
+
+
+def test_sampling_is_deterministic_by_seed():
+    f = jax.jit(lambda k: scenarios.sample_batch(k, 8, X_O, K, True))
+    a, b = f(jax.random.PRNGKey(1)), f(jax.random.PRNGKey(1))
+    c = f(jax.random.PRNGKey(2))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a.T_co, c.T_co)
+
+
+def test_normal_scene_reports_every_visible_keypoint_but_the_dropouts(batches):
+    normal, _ = batches
+    ms = _measure_many(normal, 20)
+    rate = float(jnp.mean(ms.mask))
+    assert abs(rate - (1 - detector.NORMAL.p_dropout)) < 0.01
+    assert bool(jnp.all(ms.frame_ok))
+
+
+def test_keypoints_hidden_by_an_occluder_are_missing_or_displaced():
+    # A box hovering between a camera straight above and the object hides every keypoint.
+    box = raycast.Boxes(
+        centre=jnp.array([[0.0, 0.0, 0.2]]),
+        half=jnp.array([[0.1, 0.1, 0.01]]),
+        C=jnp.eye(3)[None],
+        valid=jnp.array([True]),
+    )
+    cond = dataclasses.replace(detector.NORMAL, p_dropout=0.0)
+    batch = _fixed_scene(cond, 64, occluders=box, height=0.4)
+    T_co = batch.T_co[0]
+    ms = _measure_many(batch, 10)
+    uv = camera.project(K, (se3.to_rt(T_co)[0] @ X_O.T).T + se3.to_rt(T_co)[1])
+    reported = np.asarray(ms.mask)
+    missing_rate = 1.0 - reported.mean()
+    assert abs(missing_rate - cond.p_occluded_missing) < 0.05
+    err = np.linalg.norm(np.asarray(ms.z) - np.asarray(uv), axis=-1)[reported]
+    lo, hi = 0.3 * cond.occluded_offset_px, cond.occluded_offset_px
+    assert np.all(err > lo - 6 * cond.sigma_px) and np.all(err < hi + 1e-3)
+
+
+def test_adverse_scenes_have_bursts_clutter_and_dropped_frames(batches):
+    _, adverse = batches
+    ms = _measure_many(adverse, 60)
+    frame_ok = np.asarray(ms.frame_ok)
+    drop = 1.0 - frame_ok.mean()
+    assert abs(drop - detector.ADVERSE.p_frame_drop) < 0.01
+    # Adverse keypoint errors have heavy tails: outliers, clutter and occlusion.
+    T = adverse.T_co
+    uv = jax.vmap(lambda T: detector.project_model(T, X_O, K)[0])(T)
+    err = np.linalg.norm(np.asarray(ms.z) - np.asarray(uv)[:, None], axis=-1)
+    big = err[np.asarray(ms.mask)] > 20.0
+    assert 0.01 < big.mean() < 0.3
+
+
+def _fixed_scene(cond, n, occluders=None, height=0.3):
+    """``n`` copies of one scene: camera ``height`` m straight above the object, looking down."""
+    T_co = se3.from_rt(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.array([0.0, 0.0, height]))
+    sc = scenarios.Scenario(
+        T_co=T_co,
+        T_cdo=T_co,
+        in_view=jnp.array(True),
+        occluders=raycast.Boxes.none(jnp.float32) if occluders is None else occluders,
+        distractor=jnp.array([1.0, 1.0, 0.0]),
+        conditions=cond,
+        adverse=jnp.array(True),
+    )
+    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), sc)
+
+
+def test_burst_frames_have_inflated_noise():
+    quiet = dataclasses.replace(detector.NORMAL, p_dropout=0.0, burst_outlier=0.0)
+    burst = dataclasses.replace(quiet, p_burst_start=1.0, burst_frames=1e6)
+    uv = detector.project_model(_fixed_scene(quiet, 1).T_co[0], X_O, K)[0]
+    e_burst = np.asarray(_measure_many(_fixed_scene(burst, 32), 10).z) - np.asarray(uv)
+    e_quiet = np.asarray(_measure_many(_fixed_scene(quiet, 32), 10).z) - np.asarray(uv)
+    ratio = np.std(e_burst) / np.std(e_quiet)
+    assert abs(ratio - burst.burst_noise_factor) < 0.6
+
+
+def test_clutter_pulls_keypoints_to_the_distractor():
+    cond = dataclasses.replace(detector.NORMAL, p_dropout=0.0, p_clutter=1.0)
+    sc = _fixed_scene(cond, 16, height=0.5)
+    sc = dataclasses.replace(sc, distractor=jnp.broadcast_to(jnp.array([0.05, 0.0, 0.0]), (16, 3)))
+    ms = _measure_many(sc, 5)
+    C, t = se3.to_rt(sc.T_co[0])
+    uv_d = np.asarray(camera.project(K, C @ jnp.array([0.05, 0.0, 0.0]) + t))
+    err = np.linalg.norm(np.asarray(ms.z) - uv_d, axis=-1)[np.asarray(ms.mask)]
+    assert err.size > 0 and np.percentile(err, 99) < 6 * cond.sigma_px * cond.anisotropy

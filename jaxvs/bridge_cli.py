@@ -1,0 +1,133 @@
+"""``jaxvs serve`` (the robot bridge, :mod:`jaxvs.bridge`) and ``jaxvs keys`` (CURVE keypairs)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+
+def add_commands(sub) -> None:
+    """Register ``serve`` and ``keys`` on an argparse subparsers object."""
+    s = sub.add_parser(
+        "serve",
+        help="the servo server a robot talks to over ZeroMQ (see PROTOCOL.md)",
+        description="Serve camera velocities for keypoint (or image) frames over ZeroMQ. "
+        "Loopback by default; any other address needs CURVE keys from `jaxvs keys`.",
+    )
+    s.add_argument("--bind", default="tcp://127.0.0.1:5555", help="ZeroMQ endpoint")
+    s.add_argument("--object", default="gear", help="built-in part (jaxvs.objects.names())")
+    s.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")
+    s.add_argument(
+        "--desired-pose",
+        default=None,
+        help="JSON file with T_cdo (4x4 list, or {'T_cdo': ...}); default: 15 cm above, looking down",
+    )
+    s.add_argument("--gain", type=float, default=1.0, help="control gain lambda, 1/s")
+    s.add_argument(
+        "--intrinsics",
+        type=float,
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        default=(615.0, 615.0, 320.0, 240.0),
+    )
+    s.add_argument("--size", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), default=(640, 480))
+    s.add_argument("--max-age", type=float, default=0.25, help="s; <= 0 disables the age check")
+    s.add_argument("--curve-secret", default=None, help="server secret certificate (jaxvs keys)")
+    s.add_argument("--curve-clients", default=None, help="folder of authorised client .key files")
+    s.add_argument("--keypoint-weights", default=None, help="keypoint_net weights for image frames")
+    s.add_argument("--quiet", action="store_true", help="no per-connection log lines")
+    s.set_defaults(func=cmd_serve)
+
+    k = sub.add_parser(
+        "keys",
+        help="generate ZeroMQ CURVE keypairs for the server and its clients",
+        description="Writes NAME.key (public, give it to the other side) and NAME.key_secret "
+        "(keep it) for each name.",
+    )
+    k.add_argument("--dir", default="keys", help="output folder")
+    k.add_argument("names", nargs="*", default=["server", "client"], help="keypair names")
+    k.set_defaults(func=cmd_keys)
+
+
+def _read_pose(path: str):
+    with open(path) as f:
+        data = json.load(f)
+    if isinstance(data, dict):
+        if "T_cdo" not in data:
+            raise ValueError(f"{path}: expected a 4x4 list or an object with 'T_cdo'")
+        data = data["T_cdo"]
+    return data
+
+
+def cmd_serve(args) -> int:
+    import logging
+
+    from jaxvs import bridge
+    from jaxvs.cli import _enable_compilation_cache
+
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
+    if (args.curve_secret is None) != (args.curve_clients is None):
+        print("error: --curve-secret and --curve-clients go together", file=sys.stderr)
+        return 2
+    curve = None
+    if args.curve_secret is not None:
+        curve = bridge.Curve(server_secret=args.curve_secret, clients=args.curve_clients)
+    if curve is None and not bridge.is_local_endpoint(args.bind):
+        print(
+            f"error: --bind {args.bind} is not a loopback address: serving the network needs "
+            "CURVE authentication; run `jaxvs keys --dir keys server robot`, then pass "
+            "--curve-secret keys/server.key_secret --curve-clients DIR (holding robot.key)",
+            file=sys.stderr,
+        )
+        return 2
+    fx, fy, cx, cy = args.intrinsics
+    fields = {
+        "object": args.object,
+        "method": args.method,
+        "gain": args.gain,
+        "K": [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
+        "width": args.size[0],
+        "height": args.size[1],
+        "max_age": args.max_age if args.max_age > 0 else None,
+    }
+    try:
+        if args.desired_pose is not None:
+            fields["T_cdo"] = _read_pose(args.desired_pose)
+        cfg = bridge.parse_configure({"type": "configure", **fields}, bridge.ServoConfig())
+    except (OSError, ValueError) as err:  # ProtocolError is a ValueError naming the field
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    _enable_compilation_cache()
+    print(f"jaxvs serve: compiling {cfg.method} for {cfg.object!r} ...", flush=True)
+    try:
+        server = bridge.Server(
+            cfg, bind=args.bind, curve=curve, keypoint_weights=args.keypoint_weights
+        )
+        endpoint = server.start()
+    except Exception as err:  # zmq.ZMQError (address in use), bad keys
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    auth = "CURVE" if curve is not None else "loopback only, no authentication"
+    images = "yes" if callable(server.servo.image_detector) else server.servo.image_detector
+    print(f"jaxvs serve: listening on {endpoint} ({auth}); image frames: {images}", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+    return 0
+
+
+def cmd_keys(args) -> int:
+    from jaxvs import bridge
+
+    for name in args.names:
+        public, secret = bridge.generate_keys(args.dir, name)
+        print(f"{name}: public {public}, secret {secret}")
+    print(
+        f"server side: --curve-secret {os.path.join(args.dir, 'server.key_secret')} "
+        "--curve-clients <folder with the clients' .key files>"
+    )
+    return 0

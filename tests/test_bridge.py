@@ -1,0 +1,288 @@
+"""The bridge's parts in this process: validation, limits, the image path, CURVE, the CLI.
+
+The loopback protocol against a separate ``jaxvs serve`` process is test_bridge_protocol.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxvs import bridge, cli
+
+CFG = bridge.ServoConfig()
+N = 9
+
+
+def kp_frame(**changes):
+    h = {
+        "type": "frame",
+        "seq": 0,
+        "stamp": 1.0,
+        "keypoints": [[100.0 + 10 * i, 200.0] for i in range(N)],
+        "covariances": [[[1.0, 0.0], [0.0, 1.0]]] * N,
+    }
+    h.update(changes)
+    return h
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+
+
+def test_valid_keypoint_frame_parses_to_arrays():
+    f = bridge.parse_frame(kp_frame(), [], CFG, N)
+    assert f.z.shape == (N, 2) and f.Q.shape == (N, 2, 2) and f.mask.all()
+
+
+def test_fast_and_element_wise_parsing_agree():
+    h = kp_frame()
+    fast = bridge.parse_frame(h, [], CFG, N, fast=True)
+    slow = bridge.parse_frame(h, [], CFG, N, fast=False)
+    assert np.array_equal(fast.z, slow.z) and np.array_equal(fast.Q, slow.Q)
+
+
+def test_null_keypoints_are_masked_out():
+    h = kp_frame()
+    h["keypoints"][2] = None
+    h["covariances"][2] = None
+    f = bridge.parse_frame(h, [], CFG, N)
+    assert not f.mask[2] and f.mask.sum() == N - 1
+
+
+def test_missing_covariances_default_to_sigma_px():
+    h = kp_frame()
+    del h["covariances"]
+    f = bridge.parse_frame(h, [], CFG, N)
+    assert np.allclose(f.Q, np.eye(2) * CFG.sigma_px**2)
+
+
+def test_nan_literal_is_rejected_by_the_json_decoder():
+    with pytest.raises(bridge.ProtocolError) as e:
+        bridge.parse_header(b'{"type": "frame", "dt": NaN}')
+    assert e.value.field == "header"
+
+
+def test_boolean_keypoint_is_rejected():  # (the server takes the fast path only without booleans)
+    h = kp_frame()
+    h["keypoints"][0][0] = True
+    with pytest.raises(bridge.ProtocolError) as e:
+        bridge.parse_frame(h, [], CFG, N, fast=False)
+    assert e.value.field == "keypoints[0][0]"
+
+
+def test_configure_keeps_unset_fields():
+    cfg = bridge.parse_configure({"type": "configure", "gain": 0.3}, CFG)
+    assert cfg.gain == 0.3 and cfg.K == CFG.K and cfg.v_max == CFG.v_max
+
+
+def test_configure_rejects_principal_point_outside_the_image():
+    with pytest.raises(bridge.ProtocolError) as e:
+        bridge.parse_configure({"type": "configure", "width": 100}, CFG)
+    assert e.value.field == "K"
+
+
+def test_desired_pose_must_be_rigid():
+    T = np.eye(4)
+    T[0, 1] = 0.5
+    T[2, 3] = 0.2
+    with pytest.raises(bridge.ProtocolError) as e:
+        bridge.parse_configure({"type": "configure", "T_cdo": T.tolist()}, CFG)
+    assert e.value.field == "T_cdo"
+
+
+@pytest.mark.parametrize(
+    "endpoint,local",
+    [
+        ("tcp://127.0.0.1:5555", True),
+        ("tcp://127.4.0.9:1", True),
+        ("tcp://localhost:5555", True),
+        ("tcp://[::1]:5555", True),
+        ("ipc:///tmp/jaxvs", True),
+        ("tcp://*:5555", False),
+        ("tcp://0.0.0.0:5555", False),
+        ("tcp://192.168.1.10:5555", False),
+        ("tcp://eth0:5555", False),
+    ],
+)
+def test_only_loopback_and_ipc_endpoints_count_as_local(endpoint, local):
+    assert bridge.is_local_endpoint(endpoint) is local
+
+
+def test_server_refuses_a_non_loopback_bind_without_curve():
+    with pytest.raises(ValueError, match="CURVE"):
+        bridge.Server(bind="tcp://0.0.0.0:5555", image_detector=lambda im: None)
+
+
+def test_cli_refuses_a_non_loopback_bind_without_keys(capsys):
+    assert cli.main(["serve", "--bind", "tcp://0.0.0.0:5555"]) == 2
+    assert "CURVE" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------
+# Limits
+
+V_MAX = np.array([0.1, 0.1, 0.1, 0.5, 0.5, 0.5])
+A_MAX = np.array([0.5, 0.5, 0.5, 2.0, 2.0, 2.0])
+vec6 = st.lists(st.floats(-10, 10), min_size=6, max_size=6).map(np.array)
+
+
+@settings(max_examples=200, deadline=None)
+@given(v=vec6, v_last=vec6.map(lambda v: np.clip(v, -V_MAX, V_MAX)), dt=st.floats(1e-3, 0.2))
+def test_limited_velocity_is_within_every_axis_limit(v, v_last, dt):
+    out = np.asarray(bridge.limit_velocity(v, v_last, V_MAX, A_MAX, dt))
+    assert np.all(np.abs(out) <= V_MAX * (1 + 1e-6))
+    assert np.all(np.abs(out - v_last) <= A_MAX * dt * (1 + 1e-6) + 1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(v=vec6)
+def test_limited_velocity_keeps_the_direction(v):
+    out = np.asarray(bridge.limit_velocity(v, np.zeros(6), V_MAX, A_MAX, 1 / 30))
+    assert np.allclose(np.cross(out[:3], v[:3]), 0, atol=1e-9)
+    assert np.all(out * v >= -1e-12)
+
+
+def test_small_commands_pass_the_limits_unchanged():
+    v = np.array([0.001, -0.002, 0.0, 0.01, 0.0, -0.01])
+    assert np.allclose(bridge.limit_velocity(v, v, V_MAX, A_MAX, 1 / 30), v)
+
+
+def test_non_finite_command_is_limited_to_zero():
+    v = np.array([np.nan, 0, 0, 0, 0, 0])
+    assert np.array_equal(bridge.limit_velocity(v, np.zeros(6), V_MAX, A_MAX, 1 / 30), np.zeros(6))
+
+
+# --------------------------------------------------------------------------------------------
+# The image path, with a stand-in for keypoint_net
+
+
+class FakeDetector:
+    """Returns the desired pose's projections, whatever the image (and records what it saw)."""
+
+    def __init__(self, server_cfg):
+        from jaxvs import objects
+
+        X = objects.get(server_cfg.object).keypoints
+        T = np.asarray(server_cfg.T_cdo)
+        T = T.copy()
+        T[2, 3] += 0.1
+        K = np.asarray(server_cfg.K)
+        p = X @ T[:3, :3].T + T[:3, 3]
+        self.z = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        self.seen = []
+
+    def __call__(self, image):
+        self.seen.append(image.copy())
+        return self.z, np.broadcast_to(np.eye(2), (N, 2, 2)), np.ones(N, bool)
+
+
+@pytest.fixture(scope="module")
+def image_server():
+    det = FakeDetector(CFG)
+    server = bridge.Server(CFG, image_detector=det)
+    return server, det
+
+
+def handle(server, header, *payloads):
+    return server.handle([json.dumps(header).encode(), *payloads])
+
+
+def test_image_frame_runs_the_detector_on_the_payload(image_server):
+    server, det = image_server
+    server.handle([b'{"type": "reset"}'])
+    img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), np.uint8)
+    h = {
+        "type": "frame",
+        "seq": 0,
+        "stamp": time.time(),
+        "image": {"shape": [480, 640, 3], "dtype": "uint8"},
+    }
+    r = handle(server, h, img.tobytes())
+    assert r["status"] == "ok", r
+    assert np.array_equal(det.seen[-1], img)
+    assert np.abs(r["velocity"]).max() > 0
+
+
+def test_image_frame_with_a_short_payload_is_an_error(image_server):
+    server, _ = image_server
+    h = {
+        "type": "frame",
+        "seq": 99,
+        "stamp": time.time(),
+        "image": {"shape": [480, 640, 3], "dtype": "uint8"},
+    }
+    r = handle(server, h, b"\x00" * (480 * 640 * 3 - 1))
+    assert r["status"] == "error" and r["error"].startswith("payload:")
+    assert r["velocity"] == [0.0] * 6
+
+
+def test_without_keypoint_net_the_detector_is_unavailable_with_a_reason():
+    try:
+        import keypoint_net  # noqa: F401
+    except ImportError:
+        with pytest.raises(bridge.ImageDetectorUnavailable, match="keypoint_net"):
+            bridge.load_image_detector("gear")
+    else:
+        pytest.skip("keypoint_net is installed")
+
+
+def test_a_second_server_in_the_process_reuses_the_compiled_controller(image_server):
+    server, det = image_server
+    other = bridge.Server(CFG, image_detector=det)
+    assert other.servo.c is server.servo.c
+
+
+# --------------------------------------------------------------------------------------------
+# CURVE on a non-loopback bind (clients connect over loopback)
+
+
+@pytest.fixture(scope="module")
+def curve_server(tmp_path_factory, image_server):
+    d = tmp_path_factory.mktemp("keys")
+    assert cli.main(["keys", "--dir", str(d), "server", "robot", "intruder"]) == 0
+    clients = d / "clients"
+    clients.mkdir()
+    (clients / "robot.key").write_bytes((d / "robot.key").read_bytes())
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    curve = bridge.Curve(server_secret=str(d / "server.key_secret"), clients=str(clients))
+    server = bridge.Server(
+        CFG, bind=f"tcp://0.0.0.0:{port}", curve=curve, image_detector=image_server[1]
+    )
+    server.serve_in_thread()
+    yield f"tcp://127.0.0.1:{port}", d
+    server.stop()
+
+
+def test_curve_server_answers_an_authorised_client(curve_server):
+    endpoint, d = curve_server
+    keys = dict(server_key=str(d / "server.key"), client_secret=str(d / "robot.key_secret"))
+    with bridge.Client(endpoint, timeout=5.0, **keys) as c:
+        assert c.ping().ok
+
+
+def test_curve_server_refuses_an_unauthenticated_client(curve_server):
+    endpoint, _ = curve_server
+    with bridge.Client(endpoint, timeout=1.0) as c, pytest.raises(TimeoutError):
+        c.ping()
+
+
+def test_curve_server_refuses_a_client_whose_key_is_not_authorised(curve_server):
+    endpoint, d = curve_server
+    keys = dict(server_key=str(d / "server.key"), client_secret=str(d / "intruder.key_secret"))
+    with bridge.Client(endpoint, timeout=1.0, **keys) as c, pytest.raises(TimeoutError):
+        c.ping()
+
+
+def test_generated_secret_keys_are_private(curve_server):
+    _, d = curve_server
+    assert os.stat(d / "server.key_secret").st_mode & 0o077 == 0

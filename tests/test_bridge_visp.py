@@ -1,0 +1,90 @@
+"""Integration: the C++ ViSP client (examples/visp_client) servoes against ``jaxvs serve``.
+
+Runs when Debian's ViSP, libzmq and nlohmann-json development packages are installed, or when
+``JAXVS_VISP=1`` (then it ``apt-get install``s them first: about a minute and 380 packages, so it
+is opt-in). Otherwise it skips and says why. The build uses ``nice -n 10``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from test_bridge_protocol import start_server, stop_server
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCE = ROOT / "examples" / "visp_client"
+PACKAGES = ["libvisp-dev", "libzmq3-dev", "nlohmann-json3-dev", "pkg-config", "cmake", "g++"]
+HEADERS = ["/usr/include/zmq.h", "/usr/include/nlohmann/json.hpp"]
+
+
+def _installed() -> bool:
+    visp = any(Path("/usr/lib").glob("*/cmake/visp/VISPConfig.cmake"))
+    tools = all(shutil.which(t) for t in ("cmake", "g++", "pkg-config"))
+    return visp and tools and all(Path(h).exists() for h in HEADERS)
+
+
+def _install() -> None:
+    if shutil.which("apt-get") is None:
+        pytest.skip("JAXVS_VISP=1 but apt-get is not available to install " + " ".join(PACKAGES))
+    if os.geteuid() != 0:
+        pytest.skip("JAXVS_VISP=1 but installing " + " ".join(PACKAGES) + " needs root")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    for cmd in (
+        ["nice", "-n", "10", "apt-get", "update"],
+        ["nice", "-n", "10", "apt-get", "install", "-y", "--no-install-recommends", *PACKAGES],
+    ):
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
+        if out.returncode != 0:
+            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
+
+
+@pytest.fixture(scope="module")
+def visp_client(tmp_path_factory):
+    if not _installed():
+        if os.environ.get("JAXVS_VISP") != "1":
+            pytest.skip(
+                "ViSP client build needs " + " ".join(PACKAGES) + " (not installed); set "
+                "JAXVS_VISP=1 to apt-get install them and run this test"
+            )
+        _install()
+    build = tmp_path_factory.mktemp("visp_build")
+    for cmd in (
+        [
+            "nice",
+            "-n",
+            "10",
+            "cmake",
+            "-S",
+            str(SOURCE),
+            "-B",
+            str(build),
+            "-DCMAKE_BUILD_TYPE=Release",
+        ],
+        ["nice", "-n", "10", "cmake", "--build", str(build)],
+    ):
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    return build / "visp_client"
+
+
+def test_visp_client_servoes_to_the_desired_pose(visp_client):
+    proc, endpoint = start_server("--object", "gear", "--method", "ekf")
+    try:
+        out = subprocess.run(
+            [str(visp_client), "--endpoint", endpoint, "--frames", "900"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        stop_server(proc)
+    assert out.returncode == 0, out.stdout + out.stderr
+    m = re.search(r"final pose error: translation ([\d.]+) mm, rotation ([\d.]+) deg", out.stdout)
+    assert m, out.stdout
+    assert float(m.group(1)) < 1.0 and float(m.group(2)) < 0.5
+    assert "(converged)" in out.stdout and "replies not ok: 0" in out.stdout

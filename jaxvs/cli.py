@@ -151,7 +151,7 @@ def cmd_evaluate(args) -> int:
                 file=sys.stderr,
             )
             return 2
-    world = args.world or ("mjx" if jax.default_backend() == "gpu" else "free")
+    world = args.world or evaluation.default_world()
     cfg = servo.EpisodeConfig(steps=args.steps)
     total = len(objects_) * len(conditions) * args.trials * len(methods)
     print(
@@ -206,7 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--conditions", default="normal,adverse")
     e.add_argument("--trials", type=int, default=30, help="trials per object and condition")
     e.add_argument(
-        "--world", choices=["free", "mjx"], default=None, help="default: mjx on GPU, free on CPU"
+        "--world",
+        choices=["free", "arm", "mjx"],
+        default=None,
+        help="free camera, Panda arm (pure-JAX kinematic) or Panda in MJX; default: mjx on an "
+        "accelerator, free on the CPU",
     )
     e.add_argument("--steps", type=int, default=300)
     e.add_argument("--gain", type=float, default=1.0)

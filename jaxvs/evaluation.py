@@ -10,6 +10,7 @@ or many.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 
@@ -26,6 +27,10 @@ __all__ = [
     "run_method",
     "evaluate",
     "D435_K",
+    "WORLDS",
+    "default_world",
+    "make_world",
+    "reachable",
 ]
 
 _DEFAULT_CFG = servo.EpisodeConfig()
@@ -109,16 +114,41 @@ def make_batch(
     return jax.tree.map(lambda *x: jnp.concatenate(x, 0), *parts)
 
 
-def _world(kind: str, dt: float, **kw):
+WORLDS = ("free", "arm", "mjx")
+"""``free``: the kinematic free-flying camera; ``arm``: the Panda arm with the pure-JAX kinematic
+backend (first-order actuation lag, joint position and velocity limits); ``mjx``: the Panda arm
+stepped by ``mjx.step`` (rigid-body dynamics, velocity actuators). See :mod:`jaxvs.panda`."""
+
+
+def default_world(backend: str | None = None) -> str:
+    """The world ``jaxvs evaluate`` uses when none is named: ``mjx`` on an accelerator, ``free``
+    on the CPU, where one ``mjx.step`` of the arm costs milliseconds (BENCHMARKS.md, "Worlds")."""
+    backend = jax.default_backend() if backend is None else backend
+    return "free" if backend == "cpu" else "mjx"
+
+
+def make_world(kind: str, dt: float, *, max_linear: float = 0.3, max_angular: float = 1.0):
+    """The world named ``kind`` (one of :data:`WORLDS`) at control period ``dt`` s. The free
+    camera saturates twists at ``max_linear`` m/s and ``max_angular`` rad/s (the arm worlds have
+    the Panda's joint velocity limits instead)."""
     if kind == "free":
-        return worlds.free_camera(
-            max_linear=kw.get("max_linear", 0.3), max_angular=kw.get("max_angular", 1.0)
-        )
-    if kind == "mjx":
+        return worlds.free_camera(max_linear=max_linear, max_angular=max_angular)
+    if kind in ("arm", "mjx"):
         from jaxvs import panda
 
-        return panda.panda_world(dt_control=dt)
-    raise ValueError(f"world must be 'free' or 'mjx', got {kind!r}")
+        return panda.panda_world(dt_control=dt, backend="kinematic" if kind == "arm" else "mjx")
+    raise ValueError(f"world must be one of {list(WORLDS)}, got {kind!r}")
+
+
+def reachable(batch: Batch, world: str, dt: float = _DEFAULT_CFG.dt) -> np.ndarray:
+    """(B,) bool: the arm reaches each trial's initial camera pose (inverse kinematics within
+    tolerance). Always True for the free camera. Unreachable trials still run, from the closest
+    pose the arm reaches, and are scored from where they actually started."""
+    B = batch.X_o.shape[0]
+    if world == "free":
+        return np.ones(B, bool)
+    w = make_world("arm", dt)  # same IK for both arm backends, without building the MJX model
+    return np.asarray(jax.jit(jax.vmap(lambda sc: w.reset(sc).ik_ok))(batch.scenario))
 
 
 def _trial_fn(method: str, world, cfg: servo.EpisodeConfig, K, gain: float, options: dict):
@@ -157,6 +187,21 @@ def _shard(tree, mesh):
     return jax.device_put(tree, spec)
 
 
+@functools.lru_cache(maxsize=32)
+def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep):
+    """The jitted ``vmap`` of one method's trial over a chunk, built once per configuration (so
+    repeated evaluations in one process compile once). Returns the first ``keep`` episodes in
+    full and every trial's scores."""
+    K = jnp.asarray(K_key, dtype_name)
+    one = _trial_fn(method, make_world(world, cfg.dt), cfg, K, gain, dict(opts_key))
+
+    def run(keys, b):
+        ep, sc = jax.vmap(one)(keys, b)
+        return jax.tree.map(lambda x: x[:keep], ep), sc
+
+    return jax.jit(run)
+
+
 def run_method(
     method: str,
     batch: Batch,
@@ -180,20 +225,20 @@ def run_method(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
-    dtype = batch.X_o.dtype
-    K = jnp.asarray(K, dtype)
-    w = _world(world, cfg.dt)
-    one = _trial_fn(method, w, cfg, K, gain, options or {})
+    if world not in WORLDS:
+        raise ValueError(f"world must be one of {list(WORLDS)}, got {world!r}")
+    dtype = jnp.dtype(batch.X_o.dtype)
+    K_key = tuple(tuple(float(x) for x in row) for row in np.asarray(K))
+    opts_key = tuple(sorted((options or {}).items()))
+    run_chunk = _chunk_runner(
+        method, world, cfg, K_key, dtype.name, float(gain), opts_key, max(int(keep), 0)
+    )
     B = batch.X_o.shape[0]
     devices = jax.devices()
     nd = len(devices)
     chunk = max(nd, min(chunk, int(math.ceil(B / nd)) * nd))
     chunk = int(math.ceil(chunk / nd)) * nd
     mesh = jax.sharding.Mesh(np.array(devices), ("trials",)) if nd > 1 else None
-
-    @jax.jit
-    def run_chunk(keys, b):
-        return jax.vmap(one)(keys, b)
 
     keys = jax.random.split(key, B)
     out: dict[str, list] = {}
@@ -210,7 +255,7 @@ def run_method(
         for name, val in sc.items():
             out.setdefault(name, []).append(np.asarray(val)[:n])
         if examples is None and keep > 0:
-            examples = jax.tree.map(lambda x: np.asarray(x[:keep]), ep)
+            examples = jax.tree.map(np.asarray, ep)
         if progress is not None:
             progress(n)
     return {k: np.concatenate(v) for k, v in out.items()}, examples
@@ -229,7 +274,10 @@ def evaluate(
     chunk: int = 1024,
     progress=None,
 ):
-    """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``."""
+    """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
+
+    ``summary["reachable"]`` is, per condition, the fraction of trials whose initial camera pose
+    the arm reaches (1.0 for the free camera)."""
     k_batch, k_run = jax.random.split(key)
     batch = make_batch(k_batch, object_names, conditions, trials)
     obj_id = np.asarray(batch.object_id)
@@ -238,6 +286,10 @@ def evaluate(
         "objects": list(object_names),
         "conditions": list(conditions),
         "trials": trials,
+    }
+    reach = reachable(batch, world, cfg.dt)
+    summary["reachable"] = {
+        cond: float(np.mean(reach[adverse == (cond == "adverse")])) for cond in conditions
     }
     per_trial, examples = {}, {}
     for m in methods:
@@ -267,8 +319,11 @@ def _summarize(sc, sel):
 def format_table(summary) -> str:
     """The paper's Table I layout: SR (95 % CI), TE mm, RE deg, LR, per condition and method."""
     lines = []
+    reach = summary.get("reachable", {})
     for cond, res in summary["results"].items():
-        lines.append(f"{cond} conditions")
+        r = reach.get(cond, 1.0)
+        note = "" if r >= 1.0 else f" (arm reaches {100 * r:.1f} % of the initial poses)"
+        lines.append(f"{cond} conditions{note}")
         lines.append(
             f"  {'method':<12} {'SR % [95% CI]':<22} {'TE (mm)':<16} {'RE (deg)':<16} {'LR':<14}"
         )

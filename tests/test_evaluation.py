@@ -1,0 +1,147 @@
+"""The batched Monte-Carlo evaluation: end to end through the CLI, deterministic by seed, and the
+sharded path equal to one device.
+
+Sizes are tiny (a few trials, short episodes); each configuration compiles once per process.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvs import cli, evaluation, servo
+
+STEPS = 150
+CFG = servo.EpisodeConfig(steps=STEPS)
+# One configuration (object list aside) for every in-process run: one compile per method.
+SMALL = dict(object_names=["gear"], conditions=["normal", "adverse"], trials=5, chunk=4)
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    argv = [
+        "evaluate",
+        "--objects",
+        "gear,zigzag",
+        "--methods",
+        "ekf,pbvs",
+        "--conditions",
+        "normal,adverse",
+        "--trials",
+        "3",
+        "--steps",
+        str(STEPS),
+        "--chunk",
+        "4",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    rc = cli.main(argv)
+    return rc, out
+
+
+def test_cli_evaluate_exits_zero_and_writes_the_summary(cli_run):
+    rc, out = cli_run
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["objects"] == ["gear", "zigzag"]
+    assert summary["world"] == "free"  # the CPU default
+    for cond in ("normal", "adverse"):
+        for m in ("ekf", "pbvs"):
+            entry = summary["results"][cond][m]
+            assert entry["n_trials"] == 6
+            assert 0.0 <= entry["sr"] <= 1.0
+            lo, hi = entry["sr_ci"]
+            assert lo <= entry["sr"] <= hi
+            assert set(entry["per_object"]) == {"gear", "zigzag"}
+    assert summary["results"]["normal"]["ekf"]["sr"] > 0.0
+
+
+def test_cli_evaluate_writes_the_figures(cli_run):
+    _, out = cli_run
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert len(pngs) >= 3, pngs
+    assert all((out / p).stat().st_size > 1000 for p in pngs)
+
+
+def test_cli_rejects_unknown_method_and_object(capsys):
+    assert cli.main(["evaluate", "--methods", "ekf,nope", "--quiet"]) == 2
+    assert "--methods" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--objects", "teapot", "--quiet"]) == 2
+    assert "--objects" in capsys.readouterr().err
+
+
+def test_same_seed_same_numbers_different_seed_different_trials():
+    a = evaluation.evaluate(jax.random.PRNGKey(5), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
+    b = evaluation.evaluate(jax.random.PRNGKey(5), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
+    c = evaluation.evaluate(jax.random.PRNGKey(6), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.allclose(a["path"], c["path"])
+
+
+def test_batch_nests_objects_then_conditions_then_trials():
+    batch = evaluation.make_batch(jax.random.PRNGKey(0), ["gear", "pipe"], ["normal", "adverse"], 3)
+    np.testing.assert_array_equal(batch.object_id, [0] * 6 + [1] * 6)
+    np.testing.assert_array_equal(batch.adverse, ([False] * 3 + [True] * 3) * 2)
+    assert batch.X_o.shape == (12, 9, 3)
+    assert bool(jnp.all(batch.scenario.in_view))
+
+
+def test_unknown_world_and_method_raise():
+    batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
+    with pytest.raises(ValueError, match="world"):
+        evaluation.run_method("ekf", batch, jax.random.PRNGKey(0), world="moon")
+    with pytest.raises(ValueError, match="method"):
+        evaluation.run_method("kalman", batch, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="conditions"):
+        evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["foggy"], 1)
+
+
+def test_default_world_is_free_on_cpu_and_mjx_on_accelerators():
+    assert evaluation.default_world("cpu") == "free"
+    assert evaluation.default_world("gpu") == "mjx"
+
+
+_SHARDED = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from jaxvs import evaluation, servo
+    assert len(jax.devices()) == 4, jax.devices()
+    _, scores, _, _ = evaluation.evaluate(
+        jax.random.PRNGKey(5), ["gear"], ["ekf"], ["normal", "adverse"], 5,
+        cfg=servo.EpisodeConfig(steps=STEPS), chunk=4,
+    )
+    json.dump({k: np.asarray(v).tolist() for k, v in scores["ekf"].items()}, sys.stdout)
+    """
+).replace("STEPS", str(STEPS))
+
+
+def test_sharded_over_four_cpu_devices_equals_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env.pop("JAX_PLATFORMS", None)
+    r = subprocess.run(
+        [sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    sharded = json.loads(r.stdout)
+    one = evaluation.evaluate(jax.random.PRNGKey(5), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
+    for k in ("success", "converged", "steps"):
+        np.testing.assert_array_equal(np.asarray(sharded[k]), one[k], err_msg=k)
+    # float32 episodes of 150 steps: the two programs round differently and the closed loop
+    # carries it (seen: up to 1e-4 relative). Decisions above are exact; values agree to 10 um.
+    for k in ("te", "add", "path"):
+        np.testing.assert_allclose(np.asarray(sharded[k]), one[k], rtol=1e-3, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(np.asarray(sharded["re"]), one["re"], rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(sharded["lr"]), one["lr"], rtol=1e-3)

@@ -1,0 +1,302 @@
+"""Ablations the paper does not have, with the synthetic measurement model.
+
+(a) Propagation: the paper's literal Eqs. 7-11 (``ekf-paper``) against the consistent one
+    (``ekf-nogate``; both without gating, so only the propagation differs): SR, TE, RE, LR and
+    the filter's consistency (NEES).
+(b) Mahalanobis gating: ``ekf`` (99 % gate) against ``ekf-nogate``.
+(c) The entropy-based slow-down on against off (``ekf``), adverse conditions, with safety
+    measures: the minimum clearance of the camera centre to the scene's occluder boxes, near
+    misses (< 2 cm), and excursions of the part's keypoints out of the image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import _common as c
+from jaxvs import detector, ekf, evaluation, metrics, servo
+
+NAME = "ablations"
+NEAR_MISS = 0.02  # m
+ENTROPY_PERCENTILE = 95.0
+SLOW_FACTOR = 0.1  # servo.Slowdown's default
+
+
+def _summary(sc, sel):
+    s = metrics.summarize(sc["success"][sel], sc["te"][sel], sc["re"][sel], sc["lr"][sel])
+    s["converged"] = float(np.mean(sc["converged"][sel]))
+    s["mean_steps"] = float(np.mean(sc["steps"][sel]))
+    return s
+
+
+def _by_condition(sc, adverse):
+    return {cond: _summary(sc, adverse == (cond == "adverse")) for cond in c.CONDITIONS}
+
+
+# ---------------------------------------------------------------------------------------------
+# NEES: each episode's true poses and commanded twists replayed through both filters
+
+
+def _nees_replay(batch: evaluation.Batch, T_co, v, active, key, dt):
+    """(B, T) NEES of the consistent and the paper's filter (no gating) along recorded
+    closed-loop trajectories, with fresh measurements of the same scene detector; the motion
+    prior is the recorded command, as in the loop. One program for both filters."""
+    K = evaluation.intrinsics().astype(batch.X_o.dtype)
+
+    def one(k, b, T_seq, v_seq):
+        det = detector.scene_detector(b.X_o, K)
+        ctrls = [
+            servo.make_controller("ekf", b.X_o, K, dt, gate=None, propagation=prop)
+            for prop in ("consistent", "paper")
+        ]
+        k_det, k0, k_run = jax.random.split(k, 3)
+        ds, meas0 = det.measure(det.init(k_det, b.scenario), k0, T_seq[0])
+        cs = [ctl.init(b.scenario.T_cdo, meas0) for ctl in ctrls]
+        v_prev = jnp.concatenate([jnp.zeros((1, 6), v_seq.dtype), v_seq[:-1]], 0)
+
+        def body(carry, x):
+            ds, cs = carry
+            kk, T_true, vp = x
+            ds, meas = det.measure(ds, kk, T_true)
+            out, nees = [], []
+            for ctl, s in zip(ctrls, cs, strict=True):
+                s = dataclasses.replace(s, v_prev=vp)
+                s, _, _ = ctl.step(s, meas)
+                out.append(s)
+                nees.append(ekf.nees(T_true, s.filter))
+            return (ds, out), jnp.stack(nees)
+
+        keys = jax.random.split(k_run, T_seq.shape[0])
+        _, nees = jax.lax.scan(body, (ds, cs), (keys, T_seq, v_prev))
+        return nees.T  # (2, T)
+
+    f = jax.jit(jax.vmap(one))
+    dtype = batch.X_o.dtype
+    out = np.asarray(
+        f(
+            jax.random.split(key, T_co.shape[0]),
+            batch,
+            jnp.asarray(T_co, dtype),
+            jnp.asarray(v, dtype),
+        ),
+        float,
+    )
+    return out[:, 0], out[:, 1]
+
+
+def _nees_stats(nees, use):
+    x = nees[use & np.isfinite(nees)]
+    q_lo, q_hi = c.chi2_quantile(0.025, 6), c.chi2_quantile(0.975, 6)
+    return dict(
+        steps=int(x.size),
+        mean=c.finite(np.mean(x)) if x.size else None,
+        median=c.finite(np.median(x)) if x.size else None,
+        fraction_in_95_band=c.finite(np.mean((x > q_lo) & (x < q_hi))) if x.size else None,
+        fraction_above_97_5=c.finite(np.mean(x > q_hi)) if x.size else None,
+        expected="consistent filter: mean 6, median 5.35, 95 % of steps in the chi-square "
+        f"6-dof band [{q_lo:.2f}, {q_hi:.2f}]",
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Safety of the slow-down
+
+
+def _safety(eps, batch, sel):
+    sc_ = batch.scenario.occluders
+    T = np.asarray(eps.T_co, float)
+    act = np.asarray(eps.active)
+    centres = c.camera_centres(T)  # (B, T, 3), object frame
+    final = c.camera_centres(np.asarray(eps.T_co_final, float))[:, None]
+    centres = np.concatenate([centres, final], 1)
+    mask = np.concatenate([act, np.ones((act.shape[0], 1), bool)], 1)
+    clear = c.box_clearance(
+        centres,
+        np.asarray(sc_.centre, float)[:, None],
+        np.asarray(sc_.half, float)[:, None],
+        np.asarray(sc_.C, float)[:, None],
+        np.asarray(sc_.valid)[:, None],
+    )
+    min_clear = np.min(np.where(mask, clear, np.inf), 1)
+    T_cdo = np.asarray(batch.scenario.T_cdo, float)
+    oov = c.keypoints_out_of_view(eps, np.asarray(batch.X_o), c.intrinsics(), T_cdo)
+    oov_raw = c.keypoints_out_of_view(eps, np.asarray(batch.X_o), c.intrinsics())
+    clipped = c.desired_view_clipped(np.asarray(batch.X_o), c.intrinsics(), T_cdo)
+    frac_oov = np.sum(oov & act, 1) / np.maximum(np.sum(act, 1), 1)
+    scale = np.asarray(eps.scale, float)
+    m, fo = min_clear[sel], frac_oov[sel]
+    slowed = np.sum((scale < 1) & act, 1)[sel] / np.maximum(np.sum(act, 1)[sel], 1)
+    return dict(
+        episodes=int(sel.sum()),
+        min_clearance_mm_mean=c.finite(1e3 * np.mean(m)),
+        min_clearance_mm_min=c.finite(1e3 * np.min(m)),
+        min_clearance_mm_per_episode=[c.finite(1e3 * x) for x in m],
+        near_miss_episodes=int(np.sum(m < NEAR_MISS)),
+        collision_episodes=int(np.sum(m <= 0.0)),
+        out_of_view_step_fraction=c.finite(np.sum((oov & act)[sel]) / max(np.sum(act[sel]), 1)),
+        out_of_view_episodes=int(np.sum(fo > 0)),
+        out_of_view_fraction_per_episode_max=c.finite(np.max(fo)),
+        out_of_view_step_fraction_incl_desired_clipping=c.finite(
+            np.sum((oov_raw & act)[sel]) / max(np.sum(act[sel]), 1)
+        ),
+        desired_view_clips_part_episodes=int(np.sum(clipped[sel])),
+        slowed_step_fraction_mean=c.finite(np.mean(slowed)),
+    )
+
+
+def _figure(res, path):
+    plt = c.plt()
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    a = res["a_propagation"]
+    for k, lab in (("consistent", "consistent"), ("paper", "paper (Eqs. 7-11)")):
+        h = np.asarray(a["nees_hist"][k])
+        ax[0].stairs(h, np.asarray(a["nees_hist"]["edges"]), label=lab)
+    ax[0].axvline(6, color="k", ls="--", lw=0.8)
+    ax[0].set_xscale("log")
+    ax[0].set_xlabel("NEES (normal conditions), 6 dof")
+    ax[0].set_title("(a) filter consistency")
+    ax[0].legend(fontsize=8)
+    names = [("ekf-nogate", "no gate"), ("ekf", "99 % gate")]
+    x = np.arange(2)
+    for j, (m, lab) in enumerate(names):
+        sr = [100 * res["b_gating"][m][cond]["sr"] for cond in c.CONDITIONS]
+        ax[1].bar(x + 0.4 * j - 0.2, sr, 0.4, label=lab)
+    ax[1].set_xticks(x, list(c.CONDITIONS))
+    ax[1].set_ylabel("SR (%)")
+    ax[1].set_title("(b) Mahalanobis gating")
+    ax[1].legend(fontsize=8)
+    s = res["c_slowdown"]
+    for k in ("off", "on"):
+        v = np.asarray(
+            [np.nan if y is None else y for y in s[k]["safety"]["min_clearance_mm_per_episode"]]
+        )
+        ax[2].hist(v, bins=15, alpha=0.5, label=f"slow-down {k}")
+    ax[2].axvline(1e3 * NEAR_MISS, color="r", lw=0.8)
+    ax[2].set_xlabel("minimum clearance to occluders (mm)")
+    ax[2].set_title("(c) slow-down, adverse")
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = c.parser(NAME, __doc__.splitlines()[0])
+    args = p.parse_args(argv)
+    c.enable_compilation_cache()
+    sizes = c.Sizes(args.quick)
+    timer = c.Timer()
+    batch = evaluation.make_batch(
+        jax.random.PRNGKey(args.seed), sizes.objects, list(c.CONDITIONS), sizes.trials
+    )
+    adverse = np.asarray(batch.adverse)
+    key = jax.random.PRNGKey(args.seed + 1)  # the same noise streams for every variant
+    runs = {m: c.episodes(m, batch, key, sizes) for m in ("ekf", "ekf-nogate", "ekf-paper")}
+
+    # (a) propagation
+    nees_c, nees_p = _nees_replay(
+        batch,
+        runs["ekf-nogate"][1].T_co,
+        runs["ekf-nogate"][1].v,
+        runs["ekf-nogate"][1].active,
+        jax.random.PRNGKey(args.seed + 2),
+        sizes.cfg.dt,
+    )
+    use = np.asarray(runs["ekf-nogate"][1].active)
+    edges = np.logspace(-1, 4, 41)
+    normal = ~adverse
+    a = dict(
+        scores={m: _by_condition(runs[m][0], adverse) for m in ("ekf-nogate", "ekf-paper")},
+        nees={
+            cond: {
+                "consistent": _nees_stats(nees_c[sel], use[sel]),
+                "paper": _nees_stats(nees_p[sel], use[sel]),
+            }
+            for cond, sel in (("normal", normal), ("adverse", adverse))
+        },
+        nees_hist=dict(
+            edges=edges,
+            consistent=np.histogram(nees_c[normal][use[normal]], edges)[0],
+            paper=np.histogram(nees_p[normal][use[normal]], edges)[0],
+        ),
+        nees_method="each ekf-nogate episode's true poses and commanded twists replayed through "
+        "both filters (no gating) with fresh measurements of the same scene detector; NEES after "
+        "each update over the episode's active steps",
+    )
+    # (b) gating
+    b = {m: _by_condition(runs[m][0], adverse) for m in ("ekf-nogate", "ekf")}
+
+    # (c) slow-down: threshold = a percentile of the entropy under normal conditions (no tuning
+    # on the adverse outcome); applied to the adverse trials.
+    ekf_sc, ekf_eps = runs["ekf"]
+    ent = np.asarray(ekf_eps.entropy, float)
+    act = np.asarray(ekf_eps.active) & np.asarray(ekf_eps.ok)
+    h_norm = ent[normal][act[normal] & np.isfinite(ent[normal])]
+    threshold = round(float(np.percentile(h_norm, ENTROPY_PERCENTILE)), 2)
+    sub = jax.tree.map(lambda x: x[np.flatnonzero(adverse)], batch)
+    slow = servo.Slowdown(threshold=threshold, slow_factor=SLOW_FACTOR)
+    on_sc, on_eps = c.episodes("ekf", sub, key, sizes, options={"slowdown": slow})
+    off_sc = {k: v[adverse] for k, v in ekf_sc.items()}
+    off_eps = jax.tree.map(lambda x: x[adverse], ekf_eps)
+    all_sub = np.ones(int(adverse.sum()), bool)
+
+    def entry(sc, eps):
+        s = _summary(sc, all_sub)
+        s["safety"] = _safety(eps, sub, all_sub)
+        return s
+
+    c_res = dict(
+        threshold_nats=threshold,
+        threshold_rule=f"{ENTROPY_PERCENTILE:g}th percentile of the velocity entropy over the "
+        "active steps of the normal-condition ekf episodes (slow-down off), rounded to 0.01",
+        slow_factor=SLOW_FACTOR,
+        near_miss_m=NEAR_MISS,
+        off=entry(off_sc, off_eps),
+        on=entry(on_sc, on_eps),
+        note="clearance: camera centre (metrics.camera_centre) to the scenario's occluder boxes "
+        "(object frame), over the camera path; the free camera has no body, so this is a lower "
+        "bound on risk; out of view: some keypoint of the part projects outside 640x480 at the "
+        "true pose, not counting keypoints that are outside the image at the desired pose (some "
+        "desired poses, 15 cm above with +-5 cm offsets, clip the part); the off run is the ekf run of (b) (same trials, same noise streams)",
+    )
+    res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res)
+    os.makedirs(args.out, exist_ok=True)
+    _figure(res, os.path.join(args.out, "ablations.png"))
+    data = dict(
+        experiment=NAME,
+        seed=args.seed,
+        sizes=sizes.as_dict(),
+        results=res,
+        figures=["ablations.png"],
+        seconds=timer(),
+    )
+    path = c.write_json(args.out, "ablations.json", data)
+    for cond in c.CONDITIONS:
+        line = "  ".join(
+            f"{m} SR {100 * a['scores'][m][cond]['sr']:.1f}" for m in ("ekf-nogate", "ekf-paper")
+        )
+        line += f"  ekf SR {100 * b['ekf'][cond]['sr']:.1f}"
+        nc, npp = a["nees"][cond]["consistent"], a["nees"][cond]["paper"]
+        print(
+            f"{cond:<8} {line}  NEES median consistent {nc['median']:.2f} paper {npp['median']:.2f}"
+        )
+    for k in ("off", "on"):
+        s = c_res[k]
+        print(
+            f"slow-down {k:<3} (h > {threshold} nats): SR {100 * s['sr']:.1f}, steps "
+            f"{s['mean_steps']:.0f}, min clearance {s['safety']['min_clearance_mm_min']:.1f} mm, "
+            f"near misses {s['safety']['near_miss_episodes']}, out-of-view steps "
+            f"{100 * s['safety']['out_of_view_step_fraction']:.2f} %"
+        )
+    print(f"wrote {path} ({data['seconds']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

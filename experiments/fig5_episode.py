@@ -1,0 +1,105 @@
+"""Fig. 5: one episode on "zigzag" per method: pose error and velocity over time, and the 3D
+camera path against the straight line to the desired camera centre (the camera-centre path of
+the geodesic PBVS law). The paper's image panels (initial, desired, final) need the renderer and
+are left out until the rendered closed loop lands."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import jax
+import numpy as np
+
+from experiments import _common as c
+from jaxvs import evaluation, metrics, plots
+
+NAME = "fig5_episode"
+METHODS = ("ibvs", "pbvs", "ekf")
+OBJECT = "zigzag"
+
+
+def _line_deviation(p, a, b):
+    """Largest distance (m) of the points p (T, 3) from the segment a -> b."""
+    d = b - a
+    s = np.clip(((p - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return float(np.max(np.linalg.norm(p - (a + s[:, None] * d), axis=-1)))
+
+
+def main(argv=None) -> int:
+    p = c.parser(NAME, __doc__.splitlines()[0])
+    p.add_argument("--condition", choices=list(c.CONDITIONS), default="normal")
+    args = p.parse_args(argv)
+    c.enable_compilation_cache()
+    sizes = c.Sizes(args.quick)
+    timer = c.Timer()
+    # A chunk of trials (the first is the episode shown): the same compiled program as Table I.
+    batch = evaluation.make_batch(
+        jax.random.PRNGKey(args.seed), [OBJECT], [args.condition], c.QUICK_CHUNK
+    )
+    T_cdo = np.asarray(batch.scenario.T_cdo[0], float)
+    T_co0 = np.asarray(batch.scenario.T_co[0], float)
+    key = jax.random.PRNGKey(args.seed + 1)
+    examples, out = {}, {}
+    for m in METHODS:
+        sc, ex = evaluation.run_method(m, batch, key, cfg=sizes.cfg, chunk=sizes.chunk, keep=1)
+        examples[m] = ex
+        ep = jax.tree.map(lambda x: np.asarray(x)[0], ex)
+        n = max(int(ep.steps_run), 1)
+        te = np.asarray(metrics.translation_error(ep.T_co[:n], T_cdo)) * 1e3
+        re = np.rad2deg(np.asarray(metrics.rotation_error(ep.T_co[:n], T_cdo)))
+        centres = c.camera_centres(np.concatenate([ep.T_co[:n], ep.T_co_final[None]]))
+        goal = c.camera_centres(T_cdo)
+        out[m] = dict(
+            success=bool(sc["success"][0]),
+            converged=bool(sc["converged"][0]),
+            steps=int(sc["steps"][0]),
+            seconds_to_stop=float(sc["steps"][0]) * sizes.cfg.dt,
+            te_final_mm=float(sc["te"][0]) * 1e3,
+            re_final_deg=math.degrees(float(sc["re"][0])),
+            lr=float(sc["lr"][0]),
+            max_deviation_from_straight_line_mm=1e3 * _line_deviation(centres, centres[0], goal),
+            series=dict(
+                t_s=(np.arange(n) * sizes.cfg.dt).tolist(),
+                te_mm=te.tolist(),
+                re_deg=re.tolist(),
+                v=np.asarray(ep.v[:n]).tolist(),
+            ),
+        )
+    os.makedirs(args.out, exist_ok=True)
+    figs = [
+        plots.episode_errors(
+            examples, T_cdo, sizes.cfg.dt, os.path.join(args.out, "fig5_errors.png")
+        ),
+        plots.trajectories(
+            examples, batch.scenario.T_cdo[:1], os.path.join(args.out, "fig5_trajectory.png")
+        ),
+    ]
+    data = dict(
+        experiment=NAME,
+        object=OBJECT,
+        condition=args.condition,
+        seed=args.seed,
+        sizes=sizes.as_dict(),
+        initial_te_mm=1e3 * float(metrics.translation_error(T_co0, T_cdo)),
+        initial_re_deg=math.degrees(float(metrics.rotation_error(T_co0, T_cdo))),
+        methods=out,
+        figures=[os.path.basename(f) for f in figs],
+        image_panels="omitted: the initial / desired / final camera images (paper Fig. 5 a-c) "
+        "need the renderer of the rendered closed loop (issue 6, after keypoint_net lands)",
+        seconds=timer(),
+    )
+    path = c.write_json(args.out, "fig5.json", data)
+    for m, r in out.items():
+        print(
+            f"{m:<5} success={r['success']} steps={r['steps']} TE={r['te_final_mm']:.2f} mm "
+            f"RE={r['re_final_deg']:.2f} deg LR={r['lr']:.3f} "
+            f"max dev {r['max_deviation_from_straight_line_mm']:.1f} mm"
+        )
+    print(f"wrote {path} ({data['seconds']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -44,15 +44,9 @@ PAPER_PEARSON = 0.81  # paper Fig. 7 caption: one episode
 
 def enable_compilation_cache() -> None:
     """The persistent XLA cache ``jaxvs evaluate`` uses ($JAXVS_CACHE or ~/.cache/jaxvs/xla)."""
-    path = os.environ.get(
-        "JAXVS_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "jaxvs", "xla")
-    )
-    try:
-        os.makedirs(path, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except (OSError, AttributeError):
-        pass
+    from jaxvs.cli import enable_compilation_cache as enable
+
+    enable()
 
 
 def parser(name: str, doc: str) -> argparse.ArgumentParser:

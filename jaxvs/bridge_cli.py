@@ -64,7 +64,7 @@ def cmd_serve(args) -> int:
     import logging
 
     from jaxvs import bridge
-    from jaxvs.cli import _enable_compilation_cache
+    from jaxvs.cli import enable_compilation_cache
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
     if (args.curve_secret is None) != (args.curve_clients is None):
@@ -98,7 +98,7 @@ def cmd_serve(args) -> int:
     except (OSError, ValueError) as err:  # ProtocolError is a ValueError naming the field
         print(f"error: {err}", file=sys.stderr)
         return 2
-    _enable_compilation_cache()
+    enable_compilation_cache()
     print(f"jaxvs serve: compiling {cfg.method} for {cfg.object!r} ...", flush=True)
     try:
         server = bridge.Server(

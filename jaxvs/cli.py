@@ -8,7 +8,7 @@ import sys
 import time
 
 
-def _enable_compilation_cache() -> None:
+def enable_compilation_cache() -> None:
     """Persistent XLA cache (``$JAXVS_CACHE`` or ~/.cache/jaxvs/xla): later runs skip compiling."""
     import jax
 
@@ -46,7 +46,7 @@ def demo_keypoints():
 
 
 def cmd_demo(args) -> int:
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -124,7 +124,7 @@ def _plot_episode(ep, trial, cfg, path) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import json
 
     import jax

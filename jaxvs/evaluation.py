@@ -75,6 +75,9 @@ def _model_points(obj: objects.ObjectModel, n: int = 256) -> np.ndarray:
     return v[idx]
 
 
+_sample_batch = jax.jit(scenarios.sample_batch, static_argnums=(1, 4))
+
+
 def make_batch(
     key,
     object_names: Sequence[str],
@@ -100,7 +103,7 @@ def make_batch(
                 )
             k = jax.random.fold_in(jax.random.fold_in(key, i), j)
             adverse = cond == "adverse"
-            sc = scenarios.sample_batch(k, trials, X, K, adverse)
+            sc = _sample_batch(k, trials, X, K, adverse)
             parts.append(
                 Batch(
                     scenario=sc,

@@ -2,6 +2,7 @@
 occluders, lighting bursts and clutter happen at their configured rates, normal scenes have none."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -23,24 +24,25 @@ def batches():
     return normal, adverse
 
 
-def _measure_many(sc, frames, key=0, T_co=None):
-    """``frames`` measurements per scenario at a fixed pose (the scenario's initial pose)."""
+@functools.cache
+def _measure_fn(frames):
+    """Jitted: ``frames`` measurements per scenario at its initial pose (compiled once per size)."""
     det = detector.scene_detector(X_O, K)
 
     def one(k, s):
-        st = det.init(k, s)
-        T = s.T_co if T_co is None else T_co
-
         def body(st, kk):
-            st, m = det.measure(st, kk, T)
-            return st, m
+            return det.measure(st, kk, s.T_co)
 
-        _, ms = jax.lax.scan(body, st, jax.random.split(k, frames))
+        _, ms = jax.lax.scan(body, det.init(k, s), jax.random.split(k, frames))
         return ms
 
+    return jax.jit(jax.vmap(one))
+
+
+def _measure_many(sc, frames, key=0):
+    """``frames`` measurements per scenario of the batch ``sc`` at its initial pose."""
     n = sc.T_co.shape[0]
-    keys = jax.random.split(jax.random.PRNGKey(key), n)
-    return jax.jit(jax.vmap(one))(keys, sc)
+    return _measure_fn(frames)(jax.random.split(jax.random.PRNGKey(key), n), sc)
 
 
 def test_normal_scenes_have_no_occluders_and_adverse_scenes_have_two(batches):
@@ -84,7 +86,7 @@ def test_sampling_is_deterministic_by_seed():
 
 def test_normal_scene_reports_every_visible_keypoint_but_the_dropouts(batches):
     normal, _ = batches
-    ms = _measure_many(normal, 20)
+    ms = _measure_many(normal, 60)
     rate = float(jnp.mean(ms.mask))
     assert abs(rate - (1 - detector.NORMAL.p_dropout)) < 0.01
     assert bool(jnp.all(ms.frame_ok))
@@ -144,17 +146,17 @@ def test_burst_frames_have_inflated_noise():
     quiet = dataclasses.replace(detector.NORMAL, p_dropout=0.0, burst_outlier=0.0)
     burst = dataclasses.replace(quiet, p_burst_start=1.0, burst_frames=1e6)
     uv = detector.project_model(_fixed_scene(quiet, 1).T_co[0], X_O, K)[0]
-    e_burst = np.asarray(_measure_many(_fixed_scene(burst, 32), 10).z) - np.asarray(uv)
-    e_quiet = np.asarray(_measure_many(_fixed_scene(quiet, 32), 10).z) - np.asarray(uv)
+    e_burst = np.asarray(_measure_many(_fixed_scene(burst, 64), 10).z) - np.asarray(uv)
+    e_quiet = np.asarray(_measure_many(_fixed_scene(quiet, 64), 10).z) - np.asarray(uv)
     ratio = np.std(e_burst) / np.std(e_quiet)
     assert abs(ratio - burst.burst_noise_factor) < 0.6
 
 
 def test_clutter_pulls_keypoints_to_the_distractor():
     cond = dataclasses.replace(detector.NORMAL, p_dropout=0.0, p_clutter=1.0)
-    sc = _fixed_scene(cond, 16, height=0.5)
-    sc = dataclasses.replace(sc, distractor=jnp.broadcast_to(jnp.array([0.05, 0.0, 0.0]), (16, 3)))
-    ms = _measure_many(sc, 5)
+    sc = _fixed_scene(cond, 64, height=0.5)
+    sc = dataclasses.replace(sc, distractor=jnp.broadcast_to(jnp.array([0.05, 0.0, 0.0]), (64, 3)))
+    ms = _measure_many(sc, 10)
     C, t = se3.to_rt(sc.T_co[0])
     uv_d = np.asarray(camera.project(K, C @ jnp.array([0.05, 0.0, 0.0]) + t))
     err = np.linalg.norm(np.asarray(ms.z) - uv_d, axis=-1)[np.asarray(ms.mask)]

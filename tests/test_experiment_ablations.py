@@ -1,0 +1,61 @@
+"""The ablations: ``main(["--quick", "--out", tmp])`` exits 0 and writes its JSON with the expected keys
+and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
+steps, chunks of 4); the experiments are split over files so the test workers share them out."""
+
+import json
+import math
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from experiments import ablations  # noqa: E402
+
+
+def _run(module, tmp_path_factory, name):
+    out = tmp_path_factory.mktemp(name)
+    rc = module.main(["--quick", "--out", str(out)])
+    return rc, out
+
+
+@pytest.fixture(scope="module")
+def abl(tmp_path_factory):
+    rc, out = _run(ablations, tmp_path_factory, "ablations")
+    return rc, out, json.loads((out / "ablations.json").read_text())
+
+
+# Ablations
+
+
+def test_ablations_exit_zero_with_the_three_parts(abl):
+    rc, _, d = abl
+    assert rc == 0
+    assert set(d["results"]) == {"a_propagation", "b_gating", "c_slowdown"}
+
+
+def test_ablation_a_nees_is_positive_and_finite_for_both_propagations(abl):
+    nees = abl[2]["results"]["a_propagation"]["nees"]["normal"]
+    for k in ("consistent", "paper"):
+        assert nees[k]["steps"] > 0 and 0 < nees[k]["median"] < 1e6
+
+
+def test_ablation_b_compares_gate_and_no_gate_on_both_conditions(abl):
+    b = abl[2]["results"]["b_gating"]
+    for m in ("ekf", "ekf-nogate"):
+        for cond in ("normal", "adverse"):
+            assert 0 <= b[m][cond]["sr"] <= 1
+
+
+def test_ablation_c_safety_measures_are_sane(abl):
+    c = abl[2]["results"]["c_slowdown"]
+    assert math.isfinite(c["threshold_nats"])
+    for k in ("off", "on"):
+        s = c[k]["safety"]
+        assert s["episodes"] == 5
+        assert s["min_clearance_mm_min"] >= 0
+        assert 0 <= s["out_of_view_step_fraction"] <= 1
+        assert 0 <= s["near_miss_episodes"] <= s["episodes"]
+    assert c["off"]["safety"]["slowed_step_fraction_mean"] == 0
+    assert c["on"]["safety"]["slowed_step_fraction_mean"] > 0

@@ -1,0 +1,78 @@
+"""Fig. 5 and Fig. 7: ``main(["--quick", "--out", tmp])`` exits 0 and writes its JSON with the expected keys
+and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
+steps, chunks of 4); the experiments are split over files so the test workers share them out."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from experiments import fig5_episode, fig7_uncertainty  # noqa: E402
+
+
+def _run(module, tmp_path_factory, name):
+    out = tmp_path_factory.mktemp(name)
+    rc = module.main(["--quick", "--out", str(out)])
+    return rc, out
+
+
+@pytest.fixture(scope="module")
+def fig5(tmp_path_factory):
+    rc, out = _run(fig5_episode, tmp_path_factory, "fig5")
+    return rc, out, json.loads((out / "fig5.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def fig7(tmp_path_factory):
+    rc, out = _run(fig7_uncertainty, tmp_path_factory, "fig7")
+    return rc, out, json.loads((out / "fig7.json").read_text())
+
+
+# Fig. 5
+
+
+def test_fig5_records_one_episode_per_method(fig5):
+    rc, _, d = fig5
+    assert rc == 0
+    assert set(d["methods"]) == {"ibvs", "pbvs", "ekf"}
+    for r in d["methods"].values():
+        assert len(r["series"]["te_mm"]) == len(r["series"]["t_s"]) == max(r["steps"], 1)
+        assert np.asarray(r["series"]["v"]).shape[1] == 6
+
+
+def test_fig5_ekf_reduces_the_pose_error(fig5):
+    d = fig5[2]
+    r = d["methods"]["ekf"]
+    assert r["te_final_mm"] < 0.1 * d["initial_te_mm"]
+    assert r["lr"] >= 0.9
+
+
+def test_fig5_says_the_image_panels_need_the_renderer(fig5):
+    assert "renderer" in fig5[2]["image_panels"]
+    for f in fig5[2]["figures"]:
+        assert (fig5[1] / f).stat().st_size > 1000
+
+
+# Fig. 7
+
+
+def test_fig7_reports_pearson_per_episode_and_pooled(fig7):
+    rc, _, d = fig7
+    assert rc == 0
+    res = d["results"]["all"]
+    assert res["episodes"] == 10
+    rs = [r for r in res["per_episode_r"] if r is not None]
+    assert rs and all(-1 <= r <= 1 for r in rs)
+    assert -1 <= res["pearson_pooled"] <= 1
+
+
+def test_fig7_coverage_is_a_fraction_of_active_steps(fig7):
+    d = fig7[2]
+    assert d["chi2_6dof_95"] == pytest.approx(12.5916, abs=1e-3)
+    for k in ("all", "normal", "adverse"):
+        assert 0.0 <= d["results"][k]["coverage_95"] <= 1.0
+        assert d["results"][k]["steps"] > 0

@@ -234,6 +234,19 @@ def test_without_keypoint_net_the_detector_is_unavailable_with_a_reason():
         pytest.skip("keypoint_net is installed")
 
 
+def test_shipped_keypoint_net_detector_serves_image_frames_of_its_size():
+    pytest.importorskip("keypoint_net")
+    from keypoint_net import weights
+
+    detect = bridge.load_image_detector("gear")
+    H, W = weights.load("gear").image_size
+    z, Q, mask = detect(np.zeros((H, W, 3), np.uint8))
+    assert z.shape == (9, 2) and Q.shape == (9, 2, 2) and mask.shape == (9,)
+    assert np.all(np.isfinite(z)) and np.all(np.isfinite(Q))
+    with pytest.raises(ValueError, match="image must be"):
+        detect(np.zeros((H + 1, W, 3), np.uint8))
+
+
 def test_a_second_server_in_the_process_reuses_the_compiled_controller(image_server):
     server, det = image_server
     other = bridge.Server(CFG, image_detector=det)

@@ -1,0 +1,232 @@
+"""Training: PVNet's losses, optax Adam with warm-up and cosine decay, checkpoints and a loss log.
+
+Loss (PVNet): per pixel of the true visible mask, smooth-L1 (beta 1) between the predicted
+vectors and the unit vectors to the true keypoints, averaged over mask pixels and the 2K
+channels; plus the binary cross-entropy of the mask logits over all pixels.
+
+The dataset sits on the device as uint8 and batches are drawn inside the jitted step, so a step
+is one XLA call. ``train`` writes into ``out``: ``checkpoint.msgpack`` (parameters, optimiser
+state, step, every ``ckpt_every`` steps and at the end; a later call with the same ``out``
+resumes from it) and ``loss_log.csv`` (step, loss, seg, vec, lr, seconds).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import optax
+
+from keypoint_net import model as _model
+
+__all__ = ["TrainConfig", "TrainState", "loss_fn", "make_step", "train"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training settings.
+
+    Attributes:
+      steps: optimiser steps in total (a resumed run continues up to this count).
+      batch_size: images per step.
+      lr: peak learning rate (after ``warmup`` steps; cosine decay to ``lr * final_lr_ratio``).
+      seg_weight: weight of the segmentation loss.
+      seg_balance: class-balanced segmentation loss (see :func:`loss_fn`).
+      seed: initialisation and batch-sampling seed.
+      log_every, ckpt_every: steps between loss-log rows and between checkpoints.
+      crop: (h, w) random crops (multiples of 16) containing the part's centre keypoint, or
+        None for whole images. The network is fully convolutional and the vector targets
+        translation-equivariant, so crops train the same function at a fraction of the cost.
+    """
+
+    steps: int = 2000
+    batch_size: int = 16
+    lr: float = 2e-3
+    warmup: int = 100
+    final_lr_ratio: float = 0.02
+    seg_weight: float = 1.0
+    seg_balance: bool = True
+    weight_decay: float = 1e-5
+    seed: int = 0
+    log_every: int = 25
+    ckpt_every: int = 500
+    crop: tuple[int, int] | None = None
+
+
+class TrainState(NamedTuple):
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array
+
+
+def target_vectors(kp, h: int, w: int):
+    """Unit vectors (B, H, W, K, 2) from each pixel ``(u, v) = (col, row)`` to keypoints (B, K, 2)."""
+    yy, xx = jnp.mgrid[0:h, 0:w]
+    p = jnp.stack([xx, yy], -1).astype(jnp.float32)  # (H, W, 2)
+    v = kp[:, None, None, :, :] - p[None, :, :, None, :]
+    return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+
+
+def loss_fn(
+    params, rgb, mask, kp, model_cfg: _model.ModelConfig, seg_weight: float = 1.0,
+    seg_balance: bool = True,
+):  # fmt: skip
+    """PVNet loss of a batch: rgb (B, H, W, 3) uint8, mask (B, H, W) bool, kp (B, K, 2).
+
+    ``seg_balance``: average the cross-entropy over the part's pixels and over the background
+    separately and add the halves (the part covers a few % of an image; plain averaging, as
+    PVNet does, learns "all background" first and needs many more steps).
+    Returns ``(loss, (seg_loss, vec_loss))``.
+    """
+    out = _model.apply(params, rgb, model_cfg)
+    m = mask.astype(jnp.float32)
+    ce = optax.sigmoid_binary_cross_entropy(out.seg, m)
+    if seg_balance:
+        fg = jnp.sum(ce * m) / jnp.maximum(jnp.sum(m), 1.0)
+        bg = jnp.sum(ce * (1 - m)) / jnp.maximum(jnp.sum(1 - m), 1.0)
+        seg_loss = 0.5 * (fg + bg)
+    else:
+        seg_loss = jnp.mean(ce)
+    b, h, w = mask.shape
+    tgt = target_vectors(kp, h, w)
+    err = optax.huber_loss(out.vectors, tgt, delta=1.0)  # smooth-L1 with beta 1
+    k = kp.shape[1]
+    vec_loss = jnp.sum(err * m[..., None, None]) / (jnp.maximum(jnp.sum(m), 1.0) * 2 * k)
+    return vec_loss + seg_weight * seg_loss, (seg_loss, vec_loss)
+
+
+def random_crop(key, rgb, mask, kp, size):
+    """Random (h, w) crops of a batch, each containing its last keypoint (the part's centre)
+    where the image allows; keypoints are shifted into the crop's pixels."""
+    h, w = size
+    H, W = rgb.shape[1:3]
+    if h > H or w > W:
+        raise ValueError(f"crop {size} is larger than the images ({H}, {W})")
+    centre = kp[:, -1, :]  # (B, 2) = (u, v)
+    u = jax.random.uniform(key, (rgb.shape[0], 2), minval=0.15, maxval=0.85)
+    x0 = jnp.clip(jnp.round(centre[:, 0] - u[:, 0] * w), 0, W - w).astype(jnp.int32)
+    y0 = jnp.clip(jnp.round(centre[:, 1] - u[:, 1] * h), 0, H - h).astype(jnp.int32)
+
+    def one(img, msk, k, x, y):
+        img = jax.lax.dynamic_slice(img, (y, x, jnp.zeros_like(x)), (h, w, 3))
+        msk = jax.lax.dynamic_slice(msk, (y, x), (h, w))
+        return img, msk, k - jnp.stack([x, y]).astype(k.dtype)
+
+    return jax.vmap(one)(rgb, mask, kp, x0, y0)
+
+
+def make_optimizer(cfg: TrainConfig):
+    """Adam(W) with linear warm-up and cosine decay, gradient clipping at norm 1."""
+    sched = optax.warmup_cosine_decay_schedule(
+        0.0, cfg.lr, min(cfg.warmup, max(cfg.steps - 1, 1)), max(cfg.steps, 2),
+        cfg.lr * cfg.final_lr_ratio,
+    )  # fmt: skip
+    return optax.chain(
+        optax.clip_by_global_norm(1.0), optax.adamw(sched, weight_decay=cfg.weight_decay)
+    ), sched
+
+
+@functools.cache
+def make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
+    """A jitted ``step(state, key, rgb, mask, kp) -> (state, (loss, seg, vec))``.
+
+    ``rgb``, ``mask``, ``kp`` are the whole dataset (N, ...); a batch of ``cfg.batch_size``
+    samples is drawn from it with ``key``.
+    """
+    opt, _ = make_optimizer(cfg)
+
+    @jax.jit
+    def step(state: TrainState, key, rgb, mask, kp):
+        k_idx, k_crop = jax.random.split(key)
+        idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, rgb.shape[0])
+        x, m, k = rgb[idx], mask[idx], kp[idx]
+        if cfg.crop is not None:
+            x, m, k = random_crop(k_crop, x, m, k, cfg.crop)
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (loss, (seg, vec)), g = grad_fn(
+            state.params, x, m, k, model_cfg, cfg.seg_weight, cfg.seg_balance
+        )
+        updates, opt_state = opt.update(g, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return TrainState(params, opt_state, state.step + 1), (loss, seg, vec)
+
+    return step, opt
+
+
+def _save(path: Path, state: TrainState) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(flax.serialization.to_bytes(jax.device_get(state)))
+    tmp.replace(path)
+
+
+def train(
+    dataset,
+    out: str | Path,
+    cfg: TrainConfig = TrainConfig(),
+    model_cfg: _model.ModelConfig = _model.DEFAULT,
+    *,
+    progress: bool = True,
+    max_seconds: float | None = None,
+    until: int | None = None,
+):
+    """Train on ``dataset`` (a :class:`keypoint_net.data.Dataset`); return ``(params, history)``.
+
+    Resumes from ``out/checkpoint.msgpack`` if present. ``max_seconds`` stops early (with a
+    checkpoint) when the wall-clock budget is spent; ``until`` stops after that step (the
+    schedule still spans ``cfg.steps``). ``history`` is the list of this call's loss-log rows.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    h, w = dataset.rgb.shape[1:3]
+    _model.check_image(dataset.rgb[:1], "dataset.rgb")
+    step_fn, opt = make_step(cfg, model_cfg)
+    key = jax.random.PRNGKey(cfg.seed)
+    params = _model.init(key, model_cfg, (h, w))
+    state = TrainState(params, opt.init(params), jnp.zeros((), jnp.int32))
+    ckpt = out / "checkpoint.msgpack"
+    if ckpt.exists():
+        state = flax.serialization.from_bytes(state, ckpt.read_bytes())
+    start = int(state.step)
+    rgb = jnp.asarray(dataset.rgb)
+    mask = jnp.asarray(dataset.mask)
+    kp = jnp.asarray(dataset.keypoints)
+    _, sched = make_optimizer(cfg)
+    log_path = out / "loss_log.csv"
+    new_log = not log_path.exists() or start == 0
+    history = []
+    t0 = time.perf_counter()
+    with open(log_path, "w" if new_log else "a", newline="") as f:
+        writer = csv.writer(f)
+        if new_log:
+            writer.writerow(["step", "loss", "seg", "vec", "lr", "seconds"])
+        bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress)
+        stop = cfg.steps if until is None else min(int(until), cfg.steps)
+        for s in range(start, stop):
+            state, (loss, seg, vec) = step_fn(
+                state, jax.random.fold_in(key, s), rgb, mask, kp
+            )  # fmt: skip
+            done = s + 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                losses = [float(loss), float(seg), float(vec)]  # one device sync per row
+                row = [done, *losses, float(sched(s)), round(time.perf_counter() - t0, 3)]
+                writer.writerow(row)
+                f.flush()
+                history.append(row)
+                bar.set_postfix(loss=f"{losses[0]:.4f}")
+            bar.update(1)
+            if done % cfg.ckpt_every == 0:
+                _save(ckpt, state)
+            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+                break
+        bar.close()
+    _save(ckpt, state)
+    return state.params, history

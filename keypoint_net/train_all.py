@@ -1,0 +1,124 @@
+"""Train, calibrate and evaluate several parts in one go (the recipe behind the shipped weights).
+
+``python -m keypoint_net.train_all --out DIR [--objects gear pipe ...] [--budget-s 520]``
+
+Renders every part's training, calibration and evaluation sets first (all CPU cores), then
+measures the step time and spreads the remaining wall-clock budget over the parts (the same
+step count for all, so the training step compiles once). After each part it writes
+``DIR/<part>.npz`` (weights) and updates ``DIR/summary.json`` with the evaluation metrics and
+the loss log, so an interrupted run still leaves finished parts behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--objects", nargs="+", default=None)
+    ap.add_argument("--count", type=int, default=3000)
+    ap.add_argument("--calib-count", type=int, default=150)
+    ap.add_argument("--eval-count", type=int, default=150)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--crop", type=int, nargs=2, default=(160, 192))
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--steps", type=int, default=None, help="fixed steps (default: from budget)")
+    ap.add_argument("--budget-s", type=float, default=520.0, help="wall-clock budget, all in")
+    ap.add_argument("--reserve-s", type=float, default=25.0, help="per part: calib, eval, save")
+    ap.add_argument("--workers", type=int, default=None)
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+
+    import jax
+
+    from jaxvs import objects
+    from keypoint_net import data, evaluate, pipeline, render, train, weights
+
+    names = args.objects or list(objects.names())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = render.RenderConfig()
+    summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
+
+    def dump():
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+
+    t = time.perf_counter()
+    specs = []
+    for name in names:
+        s = args.seed
+        specs.append(pipeline.spec(name, s, args.count, cfg))
+        specs.append(pipeline.spec(name, s + pipeline.CALIB_OFFSET, args.calib_count, cfg))
+        for occ in (False, True):
+            specs.append(pipeline.spec(name, s + pipeline.EVAL_OFFSET, args.eval_count, cfg, occ))
+    data.generate_many(specs, args.workers, progress=True)
+    n_rendered = len(names) * (args.count + args.calib_count + 2 * args.eval_count)
+    summary["render_seconds"] = time.perf_counter() - t
+    summary["render_fps"] = n_rendered / summary["render_seconds"]
+    dump()
+
+    crop = tuple(args.crop) if args.crop else None
+    steps = args.steps
+    if steps is None:  # time 30 steps of a throwaway run to size the budget
+        ds = pipeline.dataset(names[0], args.seed, args.count, cfg)
+        probe = train.TrainConfig(steps=10**6, batch_size=args.batch, lr=args.lr, crop=crop)
+        step_fn, opt = train.make_step(probe, pipeline.ModelConfig())
+        import jax.numpy as jnp
+
+        from keypoint_net import model
+
+        p = model.init(jax.random.PRNGKey(0), pipeline.ModelConfig(), (64, 64))
+        st = train.TrainState(p, opt.init(p), jnp.zeros((), jnp.int32))
+        arrs = (jnp.asarray(ds.rgb), jnp.asarray(ds.mask), jnp.asarray(ds.keypoints))
+        st, _ = step_fn(st, jax.random.PRNGKey(0), *arrs)
+        jax.block_until_ready(st)
+        t = time.perf_counter()
+        for i in range(30):
+            st, _ = step_fn(st, jax.random.PRNGKey(i), *arrs)
+        jax.block_until_ready(st)
+        step_s = (time.perf_counter() - t) / 30
+        left = args.budget_s - (time.perf_counter() - t_start)
+        per = left / len(names) - args.reserve_s - 10.0  # 10 s: compile of the real step
+        steps = max(50, int(per / step_s))
+        summary["step_seconds"] = step_s
+        del arrs, st
+    summary["steps"] = steps
+    dump()
+
+    for name in names:
+        t = time.perf_counter()
+        tc = train.TrainConfig(steps=steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                               crop=crop, log_every=50, ckpt_every=10**9)  # fmt: skip
+        run_dir = pipeline.cache_dir() / "runs" / name
+        shutil.rmtree(run_dir, ignore_errors=True)
+        path = pipeline.train_object(
+            name, count=args.count, seed=args.seed, train_cfg=tc, out=run_dir,
+            weights_path=out / f"{name}.npz", calib_count=args.calib_count,
+            workers=args.workers, progress=False,
+        )  # fmt: skip
+        loss_log = (run_dir / "loss_log.csv").read_text()
+        res = pipeline.eval_object(name, path, args.eval_count, workers=args.workers,
+                                   progress=False)  # fmt: skip
+        w = weights.load(path)
+        summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": w.info,
+                         "seconds": time.perf_counter() - t, "loss_log": loss_log}  # fmt: skip
+        dump()
+        for cond in ("normal", "occluded"):
+            r = res[cond]
+            print(f"{name} {cond}: ADD-0.1d {r['add_01d']:.3f} proj5 {r['proj2d_5px']:.3f} "
+                  f"kp {r['kp_err_px']:.2f}px cov95 {r['coverage95']:.3f}", flush=True)  # fmt: skip
+    summary["total_seconds"] = time.perf_counter() - t_start
+    dump()
+    del evaluate
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

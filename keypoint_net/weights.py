@@ -1,0 +1,141 @@
+"""Shipped weights: one ``<object>.npz`` per part and ``manifest.json`` in ``keypoint_net/weights``.
+
+A weights file holds the parameters (float16, flattened with ``/``-joined keys) and a JSON
+``config`` entry: model and voting settings, the covariance scale from calibration, the camera
+``K`` and image size of the training renders, and the training record (data seed, steps).
+``manifest.json`` maps each object to its file, training record and the metrics measured by
+``jaxvs eval-keypoints``. Nothing is downloaded: a missing file is an error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from keypoint_net.model import ModelConfig
+from keypoint_net.voting import VotingConfig
+
+__all__ = ["WEIGHTS_DIR", "WeightsNotFoundError", "Weights", "save", "load", "manifest",
+           "update_manifest"]  # fmt: skip
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+class WeightsNotFoundError(FileNotFoundError, ValueError):
+    """No weights file for the requested object or path (both a FileNotFoundError and a
+    ValueError, so either ``except`` catches it)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Loaded weights: ``params`` (float32 pytree), configs, ``cov_scale``, ``K``, ``info``."""
+
+    params: dict
+    model_cfg: ModelConfig
+    vote_cfg: VotingConfig
+    cov_scale: float
+    K: np.ndarray
+    image_size: tuple[int, int]
+    info: dict
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}/{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out.update(_flatten(v, name))
+        else:
+            out[name] = np.asarray(v)
+    return out
+
+
+def _unflatten(flat):
+    tree: dict = {}
+    for name, v in flat.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = jnp.asarray(v, jnp.float32)
+    return tree
+
+
+def save(path, params, model_cfg: ModelConfig, vote_cfg: VotingConfig, cov_scale: float, K,
+         image_size, info: dict) -> Path:  # fmt: skip
+    """Write a weights file (parameters as float16) and return its path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    flat = {f"p:{k}": v.astype(np.float16) for k, v in _flatten(jax.device_get(params)).items()}
+    config = {
+        "model": {**dataclasses.asdict(model_cfg), "widths": list(model_cfg.widths)},
+        "voting": dataclasses.asdict(vote_cfg),
+        "cov_scale": float(cov_scale),
+        "K": np.asarray(K, float).tolist(),
+        "image_size": [int(image_size[0]), int(image_size[1])],
+        "info": info,
+    }
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, config=np.array(json.dumps(config)), **flat)
+    tmp.replace(path)
+    return path
+
+
+def resolve(object_or_path: str | Path) -> Path:
+    """The weights file for an object name (shipped) or an explicit ``.npz`` path."""
+    s = str(object_or_path)
+    path = Path(s) if s.endswith(".npz") or "/" in s else WEIGHTS_DIR / f"{s.lower()}.npz"
+    if not path.is_file():
+        raise WeightsNotFoundError(
+            f"weights not found: {path} (object_or_path={s!r}); train them with "
+            f"`jaxvs train-keypoints --object NAME` or pass an existing .npz file"
+        )
+    return path
+
+
+def load(object_or_path: str | Path) -> Weights:
+    """Load shipped weights by object name (``"gear"``) or a weights file path.
+
+    Raises:
+      WeightsNotFoundError: no such file (a ``FileNotFoundError`` and a ``ValueError``).
+      ValueError: the file is not a keypoint_net weights file.
+    """
+    path = resolve(object_or_path)
+    try:
+        with np.load(path) as z:
+            config = json.loads(str(z["config"]))
+            flat = {k[2:]: z[k] for k in z.files if k.startswith("p:")}
+    except (KeyError, OSError, ValueError) as err:
+        raise ValueError(f"{path} is not a keypoint_net weights file: {err}") from err
+    m = config["model"]
+    model_cfg = ModelConfig(**{**m, "widths": tuple(m["widths"])})
+    return Weights(
+        params=_unflatten(flat),
+        model_cfg=model_cfg,
+        vote_cfg=VotingConfig(**config["voting"]),
+        cov_scale=float(config["cov_scale"]),
+        K=np.asarray(config["K"]),
+        image_size=tuple(config["image_size"]),
+        info=config["info"],
+    )
+
+
+def manifest(directory: str | Path = WEIGHTS_DIR) -> dict:
+    """The manifest (``{}`` if none)."""
+    path = Path(directory) / "manifest.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def update_manifest(name: str, entry: dict, directory: str | Path = WEIGHTS_DIR) -> Path:
+    """Merge ``entry`` into the manifest's record for ``name`` and write it."""
+    path = Path(directory) / "manifest.json"
+    man = manifest(directory)
+    man[name] = {**man.get(name, {}), **entry}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
+    return path

@@ -1,0 +1,81 @@
+"""Specification of keypoint_net.train and keypoint_net.model (tiny images, a tiny network)."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from keypoint_net import data, model, render, train  # noqa: E402
+
+TINY = model.ModelConfig(widths=(8, 8, 16, 16, 16))
+CFG = render.RenderConfig(height=32, width=48, distance=(0.12, 0.2))
+TC = train.TrainConfig(steps=12, batch_size=4, lr=3e-3, warmup=2, log_every=1, ckpt_every=4)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("kp") / "ds"
+    data.generate(out, "gear", 4, 0, CFG, shard_size=4, workers=0, progress=False)
+    return data.load(out)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+    """Two calls: steps 1-6, then resumed from the checkpoint up to 12 (one compiled step)."""
+    out = tmp_path_factory.mktemp("run")
+    _, first = train.train(tiny_dataset, out, TC, TINY, progress=False, until=6)
+    params, second = train.train(tiny_dataset, out, TC, TINY, progress=False)
+    return out, params, first, second
+
+
+def test_a_few_steps_reduce_the_loss(trained):
+    _, _, first, second = trained
+    losses = np.array([row[1] for row in first + second])
+    assert len(losses) == TC.steps
+    assert losses[-3:].mean() < 0.8 * losses[:3].mean()
+
+
+def test_loss_log_and_checkpoint_are_written(trained):
+    out, _, _, _ = trained
+    rows = (out / "loss_log.csv").read_text().strip().splitlines()
+    assert rows[0] == "step,loss,seg,vec,lr,seconds" and len(rows) == TC.steps + 1
+    assert (out / "checkpoint.msgpack").stat().st_size > 0
+
+
+def test_training_resumes_from_the_checkpoint(trained):
+    _, _, first, second = trained
+    assert [row[0] for row in first] == list(range(1, 7))
+    assert [row[0] for row in second] == list(range(7, TC.steps + 1))
+
+
+def test_target_vectors_are_unit_and_point_at_the_keypoint():
+    kp = jnp.array([[[10.5, 3.0]]])
+    v = np.asarray(train.target_vectors(kp, 8, 16))  # (1, 8, 16, 1, 2)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(v[0, 3, 0, 0], [1.0, 0.0], atol=1e-3)  # row 3, col 0: to the right
+
+
+def test_random_crops_shift_keypoints_with_the_image(tiny_dataset):
+    rgb = jnp.asarray(tiny_dataset.rgb)
+    kp = jnp.asarray(tiny_dataset.keypoints)
+    x, m, k = train.random_crop(jax.random.PRNGKey(0), rgb, jnp.asarray(tiny_dataset.mask), kp,
+                                (16, 32))  # fmt: skip
+    assert x.shape == (4, 16, 32, 3) and m.shape == (4, 16, 32)
+    shift = np.asarray(kp - k)  # the same integer offset for every keypoint of an image
+    np.testing.assert_allclose(shift, np.round(shift), atol=1e-4)
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1], shift.shape), atol=1e-4)
+
+
+def test_network_outputs_have_input_resolution(trained):
+    _, params, _, _ = trained
+    f = lambda x: model.apply(params, x, TINY)  # noqa: E731
+    out = jax.eval_shape(f, jax.ShapeDtypeStruct((2, 32, 48, 3), jnp.uint8))
+    assert out.seg.shape == (2, 32, 48) and out.vectors.shape == (2, 32, 48, 9, 2)
+    single = jax.eval_shape(f, jax.ShapeDtypeStruct((32, 48, 3), jnp.float32))
+    assert single.seg.shape == (32, 48) and single.vectors.shape == (32, 48, 9, 2)

@@ -73,9 +73,7 @@ def test_point_inside_a_box_is_hidden():
 
 
 def test_any_of_several_boxes_hides():
-    boxes = _boxes(
-        [[0.0, 0.0, 0.5], [0.3, 0.0, 0.5]], [[0.05, 0.05, 0.05], [0.05, 0.05, 0.05]]
-    )
+    boxes = _boxes([[0.0, 0.0, 0.5], [0.3, 0.0, 0.5]], [[0.05, 0.05, 0.05], [0.05, 0.05, 0.05]])
     pts = np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [-0.3, 0.0, 0.0]])
     # The second point's ray passes x = 0.3 at z = 0.5: hidden by the second box.
     np.testing.assert_array_equal(raycast.occluded(CAM, pts, boxes), [True, True, False])

@@ -824,14 +824,15 @@ class _Servo:
             return self._stop(
                 "stale", f.seq, f"frame is {now - f.stamp:.3f} s old (max_age {cfg.max_age} s)"
             )
+        # Detect before accepting the frame: an image the detector refuses is a malformed
+        # request (an error that leaves the sequence where it was), not a frame.
+        z, Q, mask = f.z, f.Q, f.mask
+        if f.image is not None:
+            z, Q, mask = self._detect(f.image)
         gap = None if self.last_seq is None else f.seq - self.last_seq - 1
         self._advance(f)
         if gap is not None and gap > cfg.max_gap:
             return self._stop("stale", f.seq, f"gap: {gap} frame(s) missing before seq {f.seq}")
-
-        z, Q, mask = f.z, f.Q, f.mask
-        if f.image is not None:
-            z, Q, mask = self._detect(f.image)
         dt = f.dt if f.dt is not None else cfg.dt
 
         if self.cs is None:
@@ -890,7 +891,10 @@ class _Servo:
         return _reply("frame", status, seq=seq, error=message)
 
     def _detect(self, image):
-        z, Q, mask = self.image_detector(image)
+        try:
+            z, Q, mask = self.image_detector(image)
+        except ValueError as err:  # e.g. an image size the network was not trained for
+            raise ProtocolError("image", f"the keypoint detector refused it: {err}") from None
         n = self.c.n
         z = np.asarray(z, np.float64).reshape(n, 2)
         Q = np.asarray(Q, np.float64).reshape(n, 2, 2)

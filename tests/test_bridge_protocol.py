@@ -524,11 +524,15 @@ def test_malformed_frame_does_not_advance_the_sequence(fresh):
     assert cam.send(fresh, seq=1).ok
 
 
-def test_image_frame_without_keypoint_net_is_a_clear_error(fresh):
+def test_image_frame_the_detector_cannot_take_is_a_clear_error(fresh):
+    # Without keypoint_net (or its weights) image frames are unavailable; with the shipped
+    # weights a 480x640 image is not the network's 240x320 input. Either way: "image:".
     img = np.zeros((480, 640, 3), np.uint8)
     r = fresh.frame_image(img)
-    assert r.status == "error" and r.error.startswith("image:") and "keypoint_net" in r.error
+    assert r.status == "error" and r.error.startswith("image:"), r.error
+    assert "keypoint_net" in r.error or "(240, 320, 3)" in r.error, r.error
     assert_zero(r)
+    assert Camera(fresh).send(fresh, seq=0).ok  # and the server keeps serving
 
 
 # --------------------------------------------------------------------------------------------

@@ -67,23 +67,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxvs import camera, detector, panda, servo, trials, worlds  # noqa: E402
+from jaxvs.cli import demo_keypoints  # noqa: E402
 
 DT = 1.0 / 30.0
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)
-X_O = np.array(  # the demo part of jaxvs.cli (9 keypoints of a 6 x 4 x 3 cm L-shaped part)
-    [
-        [-0.030, -0.020, 0.000],
-        [0.030, -0.020, 0.000],
-        [0.030, 0.020, 0.000],
-        [-0.030, 0.020, 0.000],
-        [-0.030, -0.020, 0.030],
-        [-0.010, -0.020, 0.030],
-        [-0.010, 0.020, 0.015],
-        [0.020, 0.010, 0.010],
-        [0.000, 0.000, 0.010],
-    ],
-    np.float32,
-)
+X_O = demo_keypoints().astype(np.float32)  # the demo part of jaxvs.cli, 9 keypoints
 
 
 def _ints(s, default):

@@ -49,6 +49,22 @@ def enable_compilation_cache() -> None:
     enable()
 
 
+def start(args):
+    """What every experiment does once its arguments are parsed: the persistent compilation
+    cache on, its :class:`Sizes` and a :class:`Timer`. Returns ``(sizes, timer)``."""
+    enable_compilation_cache()
+    return Sizes(args.quick), Timer()
+
+
+def trial_batch(args, sizes):
+    """The experiment's trials: its objects x both conditions x ``sizes.trials``, seeded."""
+    from jaxvs import evaluation
+
+    return evaluation.make_batch(
+        jax.random.PRNGKey(args.seed), sizes.objects, list(CONDITIONS), sizes.trials
+    )
+
+
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=doc)
     p.add_argument("--quick", action="store_true", help="test-suite size (minutes on a CPU)")

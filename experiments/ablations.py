@@ -189,12 +189,8 @@ def _figure(res, path):
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     args = p.parse_args(argv)
-    c.enable_compilation_cache()
-    sizes = c.Sizes(args.quick)
-    timer = c.Timer()
-    batch = evaluation.make_batch(
-        jax.random.PRNGKey(args.seed), sizes.objects, list(c.CONDITIONS), sizes.trials
-    )
+    sizes, timer = c.start(args)
+    batch = c.trial_batch(args, sizes)
     adverse = np.asarray(batch.adverse)
     key = jax.random.PRNGKey(args.seed + 1)  # the same noise streams for every variant
     runs = {m: c.episodes(m, batch, key, sizes) for m in ("ekf", "ekf-nogate", "ekf-paper")}

@@ -31,9 +31,7 @@ def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     p.add_argument("--condition", choices=list(c.CONDITIONS), default="normal")
     args = p.parse_args(argv)
-    c.enable_compilation_cache()
-    sizes = c.Sizes(args.quick)
-    timer = c.Timer()
+    sizes, timer = c.start(args)
     # A chunk of trials (the first is the episode shown): the same compiled program as Table I.
     batch = evaluation.make_batch(
         jax.random.PRNGKey(args.seed), [OBJECT], [args.condition], c.QUICK_CHUNK

@@ -13,7 +13,6 @@ import jax
 import numpy as np
 
 from experiments import _common as c
-from jaxvs import evaluation
 
 NAME = "fig7_uncertainty"
 METHOD = "ekf"
@@ -84,12 +83,8 @@ def _figure(unc, err, d2, use, r_ep, q95, path):
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     args = p.parse_args(argv)
-    c.enable_compilation_cache()
-    sizes = c.Sizes(args.quick)
-    timer = c.Timer()
-    batch = evaluation.make_batch(
-        jax.random.PRNGKey(args.seed), sizes.objects, list(c.CONDITIONS), sizes.trials
-    )
+    sizes, timer = c.start(args)
+    batch = c.trial_batch(args, sizes)
     scores, eps = c.episodes(METHOD, batch, jax.random.PRNGKey(args.seed + 1), sizes)
     T_cdo = np.asarray(batch.scenario.T_cdo)
     unc, err, d2 = c.velocity_errors(eps, T_cdo)

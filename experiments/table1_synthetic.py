@@ -76,9 +76,7 @@ def main(argv=None) -> int:
     if args.detector == "network":
         print("error: --detector network needs keypoint_net weights (issue 5)", file=sys.stderr)
         return 2
-    c.enable_compilation_cache()
-    sizes = c.Sizes(args.quick)
-    timer = c.Timer()
+    sizes, timer = c.start(args)
     summary, scores, _, batch = evaluation.evaluate(
         jax.random.PRNGKey(args.seed),
         sizes.objects,

@@ -114,3 +114,13 @@ def block_diag(blocks) -> np.ndarray:
     for i in range(n):
         out[i * m : (i + 1) * m, i * m : (i + 1) * m] = blocks[i]
     return out
+
+
+def run_experiment(module, tmp_path_factory, name: str, result: str):
+    """``module.main(["--quick", "--out", tmp])`` of an experiment: ``(exit code, output folder,
+    the parsed JSON file ``result`` it wrote there)``."""
+    import json
+
+    out = tmp_path_factory.mktemp(name)
+    rc = module.main(["--quick", "--out", str(out)])
+    return rc, out, json.loads((out / result).read_text())

@@ -2,7 +2,6 @@
 and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
 steps, chunks of 4); the experiments are split over files so the test workers share them out."""
 
-import json
 import math
 import pathlib
 import sys
@@ -11,19 +10,14 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from helpers import run_experiment  # noqa: E402
+
 from experiments import ablations  # noqa: E402
-
-
-def _run(module, tmp_path_factory, name):
-    out = tmp_path_factory.mktemp(name)
-    rc = module.main(["--quick", "--out", str(out)])
-    return rc, out
 
 
 @pytest.fixture(scope="module")
 def abl(tmp_path_factory):
-    rc, out = _run(ablations, tmp_path_factory, "ablations")
-    return rc, out, json.loads((out / "ablations.json").read_text())
+    return run_experiment(ablations, tmp_path_factory, "ablations", "ablations.json")
 
 
 # Ablations

@@ -2,7 +2,6 @@
 and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
 steps, chunks of 4); the experiments are split over files so the test workers share them out."""
 
-import json
 import pathlib
 import sys
 
@@ -11,25 +10,19 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from helpers import run_experiment  # noqa: E402
+
 from experiments import fig5_episode, fig7_uncertainty  # noqa: E402
-
-
-def _run(module, tmp_path_factory, name):
-    out = tmp_path_factory.mktemp(name)
-    rc = module.main(["--quick", "--out", str(out)])
-    return rc, out
 
 
 @pytest.fixture(scope="module")
 def fig5(tmp_path_factory):
-    rc, out = _run(fig5_episode, tmp_path_factory, "fig5")
-    return rc, out, json.loads((out / "fig5.json").read_text())
+    return run_experiment(fig5_episode, tmp_path_factory, "fig5", "fig5.json")
 
 
 @pytest.fixture(scope="module")
 def fig7(tmp_path_factory):
-    rc, out = _run(fig7_uncertainty, tmp_path_factory, "fig7")
-    return rc, out, json.loads((out / "fig7.json").read_text())
+    return run_experiment(fig7_uncertainty, tmp_path_factory, "fig7", "fig7.json")
 
 
 # Fig. 5

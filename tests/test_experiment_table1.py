@@ -2,7 +2,6 @@
 and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
 steps, chunks of 4); the experiments are split over files so the test workers share them out."""
 
-import json
 import math
 import pathlib
 import sys
@@ -12,19 +11,14 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from helpers import run_experiment  # noqa: E402
+
 from experiments import _common, table1_synthetic  # noqa: E402
-
-
-def _run(module, tmp_path_factory, name):
-    out = tmp_path_factory.mktemp(name)
-    rc = module.main(["--quick", "--out", str(out)])
-    return rc, out
 
 
 @pytest.fixture(scope="module")
 def table1(tmp_path_factory):
-    rc, out = _run(table1_synthetic, tmp_path_factory, "table1")
-    return rc, out, json.loads((out / "table1.json").read_text())
+    return run_experiment(table1_synthetic, tmp_path_factory, "table1", "table1.json")
 
 
 # Table I

@@ -12,23 +12,11 @@ import numpy as np
 import pytest
 
 from jaxvs import camera, detector, panda, se3, servo, so3, trials
+from jaxvs.cli import demo_keypoints
 
 CFG = panda.PandaConfig()
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)
-# The demo part of jaxvs.cli: an asymmetric 6 x 4 x 3 cm L-shaped part, 9 keypoints.
-X_O = np.array(
-    [
-        [-0.030, -0.020, 0.000],
-        [0.030, -0.020, 0.000],
-        [0.030, 0.020, 0.000],
-        [-0.030, 0.020, 0.000],
-        [-0.030, -0.020, 0.030],
-        [-0.010, -0.020, 0.030],
-        [-0.010, 0.020, 0.015],
-        [0.020, 0.010, 0.010],
-        [0.000, 0.000, 0.010],
-    ]
-)
+X_O = demo_keypoints()  # the demo part of jaxvs.cli: a 6 x 4 x 3 cm L-shaped part, 9 keypoints
 DT = 1.0 / 30.0
 STEPS = 15  # 0.5 s of twist tracking
 TWISTS = np.array(

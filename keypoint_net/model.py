@@ -35,11 +35,15 @@ class ModelConfig:
     Attributes:
       n_keypoints: ``K``, keypoints per part (9: 8 FPS points and the bounding-box centre).
       widths: channels at strides 1, 2, 4, 8, 16.
+      context: dilations of the residual blocks after the stride-16 down-sampling block; each
+        widens the receptive field (a pixel must see far enough to point at its keypoints).
+        ``(2,)`` is the first shipped network's; ``(2, 4)`` reaches about 500 px.
       dtype: compute dtype (``"float32"`` or ``"bfloat16"``); parameters stay float32.
     """
 
     n_keypoints: int = 9
-    widths: tuple[int, ...] = (16, 32, 48, 96, 128)
+    widths: tuple[int, ...] = (16, 32, 48, 96, 192)
+    context: tuple[int, ...] = (2, 4)
     dtype: str = "float32"
 
 
@@ -93,7 +97,12 @@ class KeypointNet(nn.Module):
         f1 = _Res(w[1], 2, dtype=dt)(f0)  # 2
         f2 = _Res(w[2], dtype=dt)(_Res(w[2], 2, dtype=dt)(f1))  # 4
         f3 = _Res(w[3], dtype=dt)(_Res(w[3], 2, dtype=dt)(f2))  # 8
-        f4 = _Res(w[4], dilation=2, dtype=dt)(_Res(w[4], 2, dtype=dt)(f3))  # 16
+        # Context blocks are constructed before the down-sampling block they follow, so that
+        # Flax's automatic names (``_Res_5`` ...) match the first network's for ``(2,)``.
+        ctx = [_Res(w[4], dilation=d, dtype=dt) for d in self.cfg.context]
+        f4 = _Res(w[4], 2, dtype=dt)(f3)  # 16
+        for block in ctx:
+            f4 = block(f4)
         y = f4
         for skip in (f3, f2, f1, f0):
             b, h, ww, _ = skip.shape

@@ -68,7 +68,9 @@ def train_object(
     """Train part ``name`` and write its weights file (calibrated); return the file's path.
 
     ``mesh``: a user's CAD file (:func:`jaxvs.objects.load`) named ``name``, instead of a
-    built-in part; its path is stored in the weights for evaluation.
+    built-in part; its path is stored in the weights for evaluation. ``model_cfg.dtype`` is the
+    training compute dtype (``"bfloat16"`` halves a GPU step); calibration and the saved
+    weights use float32 compute, as inference does.
     """
     mesh = None if mesh is None else str(Path(mesh).resolve())
     if data_dir is not None:
@@ -90,6 +92,7 @@ def train_object(
     done_steps = int(history[-1][0]) if history else tc.steps
     cal = dataset(name, seed + CALIB_OFFSET, calib_count, render_cfg, workers=workers,
                   progress=progress, mesh=mesh)  # fmt: skip
+    model_cfg = dataclasses.replace(model_cfg, dtype="float32")
     raw = weights.Weights(params, model_cfg, vote_cfg, 1.0, ds.K, ds.rgb.shape[1:3], {})
     kps = evaluate.predict(raw, cal.rgb, cov_scale=1.0)
     eye = np.eye(2) * vote_cfg.min_var

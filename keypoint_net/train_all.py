@@ -33,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=520.0, help="wall-clock budget, all in")
     ap.add_argument("--reserve-s", type=float, default=25.0, help="per part: calib, eval, save")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+                    help="training compute dtype (weights are float32 either way)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
 
@@ -65,16 +67,17 @@ def main(argv=None) -> int:
     dump()
 
     crop = tuple(args.crop) if args.crop else None
+    mcfg = pipeline.ModelConfig(dtype=args.dtype)
     steps = args.steps
     if steps is None:  # time 30 steps of a throwaway run to size the budget
         ds = pipeline.dataset(names[0], args.seed, args.count, cfg)
         probe = train.TrainConfig(steps=10**6, batch_size=args.batch, lr=args.lr, crop=crop)
-        step_fn, opt = train.make_step(probe, pipeline.ModelConfig())
+        step_fn, opt = train.make_step(probe, mcfg)
         import jax.numpy as jnp
 
         from keypoint_net import model
 
-        p = model.init(jax.random.PRNGKey(0), pipeline.ModelConfig(), (64, 64))
+        p = model.init(jax.random.PRNGKey(0), mcfg, (64, 64))
         st = train.TrainState(p, opt.init(p), jnp.zeros((), jnp.int32))
         arrs = (jnp.asarray(ds.rgb), jnp.asarray(ds.mask), jnp.asarray(ds.keypoints))
         st, _ = step_fn(st, jax.random.PRNGKey(0), *arrs)
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
         path = pipeline.train_object(
             name, count=args.count, seed=args.seed, train_cfg=tc, out=run_dir,
             weights_path=out / f"{name}.npz", calib_count=args.calib_count,
-            workers=args.workers, progress=False,
+            workers=args.workers, progress=False, model_cfg=mcfg,
         )  # fmt: skip
         loss_log = (run_dir / "loss_log.csv").read_text()
         res = pipeline.eval_object(name, path, args.eval_count, workers=args.workers,

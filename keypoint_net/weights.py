@@ -73,7 +73,11 @@ def save(path, params, model_cfg: ModelConfig, vote_cfg: VotingConfig, cov_scale
     path.parent.mkdir(parents=True, exist_ok=True)
     flat = {f"p:{k}": v.astype(np.float16) for k, v in _flatten(jax.device_get(params)).items()}
     config = {
-        "model": {**dataclasses.asdict(model_cfg), "widths": list(model_cfg.widths)},
+        "model": {
+            **dataclasses.asdict(model_cfg),
+            "widths": list(model_cfg.widths),
+            "context": list(model_cfg.context),
+        },
         "voting": dataclasses.asdict(vote_cfg),
         "cov_scale": float(cov_scale),
         "K": np.asarray(K, float).tolist(),
@@ -113,7 +117,11 @@ def load(object_or_path: str | Path) -> Weights:
     except (KeyError, OSError, ValueError) as err:
         raise ValueError(f"{path} is not a keypoint_net weights file: {err}") from err
     m = config["model"]
-    model_cfg = ModelConfig(**{**m, "widths": tuple(m["widths"])})
+    # Files written before ``context`` existed hold the first network: widths as stored, one
+    # dilation-2 block at stride 16.
+    model_cfg = ModelConfig(
+        **{**m, "widths": tuple(m["widths"]), "context": tuple(m.get("context", (2,)))}
+    )
     return Weights(
         params=_unflatten(flat),
         model_cfg=model_cfg,

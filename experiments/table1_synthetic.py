@@ -1,12 +1,15 @@
 """Table I with the synthetic measurement model: SR (Wilson 95 % CI), TE, RE, LR (successes
 only) for IBVS, PBVS and EKF-PBVS, normal and adverse, side by side with the paper's numbers.
 
-``--detector network`` (the rendered closed loop with the trained keypoint network) needs the
-keypoint_net weights (issue 5) and is refused until they land.
+``--detector network`` runs the same trials in the rendered closed loop
+(:mod:`keypoint_net.closed_loop`: every frame rendered with MuJoCo, keypoints and covariances
+from the shipped network) and writes ``table1_network.json``; ``--trials`` and ``--steps``
+shrink it (each frame of each trial is a render and a network pass).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 
@@ -47,7 +50,7 @@ def format_side_by_side(summary) -> str:
     return "\n".join(lines)
 
 
-def _figure(summary, path):
+def _figure(summary, path, label="jaxvs (synthetic)"):
     plt = c.plt()
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     for j, cond in enumerate(summary["results"]):
@@ -57,7 +60,7 @@ def _figure(summary, path):
         lo = [100 * (res[m]["sr"] - res[m]["sr_ci"][0]) for m in res]
         hi = [100 * (res[m]["sr_ci"][1] - res[m]["sr"]) for m in res]
         paper = [100 * c.PAPER_TABLE1[cond][m]["sr"] for m in res]
-        ax[j].bar(x - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label="jaxvs (synthetic)")
+        ax[j].bar(x - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label=label)
         ax[j].bar(x + 0.2, paper, 0.4, label="paper (real robot)")
         ax[j].set_xticks(x, [LABELS[m] for m in res])
         ax[j].set_title(f"{cond}: success rate (95 % CI)")
@@ -72,11 +75,24 @@ def _figure(summary, path):
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     p.add_argument("--detector", choices=["synthetic", "network"], default="synthetic")
+    p.add_argument("--trials", type=int, default=None, help="override trials per condition")
+    p.add_argument("--steps", type=int, default=None, help="override the episode length")
+    p.add_argument("--render-workers", type=int, default=1, help="--detector network only")
     args = p.parse_args(argv)
-    if args.detector == "network":
-        print("error: --detector network needs keypoint_net weights (issue 5)", file=sys.stderr)
-        return 2
     sizes, timer = c.start(args)
+    if args.trials is not None:
+        sizes.trials = args.trials
+    if args.steps is not None:
+        sizes.cfg = dataclasses.replace(sizes.cfg, steps=args.steps)
+    kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
+    if args.detector == "network":
+        from keypoint_net import closed_loop, weights
+
+        dets, K = closed_loop.detectors(sizes.objects, workers=args.render_workers)
+        kw = dict(K=K, detectors=dets)
+        detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
+            ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in sizes.objects) + ")"
+        )
     summary, scores, _, batch = evaluation.evaluate(
         jax.random.PRNGKey(args.seed),
         sizes.objects,
@@ -85,10 +101,13 @@ def main(argv=None) -> int:
         sizes.trials,
         cfg=sizes.cfg,
         chunk=sizes.chunk,
+        **kw,
     )
+    if args.detector == "network":
+        closed_loop.close_pools()
     summary.update(
         experiment=NAME,
-        detector="synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)",
+        detector=detector,
         world="free",
         seed=args.seed,
         sizes=sizes.as_dict(),
@@ -99,8 +118,9 @@ def main(argv=None) -> int:
     )
     print(format_side_by_side(summary))
     print(evaluation.format_table(summary))
-    path = c.write_json(args.out, "table1.json", summary)
-    _figure(summary, path.replace(".json", "_sr.png"))
+    name = "table1.json" if args.detector == "synthetic" else "table1_network.json"
+    path = c.write_json(args.out, name, summary)
+    _figure(summary, path.replace(".json", "_sr.png"), f"jaxvs ({args.detector})")
     print(f"wrote {path} ({summary['seconds']} s)")
     return 0
 

@@ -153,10 +153,24 @@ def cmd_evaluate(args) -> int:
             return 2
     world = args.world or evaluation.default_world()
     cfg = servo.EpisodeConfig(steps=args.steps)
+    K, detectors = evaluation.D435_K, None
+    if args.detector == "network":
+        try:
+            from keypoint_net import closed_loop
+            from keypoint_net.weights import WeightsNotFoundError
+        except ModuleNotFoundError as err:
+            print(f"error: --detector network needs keypoint_net ({err})", file=sys.stderr)
+            return 2
+        try:
+            detectors, K = closed_loop.detectors(objects_, workers=args.render_workers)
+        except (WeightsNotFoundError, ValueError) as err:
+            print(f"error: --detector network: {err}", file=sys.stderr)
+            return 2
     total = len(objects_) * len(conditions) * args.trials * len(methods)
     print(
         f"jaxvs evaluate: {len(objects_)} objects x {len(conditions)} conditions x {args.trials} trials, "
-        f"methods {methods}, world {world}, backend {jax.default_backend()} ({len(jax.devices())} devices)"
+        f"methods {methods}, world {world}, detector {args.detector}, "
+        f"backend {jax.default_backend()} ({len(jax.devices())} devices)"
     )
     t0 = time.perf_counter()
     with tqdm(total=total, unit="trial", disable=args.quiet) as bar:
@@ -171,10 +185,19 @@ def cmd_evaluate(args) -> int:
             gain=args.gain,
             chunk=args.chunk,
             progress=bar.update,
+            K=K,
+            detectors=detectors,
         )
     elapsed = time.perf_counter() - t0
+    if detectors is not None:
+        closed_loop.close_pools()
     summary.update(
-        seed=args.seed, world=world, steps=args.steps, gain=args.gain, seconds=round(elapsed, 1)
+        seed=args.seed,
+        world=world,
+        detector=args.detector,
+        steps=args.steps,
+        gain=args.gain,
+        seconds=round(elapsed, 1),
     )
     print(evaluation.format_table(summary))
     os.makedirs(args.out, exist_ok=True)
@@ -211,6 +234,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="free camera, Panda arm (pure-JAX kinematic) or Panda in MJX; default: mjx on an "
         "accelerator, free on the CPU",
+    )
+    e.add_argument(
+        "--detector",
+        choices=["synthetic", "network"],
+        default="synthetic",
+        help="synthetic: the scene model of keypoint noise, occlusion and outliers; network: "
+        "render every frame (MuJoCo) and detect with the shipped keypoint network",
+    )
+    e.add_argument(
+        "--render-workers",
+        type=int,
+        default=1,
+        help="render processes for --detector network (1: a thread of this process)",
     )
     e.add_argument("--steps", type=int, default=300)
     e.add_argument("--gain", type=float, default=1.0)

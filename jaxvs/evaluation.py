@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import camera, control, detector, metrics, objects, scenarios, servo, worlds
+from jaxvs.trials import TrialConfig
 
 __all__ = [
     "METHODS",
@@ -75,7 +76,8 @@ def _model_points(obj: objects.ObjectModel, n: int = 256) -> np.ndarray:
     return v[idx]
 
 
-_sample_batch = jax.jit(scenarios.sample_batch, static_argnums=(1, 4))
+_sample_batch = jax.jit(scenarios.sample_batch, static_argnums=(1, 4, 5))
+_DEFAULT_TRIAL_CFG = TrialConfig()
 
 
 def make_batch(
@@ -85,10 +87,13 @@ def make_batch(
     trials: int,
     K=D435_K,
     dtype=jnp.float32,
+    trial_cfg: TrialConfig = _DEFAULT_TRIAL_CFG,
 ) -> Batch:
     """All trials of an evaluation: objects x conditions x ``trials``, in that nesting order.
 
-    The same key gives the same trials for every method (paired comparison).
+    The same key gives the same trials for every method (paired comparison). ``trial_cfg``
+    (:class:`jaxvs.trials.TrialConfig`) sets the sampling ranges, e.g.
+    ``TrialConfig(max_rotation_deg=105)`` for the paper's grasping trials.
     """
     K = jnp.asarray(K, dtype)
     parts = []
@@ -103,7 +108,7 @@ def make_batch(
                 )
             k = jax.random.fold_in(jax.random.fold_in(key, i), j)
             adverse = cond == "adverse"
-            sc = _sample_batch(k, trials, X, K, adverse)
+            sc = _sample_batch(k, trials, X, K, adverse, trial_cfg)
             parts.append(
                 Batch(
                     scenario=sc,
@@ -154,12 +159,23 @@ def reachable(batch: Batch, world: str, dt: float = _DEFAULT_CFG.dt) -> np.ndarr
     return np.asarray(jax.jit(jax.vmap(lambda sc: w.reset(sc).ik_ok))(batch.scenario))
 
 
-def _trial_fn(method: str, world, cfg: servo.EpisodeConfig, K, gain: float, options: dict):
+def scene_detector(b: Batch, K, args) -> detector.Detector:
+    """The default detector factory: :func:`jaxvs.detector.scene_detector`, the synthetic model
+    of keypoints under each trial's scene (``args`` unused).
+
+    A detector factory is a hashable callable ``factory(batch, K, args) -> Detector`` called
+    inside the compiled trial with one trial's :class:`Batch` row, the camera ``K`` (3, 3) and
+    the runtime ``args`` (a pytree shared by all trials, e.g. network weights); see
+    :func:`run_method`."""
+    return detector.scene_detector(b.X_o, K)
+
+
+def _trial_fn(method, world, cfg: servo.EpisodeConfig, K, gain: float, options: dict, factory):
     family, preset = METHODS[method]
     opts = {**preset, **options}
 
-    def one(key, b: Batch):
-        det = detector.scene_detector(b.X_o, K)
+    def one(key, b: Batch, args):
+        det = factory(b, K, args)
         ctrl = servo.make_controller(family, b.X_o, K, cfg.dt, gain=gain, **opts)
         ep = servo.episode(key, b.scenario, world, det, ctrl, cfg)
         sc = servo.score(ep, b.scenario, b.points, b.diameter, cfg)
@@ -191,15 +207,15 @@ def _shard(tree, mesh):
 
 
 @functools.lru_cache(maxsize=32)
-def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep):
+def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep, factory):
     """The jitted ``vmap`` of one method's trial over a chunk, built once per configuration (so
     repeated evaluations in one process compile once). Returns the first ``keep`` episodes in
     full and every trial's scores."""
     K = jnp.asarray(K_key, dtype_name)
-    one = _trial_fn(method, make_world(world, cfg.dt), cfg, K, gain, dict(opts_key))
+    one = _trial_fn(method, make_world(world, cfg.dt), cfg, K, gain, dict(opts_key), factory)
 
-    def run(keys, b):
-        ep, sc = jax.vmap(one)(keys, b)
+    def run(keys, b, args):
+        ep, sc = jax.vmap(one, in_axes=(0, 0, None))(keys, b, args)
         return jax.tree.map(lambda x: x[:keep], ep), sc
 
     return jax.jit(run)
@@ -218,6 +234,8 @@ def run_method(
     keep: int = 1,
     options: dict | None = None,
     progress=None,
+    detector=None,
+    detector_args=None,
 ):
     """Run ``method`` on every trial of ``batch``; returns ``(scores, examples)``.
 
@@ -225,6 +243,9 @@ def run_method(
     statistics). ``examples``: the first ``keep`` episodes, recorded in full (for plots).
     Chunks of ``chunk`` trials (padded to a multiple of the device count, one compile) keep
     memory bounded; ``progress`` is called with the number of trials done after each chunk.
+    ``detector``: a detector factory (see :func:`scene_detector`, the default), e.g.
+    ``keypoint_net.closed_loop.NetworkDetector`` for rendered images; ``detector_args`` its
+    runtime arguments.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
@@ -233,8 +254,9 @@ def run_method(
     dtype = jnp.dtype(batch.X_o.dtype)
     K_key = tuple(tuple(float(x) for x in row) for row in np.asarray(K))
     opts_key = tuple(sorted((options or {}).items()))
+    factory = scene_detector if detector is None else detector
     run_chunk = _chunk_runner(
-        method, world, cfg, K_key, dtype.name, float(gain), opts_key, max(int(keep), 0)
+        method, world, cfg, K_key, dtype.name, float(gain), opts_key, max(int(keep), 0), factory
     )
     B = batch.X_o.shape[0]
     devices = jax.devices()
@@ -253,7 +275,7 @@ def run_method(
         k = keys[idx]
         if mesh is not None:
             b, k = _shard(b, mesh), _shard(k, mesh)
-        ep, sc = run_chunk(k, b)
+        ep, sc = run_chunk(k, b, detector_args)
         n = stop - start
         for name, val in sc.items():
             out.setdefault(name, []).append(np.asarray(val)[:n])
@@ -276,13 +298,23 @@ def evaluate(
     gain: float = 1.0,
     chunk: int = 1024,
     progress=None,
+    K=D435_K,
+    detectors: dict | None = None,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
 
     ``summary["reachable"]`` is, per condition, the fraction of trials whose initial camera pose
-    the arm reaches (1.0 for the free camera)."""
+    the arm reaches (1.0 for the free camera). ``K`` (3, 3) is the controllers' camera.
+    ``detectors`` maps each object name to ``(factory, args)`` (see :func:`run_method`), e.g.
+    ``keypoint_net.closed_loop.detectors`` for rendered images and the trained network; each
+    object's trials then run as their own batch (their own weights). Default: the synthetic
+    scene detector for all."""
+    if detectors is not None:
+        missing = [o for o in object_names if o not in detectors]
+        if missing:
+            raise ValueError(f"detectors has no entry for objects {missing}")
     k_batch, k_run = jax.random.split(key)
-    batch = make_batch(k_batch, object_names, conditions, trials)
+    batch = make_batch(k_batch, object_names, conditions, trials, K=K)
     obj_id = np.asarray(batch.object_id)
     adverse = np.asarray(batch.adverse)
     summary: dict = {
@@ -297,9 +329,11 @@ def evaluate(
     per_trial, examples = {}, {}
     for m in methods:
         # The same run key for every method: identical measurement noise streams per trial.
-        sc, ex = run_method(
-            m, batch, k_run, world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress
-        )
+        kw = dict(world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress, K=K)
+        if detectors is None:
+            sc, ex = run_method(m, batch, k_run, **kw)
+        else:
+            sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw)
         per_trial[m], examples[m] = sc, ex
         for cond in conditions:
             sel = adverse == (cond == "adverse")
@@ -309,6 +343,30 @@ def evaluate(
             }
             summary.setdefault("results", {}).setdefault(cond, {})[m] = entry
     return summary, per_trial, examples, batch
+
+
+def _run_per_object(method, batch: Batch, key, object_names, detectors, kw):
+    """:func:`run_method` on each object's trials with its own detector; scores scattered back
+    into batch order, examples from the first object."""
+    obj_id = np.asarray(batch.object_id)
+    out: dict = {}
+    examples = None
+    for i, name in enumerate(object_names):
+        idx = np.nonzero(obj_id == i)[0]
+        if idx.size == 0:
+            continue
+        sub = jax.tree.map(lambda x, idx=idx: x[idx], batch)
+        factory, args = detectors[name]
+        sc, ex = run_method(
+            method, sub, jax.random.fold_in(key, i), detector=factory, detector_args=args, **kw
+        )
+        for k, v in sc.items():
+            if k not in out:
+                out[k] = np.zeros((len(obj_id),) + v.shape[1:], v.dtype)
+            out[k][idx] = v
+        if examples is None:
+            examples = ex
+    return out, examples
 
 
 def _summarize(sc, sel):

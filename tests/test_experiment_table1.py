@@ -2,6 +2,7 @@
 and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
 steps, chunks of 4); the experiments are split over files so the test workers share them out."""
 
+import json
 import math
 import pathlib
 import sys
@@ -52,9 +53,14 @@ def test_table1_errors_are_millimetres_and_degrees_scale(table1):
     assert (table1[1] / "table1_sr.png").stat().st_size > 1000
 
 
-def test_table1_network_detector_is_refused_until_issue_5(capsys):
-    assert table1_synthetic.main(["--detector", "network", "--quick"]) == 2
-    assert "needs keypoint_net weights (issue 5)" in capsys.readouterr().err
+def test_table1_with_the_network_detector_runs_the_rendered_loop(tmp_path):
+    args = ["--detector", "network", "--quick", "--trials", "1", "--steps", "4"]
+    assert table1_synthetic.main([*args, "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "table1_network.json").read_text())
+    assert out["detector"].startswith("network")
+    assert out["sizes"]["steps"] == 4 and out["sizes"]["trials_per_object_and_condition"] == 1
+    for cond in ("normal", "adverse"):
+        assert set(out["results"][cond]) == {"ibvs", "pbvs", "ekf"}
 
 
 # Helpers

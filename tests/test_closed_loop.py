@@ -1,0 +1,195 @@
+"""Specification of the rendered closed loop (keypoint_net.scene, keypoint_net.closed_loop) and
+``jaxvs evaluate --detector network``."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from jaxvs import cli, detector, evaluation, objects, scenarios, servo  # noqa: E402
+from keypoint_net import closed_loop, render, scene, weights  # noqa: E402
+
+CFG = render.RenderConfig(height=64, width=80)
+
+
+def _scenario(adverse: bool, seed: int = 3):
+    obj = objects.get("gear")
+    X = jnp.asarray(obj.keypoints, jnp.float32)
+    K = jnp.asarray(closed_loop.controller_K(render.camera_matrix(render.DEFAULT)), jnp.float32)
+    return scenarios.sample(jax.random.PRNGKey(seed), X, K, adverse)
+
+
+def _params(sc, seed=7) -> scene.SceneParams:
+    o = sc.occluders
+    return scene.SceneParams(
+        np.asarray(o.centre), np.asarray(o.half), np.asarray(o.C), np.asarray(o.valid),
+        np.asarray(sc.distractor), bool(sc.adverse), seed,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def servo_scene():
+    s = scene.ServoScene("gear", CFG)
+    yield s
+    s.close()
+
+
+def test_scene_render_is_deterministic_in_pose_frame_and_seed(servo_scene):
+    sc = _scenario(True)
+    p = _params(sc)
+    a = servo_scene.render(np.asarray(sc.T_co), 5, p)
+    b = servo_scene.render(np.asarray(sc.T_co), 5, p)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (64, 80, 3) and a.dtype == np.uint8
+    c = servo_scene.render(np.asarray(sc.T_co), 5, _params(sc, seed=8))
+    assert not np.array_equal(a, c)
+
+
+def test_part_is_seen_where_the_camera_model_projects_it(servo_scene):
+    sc = _scenario(False)
+    T = np.asarray(sc.T_cdo, np.float64)
+    mask = servo_scene.visible_mask(T, 0, _params(sc))
+    assert mask.sum() > 20
+    K = render.camera_matrix(CFG)
+    X = np.asarray(objects.get("gear").mesh.vertices)
+    p = X @ T[:3, :3].T + T[:3, 3]
+    uv = (p[:, :2] / p[:, 2:]) * np.diag(K)[:2] + K[:2, 2]
+    ys, xs = np.nonzero(mask)
+    # the silhouette's bounding box is the projected mesh's, to a pixel
+    assert abs(xs.min() - uv[:, 0].min()) <= 1.5 and abs(xs.max() - uv[:, 0].max()) <= 1.5
+    assert abs(ys.min() - uv[:, 1].min()) <= 1.5 and abs(ys.max() - uv[:, 1].max()) <= 1.5
+
+
+def test_normal_scenes_have_no_occluders_and_static_lighting(servo_scene):
+    sc = _scenario(False)
+    p = _params(sc)
+    T = np.asarray(sc.T_cdo)
+    full = servo_scene.visible_mask(T, 0, p)
+    late = servo_scene.visible_mask(T, 299, p)
+    np.testing.assert_array_equal(full, late)
+    a = servo_scene.render(T, 0, p).astype(float)
+    b = servo_scene.render(T, 299, p).astype(float)
+    assert np.abs(a - b).mean() < 3.0  # sensor noise only
+
+
+def test_adverse_hand_slides_into_its_scenario_place(servo_scene):
+    sc = _scenario(True)
+    p = _params(sc)
+    ev = servo_scene._events(p.seed)
+    start = ev["hand_start"]
+    servo_scene.visible_mask(np.asarray(sc.T_co), start, p)
+    before = servo_scene.d.mocap_pos[servo_scene.box_mocap[1]].copy()
+    servo_scene.visible_mask(np.asarray(sc.T_co), start + scene.HAND_SLIDE_FRAMES, p)
+    after = servo_scene.d.mocap_pos[servo_scene.box_mocap[1]].copy()
+    np.testing.assert_allclose(after, np.asarray(sc.occluders.centre[1]), atol=1e-6)
+    assert np.linalg.norm(before - after) == pytest.approx(0.25, abs=1e-6)
+
+
+def test_adverse_lighting_jumps_change_the_image():
+    s = scene.ServoScene("gear", CFG)
+    try:
+        sc = _scenario(True)
+        for seed in range(40):  # a seed with a jump after frame 0
+            p = _params(sc, seed)
+            jumps = [t for t, _, _ in s._events(seed)["jumps"] if t > 0]
+            if jumps:
+                break
+        T = np.asarray(sc.T_co)
+        a = s.render(T, jumps[0] - 1, p).astype(float)
+        b = s.render(T, jumps[0], p).astype(float)
+        assert np.abs(a - b).mean() > 3.0
+    finally:
+        s.close()
+
+
+def test_controller_K_maps_render_pixels_to_full_image_pixels():
+    K_r = render.camera_matrix(render.DEFAULT)
+    K = closed_loop.controller_K(K_r)
+    rng = np.random.default_rng(0)
+    p = rng.uniform([-0.05, -0.05, 0.2], [0.05, 0.05, 0.4], (20, 3))
+    uv_r = p[:, :2] / p[:, 2:] * np.diag(K_r)[:2] + K_r[:2, 2]
+    uv = p[:, :2] / p[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+    np.testing.assert_allclose(uv, 2 * uv_r + 0.5, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def gear_detector():
+    dets, K = closed_loop.detectors(["gear"])
+    yield dets["gear"], K
+    closed_loop.close_pools()
+
+
+def test_network_detector_under_jit_and_vmap_gives_measurements(gear_detector):
+    (factory, args), K = gear_detector
+    sc = jax.tree.map(lambda a, b: jnp.stack([a, b]), _scenario(False), _scenario(True, 4))
+    det = factory(None, jnp.asarray(K, jnp.float32), args)
+
+    @jax.jit
+    def two_frames(keys, sc):
+        def one(k, s):
+            st = det.init(k, s)
+            st, m0 = det.measure(st, k, s.T_cdo)
+            st, m1 = det.measure(st, jax.random.fold_in(k, 1), s.T_cdo)
+            return st.frame, m0, m1
+
+        return jax.vmap(one)(keys, sc)
+
+    frame, m0, m1 = two_frames(jax.random.split(jax.random.PRNGKey(0), 2), sc)
+    assert np.asarray(frame).tolist() == [2, 2]
+    for m in (m0, m1):
+        assert isinstance(m, detector.Measurement)
+        assert m.z.shape == (2, 9, 2) and m.Q.shape == (2, 9, 2, 2) and m.mask.dtype == bool
+        z, mask = np.asarray(m.z), np.asarray(m.mask)
+        assert np.all(np.isfinite(z)) and np.all(np.isfinite(np.asarray(m.Q)))
+        assert np.all((z[mask] >= 0) & (z[mask] <= [640, 480]))
+        np.testing.assert_array_equal(np.asarray(m.frame_ok), mask.any(-1))
+
+
+def test_rendered_episode_runs_in_the_unchanged_engine(gear_detector):
+    (factory, args), K = gear_detector
+    K = jnp.asarray(K, jnp.float32)
+    sc = _scenario(False)
+    X = jnp.asarray(objects.get("gear").keypoints, jnp.float32)
+    ctrl = servo.make_controller("ekf", X, K, 1 / 30)
+    cfg = servo.EpisodeConfig(steps=4)
+    det = factory(None, K, args)
+    ep = jax.jit(lambda k: servo.episode(k, sc, evaluation.make_world("free", cfg.dt), det, ctrl,
+                                         cfg))(jax.random.PRNGKey(1))  # fmt: skip
+    assert ep.v.shape == (4, 6) and np.all(np.isfinite(np.asarray(ep.v)))
+    # the camera moved, so later frames were rendered at other poses
+    assert not np.allclose(np.asarray(ep.T_co[0]), np.asarray(ep.T_co[-1]))
+
+
+def test_detectors_refuse_weights_with_different_cameras(tmp_path):
+    w = weights.load("gear")
+    other = tmp_path / "other.npz"
+    weights.save(other, w.params, w.model_cfg, w.vote_cfg, w.cov_scale, np.asarray(w.K) * 1.1,
+                 w.image_size, w.info)  # fmt: skip
+    with pytest.raises(ValueError, match="camera"):
+        closed_loop.detectors(["gear", "pipe"], weights={"pipe": str(other)})
+
+
+def test_evaluate_needs_a_detector_for_every_object():
+    with pytest.raises(ValueError, match="pipe"):
+        evaluation.evaluate(
+            jax.random.PRNGKey(0), ["gear", "pipe"], ["ekf"], ["normal"], 1,
+            detectors={"gear": (evaluation.scene_detector, None)},
+        )  # fmt: skip
+
+
+def test_cli_evaluate_with_the_network_detector(tmp_path):
+    out = tmp_path / "net"
+    rc = cli.main(["evaluate", "--detector", "network", "--objects", "gear", "--trials", "1",
+                   "--steps", "6", "--methods", "ekf", "--conditions", "adverse", "--quiet",
+                   "--no-plots", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["detector"] == "network"
+    assert set(summary["results"]["adverse"]) == {"ekf"}

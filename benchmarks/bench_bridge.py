@@ -9,8 +9,14 @@ the returned velocity, so the filter does real work every frame. After ``--warmu
 reply decoding). Also timed, in this process, the server's own ``Server.handle`` (no sockets), to
 split the figure into compute and transport.
 
-Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000]``.
-Targets (issue 7): median <= 1 ms, p99 <= 5 ms.
+``--image``: image frames instead. The client renders the 480 x 640 camera image of a normal
+scene at the camera's pose (:class:`keypoint_net.scene.ServoScene`, outside the timed span) and
+sends it; the server area-averages it to the network's 240 x 320, runs the shipped network and
+voting (on the GPU where there is one), then the EKF step. The round trip then includes 0.9 MB
+of payload each way's worth of copying and the network.
+
+Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000] [--image]``.
+Targets (issue 7): median <= 1 ms, p99 <= 5 ms (keypoint frames).
 """
 
 from __future__ import annotations
@@ -72,13 +78,31 @@ def _stats(x_s):
     )
 
 
-def run_loop(client, cam, frames, episode):
+def _scene(name):
+    from keypoint_net import render, scene
+
+    cfg = render.RenderConfig(height=480, width=640)
+    z3 = np.zeros((2, 3))
+    params = scene.SceneParams(z3, z3 + 0.01, np.stack([np.eye(3)] * 2), np.zeros(2, bool),
+                               np.zeros(3), False, 0)  # fmt: skip
+    return scene.ServoScene(name, cfg), params, render.camera_matrix(cfg)
+
+
+def run_loop(client, cam, frames, episode, image=None):
     cov = np.broadcast_to(np.eye(2) * 0.25, (len(cam.X), 2, 2))
     lat, statuses = [], {}
     for i in range(frames):
         if i % episode == 0:
             client.reset()
             cam.reset()
+        if image is not None:
+            img = image[0].render(cam.T, i, image[1])
+            t0 = time.perf_counter()
+            r = client.frame_image(img, dt=DT)
+            lat.append(time.perf_counter() - t0)
+            statuses[r.status] = statuses.get(r.status, 0) + 1
+            cam.move(r.velocity)
+            continue
         z = cam.keypoints()
         t0 = time.perf_counter()
         r = client.frame(z, cov, dt=DT)
@@ -96,11 +120,17 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--episode", type=int, default=300, help="frames between resets")
     ap.add_argument("--json", default=None, help="also write the figures to this file")
+    ap.add_argument("--image", action="store_true", help="480x640 image frames (keypoint_net)")
     args = ap.parse_args(argv)
 
     endpoint = f"tcp://127.0.0.1:{_port()}"
     cmd = [sys.executable, "-m", "jaxvs.cli", "serve", "--bind", endpoint, "--quiet"]
     cmd += ["--object", args.object, "--method", args.method]
+    image = None
+    if args.image:
+        sc, params, K = _scene(args.object)
+        image = (sc, params)
+        cmd += ["--intrinsics", *map(str, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         for line in proc.stdout:
@@ -113,12 +143,23 @@ def main(argv=None) -> int:
                 np.asarray(info["config"]["K"]),
                 np.asarray(info["config"]["T_cdo"]),
             )
-            run_loop(client, cam, args.warmup, args.episode)
-            lat, statuses = run_loop(client, cam, args.frames, args.episode)
+            run_loop(client, cam, args.warmup, args.episode, image)
+            lat, statuses = run_loop(client, cam, args.frames, args.episode, image)
             compiled = client.ping().raw["compiled"]
     finally:
         proc.terminate()
         proc.wait(10)
+    if image is not None:
+        rt = _stats(lat)
+        print(json.dumps(dict(command="python -m benchmarks.bench_bridge " + " ".join(
+            argv or sys.argv[1:]), frames=args.frames, statuses=statuses, round_trip_ms=rt,
+            load_average=os.getloadavg()), indent=2))  # fmt: skip
+        print(f"image frames 480x640: round trip median {rt['median']:.2f} ms, "
+              f"p99 {rt['p99']:.2f} ms, statuses {statuses}")  # fmt: skip
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(dict(round_trip_ms=rt, statuses=statuses, frames=args.frames), f)
+        return 0
 
     # The server's own work, in this process, on the same kind of frames (no sockets).
     import jax

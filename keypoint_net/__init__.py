@@ -25,9 +25,12 @@ def load_detector(object_name: str, weights=None, seed: int = 0):
       seed: base of the voting's PRNG keys; frame ``i`` uses ``fold_in(seed, i)``.
 
     Returns:
-      ``detect(image) -> (z (N, 2) px, Q (N, 2, 2) px^2, mask (N,) bool)`` for an
-      ``image`` of the weights' size ``(H, W, 3)`` uint8, in that image's pixels; the camera
-      must be the weights' ``K`` (``keypoint_net.weights.load(name).K``).
+      ``detect(image) -> (z (N, 2) px, Q (N, 2, 2) px^2, mask (N,) bool)`` for an ``image``
+      (H, W, 3) uint8 of the weights' size or an integer multiple ``s`` of it (a 480 x 640
+      camera image for the shipped 240 x 320 weights): the image is area-averaged down by ``s``
+      and the keypoints and covariances returned in its own pixels
+      (:func:`keypoint_net.voting.upscale`). The network was trained for the weights' ``K``
+      (``keypoint_net.weights.load(name).K``, scaled by ``s``); cameras close to it work.
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: no weights for ``object_name``/``weights``.
@@ -41,19 +44,29 @@ def load_detector(object_name: str, weights=None, seed: int = 0):
     from keypoint_net import weights as _weights
 
     w = _weights.load(weights if weights is not None else object_name)
-    run = jax.jit(lambda x, k: voting.detect(w.params, x, k, w.model_cfg, w.vote_cfg, w.cov_scale))
-    base = jax.random.PRNGKey(seed)
-    counter = itertools.count()
     H, W = w.image_size
+    base = jax.random.PRNGKey(seed)
+    # Compiled here, ahead of time: a robot's first image frame must not wait for XLA.
+    run = (
+        jax.jit(lambda x, k: voting.detect(w.params, x, k, w.model_cfg, w.vote_cfg, w.cov_scale))
+        .lower(jax.ShapeDtypeStruct((H, W, 3), np.uint8), base)
+        .compile()
+    )
+    counter = itertools.count()
 
     def detect(image):
         image = np.asarray(image)
-        if image.shape != (H, W, 3) or image.dtype != np.uint8:
+        s = image.shape[0] // H if image.ndim == 3 and image.shape[0] >= H else 0
+        if image.dtype != np.uint8 or s < 1 or image.shape != (s * H, s * W, 3):
             raise ValueError(
-                f"image must be ({H}, {W}, 3) uint8 for the {object_name!r} weights, got "
-                f"{image.shape} {image.dtype}"
+                f"image must be ({H}, {W}, 3) uint8 or an integer multiple of that size for "
+                f"the {object_name!r} weights, got {image.shape} {image.dtype}"
             )
+        if s > 1:  # area average: what a camera binning its pixels would see
+            small = image.reshape(H, s, W, s, 3).mean((1, 3))
+            image = np.round(small).astype(np.uint8)
         kp = run(image, jax.random.fold_in(base, next(counter)))
-        return np.asarray(kp.uv), np.asarray(kp.cov), np.asarray(kp.ok)
+        uv, cov = voting.upscale(np.asarray(kp.uv), np.asarray(kp.cov), float(s))
+        return uv, cov, np.asarray(kp.ok)
 
     return detect

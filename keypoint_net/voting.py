@@ -194,3 +194,10 @@ def detect(
     if out.seg.ndim == 2:
         return vote(key, out.seg, out.vectors, cfg, cov_scale)
     return vote_batch(key, out.seg, out.vectors, cfg, cov_scale)
+
+
+def upscale(uv, cov, scale):
+    """Keypoints ``uv`` (..., 2) px and covariances ``cov`` (..., 2, 2) px^2 of an image
+    down-sampled ``scale`` times, in the pixels of the full image: ``u = s u_r + (s - 1) / 2``
+    (pixel centres), ``cov * s^2``."""
+    return scale * uv + 0.5 * (scale - 1.0), (scale * scale) * cov

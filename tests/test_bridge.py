@@ -247,6 +247,22 @@ def test_shipped_keypoint_net_detector_serves_image_frames_of_its_size():
         detect(np.zeros((H + 1, W, 3), np.uint8))
 
 
+def test_a_double_size_image_gives_keypoints_in_its_own_pixels():
+    pytest.importorskip("keypoint_net")
+    from keypoint_net import weights
+
+    H, W = weights.load("gear").image_size
+    rng = np.random.default_rng(0)
+    small = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    big = np.repeat(np.repeat(small, 2, 0), 2, 1)  # area-averages back to ``small`` exactly
+    # two fresh detectors: the first frame of each votes with the same key
+    z1, Q1, m1 = bridge.load_image_detector("gear")(small)
+    z2, Q2, m2 = bridge.load_image_detector("gear")(big)
+    np.testing.assert_array_equal(m1, m2)
+    np.testing.assert_allclose(z2[m2], 2 * z1[m1] + 0.5, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(Q2[m2], 4 * Q1[m1], rtol=1e-5)
+
+
 def test_a_second_server_in_the_process_reuses_the_compiled_controller(image_server):
     server, det = image_server
     other = bridge.Server(CFG, image_detector=det)

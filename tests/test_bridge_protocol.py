@@ -526,13 +526,22 @@ def test_malformed_frame_does_not_advance_the_sequence(fresh):
 
 def test_image_frame_the_detector_cannot_take_is_a_clear_error(fresh):
     # Without keypoint_net (or its weights) image frames are unavailable; with the shipped
-    # weights a 480x640 image is not the network's 240x320 input. Either way: "image:".
-    img = np.zeros((480, 640, 3), np.uint8)
-    r = fresh.frame_image(img)
+    # weights a 300x400 camera is no integer multiple of the network's 240x320. Either way:
+    # "image:", zero velocity, and the server keeps serving.
+    K = [[380.0, 0.0, 200.0], [0.0, 380.0, 150.0], [0.0, 0.0, 1.0]]
+    assert fresh.configure(K=K, width=400, height=300).ok
+    r = fresh.frame_image(np.zeros((300, 400, 3), np.uint8))
     assert r.status == "error" and r.error.startswith("image:"), r.error
     assert "keypoint_net" in r.error or "(240, 320, 3)" in r.error, r.error
     assert_zero(r)
-    assert Camera(fresh).send(fresh, seq=0).ok  # and the server keeps serving
+    assert fresh.configure(**DEFAULTS).ok
+    assert Camera(fresh).send(fresh, seq=0).ok
+
+
+def test_a_full_resolution_camera_image_is_served_by_the_half_resolution_network(fresh):
+    pytest.importorskip("keypoint_net")
+    r = fresh.frame_image(np.zeros((480, 640, 3), np.uint8))
+    assert r.status != "error", r.error
 
 
 # --------------------------------------------------------------------------------------------

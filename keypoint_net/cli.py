@@ -45,11 +45,14 @@ def cmd_train(args) -> int:
     from keypoint_net import pipeline, train
 
     _check_part(args, "train")
-    tc = train.TrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed)
+    crop = tuple(args.crop) if args.crop else None
+    tc = train.TrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                           crop=crop)  # fmt: skip
     path = pipeline.train_object(
         args.object, steps=args.steps, count=args.count, seed=args.seed, data_dir=args.data,
         out=args.out, weights_path=args.weights, train_cfg=tc, workers=args.workers,
-        mesh=args.mesh,
+        mesh=args.mesh, calib_count=args.calib_count,
+        model_cfg=pipeline.ModelConfig(dtype=args.dtype),
     )  # fmt: skip
     print(f"weights written to {path}")
     return 0
@@ -114,6 +117,26 @@ def add_commands(sub) -> None:
         "--weights", default=None, help="weights file to write (default: shipped; ./NAME.npz)"
     )
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument(
+        "--crop",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="train on random H x W crops around the part (multiples of 16)",
+    )
+    p.add_argument(
+        "--calib-count",
+        type=int,
+        default=100,
+        help="held-out renders for the covariance calibration",
+    )
+    p.add_argument(
+        "--dtype",
+        default="float32",
+        choices=("float32", "bfloat16"),
+        help="training compute dtype (bfloat16 on a GPU); weights are float32",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval-keypoints", help="evaluate keypoint weights on held-out renders")

@@ -32,6 +32,7 @@ def cache_dir() -> Path:
 def spec(name, seed, count, cfg, occlude=None, root=None, mesh=None) -> data.Spec:
     """The cache's dataset specification for these settings."""
     tag = {None: "mix", True: "occ", False: "clear"}[occlude]
+    mesh = None if mesh is None else str(Path(mesh).resolve())  # one dataset, however named
     root = cache_dir() / "data" if root is None else Path(root)
     path = root / f"{name}_s{seed}_n{count}_{cfg.height}x{cfg.width}_{tag}"
     return data.Spec(path, name, count, seed, cfg, occlude, mesh=mesh)

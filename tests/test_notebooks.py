@@ -16,6 +16,12 @@ NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 OVERRIDES = {
     "01_api_tour.ipynb": "SEED = 1",
     "02_monte_carlo.ipynb": 'TRIALS = 2\nOBJECTS = ["gear"]\nSTEPS = 150',
+    # Tiny: 16 renders of 96x128 rendered in the kernel, 20 steps of 4 crops; the network (2.6 M
+    # parameters) learns nothing at this size, the notebook only has to run.
+    "03_train_your_part.ipynb": (
+        "IMAGE = (96, 128)\nCOUNT = 16\nSTEPS = 20\nBATCH = 4\nCROP = (48, 64)\n"
+        "CALIB_COUNT = 8\nEVAL_COUNT = 8\nWORKERS = 0"
+    ),
 }
 
 

@@ -33,8 +33,12 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=520.0, help="wall-clock budget, all in")
     ap.add_argument("--reserve-s", type=float, default=25.0, help="per part: calib, eval, save")
     ap.add_argument("--workers", type=int, default=None)
-    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
-                    help="training compute dtype (weights are float32 either way)")
+    ap.add_argument(
+        "--dtype",
+        default="float32",
+        choices=("float32", "bfloat16"),
+        help="training compute dtype (weights are float32 either way)",
+    )
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
 

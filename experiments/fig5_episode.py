@@ -1,7 +1,8 @@
 """Fig. 5: one episode on "zigzag" per method: pose error and velocity over time, and the 3D
 camera path against the straight line to the desired camera centre (the camera-centre path of
-the geodesic PBVS law). The paper's image panels (initial, desired, final) need the renderer and
-are left out until the rendered closed loop lands."""
+the geodesic PBVS law). The image panels (paper Fig. 5 a-c): the eye-in-hand camera's initial,
+desired and final (EKF-PBVS) images, rendered with :class:`keypoint_net.scene.ServoScene` at 640 x
+480, with the keypoints' projections at the desired pose (green) and at the shown pose (red)."""
 
 from __future__ import annotations
 
@@ -25,6 +26,46 @@ def _line_deviation(p, a, b):
     d = b - a
     s = np.clip(((p - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
     return float(np.max(np.linalg.norm(p - (a + s[:, None] * d), axis=-1)))
+
+
+def _image_panels(batch, T_co0, T_cdo, T_final, condition, path):
+    """Initial, desired and final camera images with the keypoints drawn; returns ``path``."""
+    from jaxvs import objects
+    from keypoint_net import render, scene
+
+    cfg = render.RenderConfig(height=480, width=640)
+    sc = batch.scenario
+    o = sc.occluders
+    params = scene.SceneParams(
+        *(np.asarray(a[0]) for a in (o.centre, o.half, o.C, o.valid)),
+        np.asarray(sc.distractor[0]), condition == "adverse", 0,
+    )  # fmt: skip
+    X = np.asarray(objects.get(OBJECT).keypoints, float)
+    with scene.ServoScene(OBJECT, cfg) as r:
+        K = r.K
+        shots = [("initial", T_co0, 0), ("desired", T_cdo, 0), ("final (EKF-PBVS)", T_final, 299)]
+        images = [(t, r.render(T, f, params), T) for t, T, f in shots]
+
+    def project(T):
+        p = X @ T[:3, :3].T + T[:3, 3]
+        return p[:, :2] / p[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+
+    plt = c.plt()
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    uv_d = project(T_cdo)
+    for a, (title, img, T) in zip(ax, images, strict=True):
+        a.imshow(img)
+        a.scatter(*uv_d.T, s=18, facecolors="none", edgecolors="lime", label="desired")
+        a.scatter(*project(T).T, s=8, c="red", label="at this pose")
+        a.set_title(title)
+        a.set_xlim(0, cfg.width)
+        a.set_ylim(cfg.height, 0)
+        a.axis("off")
+    ax[0].legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def main(argv=None) -> int:
@@ -66,7 +107,11 @@ def main(argv=None) -> int:
             ),
         )
     os.makedirs(args.out, exist_ok=True)
+    final = jax.tree.map(lambda x: np.asarray(x)[0], examples["ekf"]).T_co_final
+    panels = _image_panels(batch, T_co0, T_cdo, np.asarray(final, float), args.condition,
+                           os.path.join(args.out, "fig5_images.png"))  # fmt: skip
     figs = [
+        panels,
         plots.episode_errors(
             examples, T_cdo, sizes.cfg.dt, os.path.join(args.out, "fig5_errors.png")
         ),
@@ -84,8 +129,9 @@ def main(argv=None) -> int:
         initial_re_deg=math.degrees(float(metrics.rotation_error(T_co0, T_cdo))),
         methods=out,
         figures=[os.path.basename(f) for f in figs],
-        image_panels="omitted: the initial / desired / final camera images (paper Fig. 5 a-c) "
-        "need the renderer of the rendered closed loop (issue 6, after keypoint_net lands)",
+        image_panels="fig5_images.png: initial, desired and final (EKF-PBVS) camera images "
+        "rendered by keypoint_net.scene.ServoScene (the episode itself used the synthetic "
+        "scene detector)",
         seconds=timer(),
     )
     path = c.write_json(args.out, "fig5.json", data)

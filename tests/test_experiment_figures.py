@@ -44,10 +44,15 @@ def test_fig5_ekf_reduces_the_pose_error(fig5):
     assert r["lr"] >= 0.9
 
 
-def test_fig5_says_the_image_panels_need_the_renderer(fig5):
-    assert "renderer" in fig5[2]["image_panels"]
+def test_fig5_writes_the_rendered_image_panels_and_plots(fig5):
+    assert "fig5_images.png" in fig5[2]["figures"]
     for f in fig5[2]["figures"]:
         assert (fig5[1] / f).stat().st_size > 1000
+    import matplotlib.image
+
+    img = matplotlib.image.imread(fig5[1] / "fig5_images.png")
+    assert img.shape[1] > 2 * img.shape[0]  # three panels side by side
+    assert img[..., :3].std() > 0.05  # a picture, not a blank canvas
 
 
 # Fig. 7

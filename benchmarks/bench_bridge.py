@@ -121,6 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episode", type=int, default=300, help="frames between resets")
     ap.add_argument("--json", default=None, help="also write the figures to this file")
     ap.add_argument("--image", action="store_true", help="480x640 image frames (keypoint_net)")
+    ap.add_argument("--weights", default=None, help="keypoint_net weights (default: shipped)")
     args = ap.parse_args(argv)
 
     endpoint = f"tcp://127.0.0.1:{_port()}"
@@ -131,6 +132,8 @@ def main(argv=None) -> int:
         sc, params, K = _scene(args.object)
         image = (sc, params)
         cmd += ["--intrinsics", *map(str, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))]
+        if args.weights:
+            cmd += ["--keypoint-weights", args.weights]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         for line in proc.stdout:

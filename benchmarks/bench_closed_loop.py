@@ -46,8 +46,9 @@ def _best(fn, calls):
     return min(ts), float(np.median(ts))
 
 
-def bench(n, steps, workers, calls):
-    dets, K = closed_loop.detectors([OBJECT], workers=workers)
+def bench(n, steps, workers, calls, weights=None):
+    dets, K = closed_loop.detectors([OBJECT], workers=workers,
+                                    weights={OBJECT: weights} if weights else None)  # fmt: skip
     factory, args = dets[OBJECT]
     Kj = jnp.asarray(K, jnp.float32)
     b = _batch(n, K)
@@ -119,13 +120,14 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: cores)")
     ap.add_argument("--calls", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--weights", default=None, help="gear weights file (default: shipped)")
     args = ap.parse_args(argv)
     cores = len(os.sched_getaffinity(0))
     print(f"machine: {machine()}  load {os.getloadavg()[0]:.1f}  device: {jax.devices()[0]}")
     rows = []
     for n in args.batch:
         w = 1 if n == 1 else (args.workers or cores)
-        r = bench(n, args.steps, w, args.calls)
+        r = bench(n, args.steps, w, args.calls, args.weights)
         rows.append(r)
         print(
             f"batch {n:5d} ({w} render workers): {r['fps']:8.1f} frames/s "

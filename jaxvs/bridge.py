@@ -29,6 +29,7 @@ Conventions are CONVENTIONS.md's: twists ``[v_p, w]`` in the camera frame (m/s, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import ipaddress
 import json
 import logging
@@ -99,7 +100,12 @@ class ServoConfig:
     """Everything ``configure`` can set (defaults: a RealSense D435 at 640x480, 30 Hz).
 
     Attributes:
-      object: built-in part (:func:`jaxvs.objects.names`); changing it recompiles.
+      object: built-in part (:func:`jaxvs.objects.names`) or, with ``mesh``, the name of a
+        user's part; changing it recompiles.
+      mesh: the CAD file of a user's part named ``object`` (:func:`jaxvs.objects.load`; its
+        keypoints are the ones ``keypoint_net`` trains for). Server side only (``jaxvs serve
+        --mesh``): ``configure`` cannot set it, and a client that switches ``object`` to a
+        built-in part drops it.
       method: ``"ekf"`` (the paper's), ``"pbvs"`` or ``"ibvs"``; changing it recompiles.
       K: intrinsics (3, 3), px. width, height: image size, px (keypoints must lie inside).
       T_cdo: desired object pose in the desired camera frame (4, 4), m.
@@ -120,6 +126,7 @@ class ServoConfig:
     """
 
     object: str = "gear"
+    mesh: str | None = None
     method: str = "ekf"
     K: tuple = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
     width: int = 640
@@ -142,7 +149,9 @@ class ServoConfig:
     a_max: tuple = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0)
 
     def to_json(self) -> dict:
+        """The configuration as ``configure`` fields (``mesh``, server side, is not one)."""
         d = dataclasses.asdict(self)
+        d.pop("mesh")
         d["K"] = [list(r) for r in self.K]
         d["T_cdo"] = [list(r) for r in self.T_cdo]
         d["v_max"] = list(self.v_max)
@@ -356,12 +365,16 @@ def _object_names():
 def parse_configure(h: dict, current: ServoConfig) -> ServoConfig:
     """The new configuration: ``current`` with the fields of a configure header replaced."""
     _check_fields(h, "configure", (), tuple(_CONFIG_PARSERS))
-    changes = {k: _CONFIG_PARSERS[k](v, k) for k, v in h.items() if k != "type"}
+    user = (current.object,) if current.mesh is not None else ()
+    parsers = {**_CONFIG_PARSERS, "object": lambda x, f: _choice(x, f, user + _object_names())}
+    changes = {k: parsers[k](v, k) for k, v in h.items() if k != "type"}
+    if changes.get("object", current.object) != current.object:
+        changes["mesh"] = None  # a built-in part
     cfg = dataclasses.replace(current, **changes)
     K = np.asarray(cfg.K)
     if not (0 <= K[0, 2] < cfg.width and 0 <= K[1, 2] < cfg.height):
         raise ProtocolError("K", "principal point (cx, cy) must lie inside the image")
-    if cfg.min_keypoints > len(_model_keypoints(cfg.object)):
+    if cfg.min_keypoints > len(_model_keypoints(cfg.object, cfg.mesh)):
         raise ProtocolError("min_keypoints", "exceeds the object's number of keypoints")
     return cfg
 
@@ -540,10 +553,12 @@ def limit_velocity(v, v_last, v_max, a_max, dt):
 # The compiled servo: one controller per (object, method), numeric configuration as arguments
 
 
-def _model_keypoints(name: str) -> np.ndarray:
+@functools.lru_cache(maxsize=16)
+def _model_keypoints(name: str, mesh: str | None = None) -> np.ndarray:
     from jaxvs import objects
 
-    return np.asarray(objects.get(name).keypoints, _DTYPE)
+    obj = objects.get(name) if mesh is None else objects.load(mesh, name=name)
+    return np.asarray(obj.keypoints, _DTYPE)
 
 
 def _params(cfg: ServoConfig) -> dict:
@@ -571,14 +586,14 @@ _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 class _Compiled:
     """Jitted ``init`` and ``step`` for one object and method (fixed N), float32."""
 
-    def __init__(self, object_name: str, method: str):
+    def __init__(self, object_name: str, method: str, mesh: str | None = None):
         import jax
         import jax.numpy as jnp
 
         from jaxvs import ekf, pnp, servo
 
         self.object, self.method = object_name, method
-        X_o = jnp.asarray(_model_keypoints(object_name))
+        X_o = jnp.asarray(_model_keypoints(object_name, mesh))
         self.X_o = X_o
         self.n = int(X_o.shape[0])
         self.traces = {"init": 0, "step": 0}
@@ -776,14 +791,14 @@ class _Servo:
     def __init__(self, cfg: ServoConfig, image_detector, clock: Callable[[], float]):
         self.clock = clock
         self.image_detector = image_detector
-        self.compiled: dict[tuple[str, str], _Compiled] = {}
+        self.compiled: dict[tuple, _Compiled] = {}
         self.apply_config(cfg)
 
     # -- configuration -------------------------------------------------------------------
     def apply_config(self, cfg: ServoConfig) -> None:
-        key = (cfg.object, cfg.method)
+        key = (cfg.object, cfg.mesh, cfg.method)
         if key not in _COMPILED:
-            c = _Compiled(cfg.object, cfg.method)
+            c = _Compiled(cfg.object, cfg.method, cfg.mesh)
             c.warm_up(cfg, c.put(_params(cfg)))
             _COMPILED[key] = c
         self.compiled[key] = _COMPILED[key]
@@ -1032,7 +1047,7 @@ class Server:
             keypoints=np.asarray(s.c.X_o, np.float64).tolist(),
             tracking=s.cs is not None,
             image_frames=callable(s.image_detector),
-            compiled=[{"object": o, "method": m, **c.traces} for (o, m), c in s.compiled.items()],
+            compiled=[{"object": o, "method": m, **c.traces} for (o, _, m), c in s.compiled.items()],
         )
 
     def _on_configure(self, h, payloads):

@@ -16,7 +16,14 @@ def add_commands(sub) -> None:
         "Loopback by default; any other address needs CURVE keys from `jaxvs keys`.",
     )
     s.add_argument("--bind", default="tcp://127.0.0.1:5555", help="ZeroMQ endpoint")
-    s.add_argument("--object", default="gear", help="built-in part (jaxvs.objects.names())")
+    s.add_argument(
+        "--object",
+        default="gear",
+        help="built-in part (jaxvs.objects.names()) or, with --mesh, yours",
+    )
+    s.add_argument(
+        "--mesh", default=None, help="your part's CAD file (STL/OBJ/PLY; jaxvs.objects.load)"
+    )
     s.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")
     s.add_argument(
         "--desired-pose",
@@ -94,7 +101,14 @@ def cmd_serve(args) -> int:
     try:
         if args.desired_pose is not None:
             fields["T_cdo"] = _read_pose(args.desired_pose)
-        cfg = bridge.parse_configure({"type": "configure", **fields}, bridge.ServoConfig())
+        base = bridge.ServoConfig()
+        if args.mesh is not None:
+            from jaxvs import objects
+
+            mesh = os.path.abspath(args.mesh)
+            objects.load(mesh, name=args.object)  # a clear error now, not at compile time
+            base = bridge.ServoConfig(object=args.object, mesh=mesh)
+        cfg = bridge.parse_configure({"type": "configure", **fields}, base)
     except (OSError, ValueError) as err:  # ProtocolError is a ValueError naming the field
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -315,3 +315,46 @@ def test_curve_server_refuses_a_client_whose_key_is_not_authorised(curve_server)
 def test_generated_secret_keys_are_private(curve_server):
     _, d = curve_server
     assert os.stat(d / "server.key_secret").st_mode & 0o077 == 0
+
+
+# --------------------------------------------------------------------------------------------
+# A user's part (jaxvs serve --object NAME --mesh PATH)
+
+
+@pytest.fixture(scope="module")
+def user_part(tmp_path_factory):
+    import trimesh
+
+    path = tmp_path_factory.mktemp("part") / "block.stl"
+    trimesh.creation.box(extents=(0.05, 0.03, 0.02)).export(path)
+    return str(path)
+
+
+def test_a_users_part_is_served_with_its_own_keypoints(user_part):
+    from jaxvs import objects
+
+    cfg = bridge.ServoConfig(object="block", mesh=user_part)
+    server = bridge.Server(cfg, image_detector=lambda im: None)
+    info = handle(server, {"type": "ping"})
+    want = objects.load(user_part, name="block").keypoints
+    np.testing.assert_allclose(np.asarray(info["keypoints"]), want, atol=1e-6)
+    assert "mesh" not in info["config"]  # server side, not a configure field
+
+
+def test_configure_keeps_the_users_part_and_cannot_set_a_mesh(user_part):
+    cfg = bridge.ServoConfig(object="block", mesh=user_part)
+    assert bridge.parse_configure({"type": "configure", "gain": 0.5}, cfg).mesh == user_part
+    assert bridge.parse_configure({"type": "configure", "object": "block"}, cfg).mesh == user_part
+    assert bridge.parse_configure({"type": "configure", "object": "gear"}, cfg).mesh is None
+    with pytest.raises(bridge.ProtocolError, match="mesh"):
+        bridge.parse_configure({"type": "configure", "mesh": "/etc/passwd"}, cfg)
+    with pytest.raises(bridge.ProtocolError, match="object"):  # unknown without its mesh
+        bridge.parse_configure({"type": "configure", "object": "block"}, bridge.ServoConfig())
+
+
+def test_serve_refuses_an_unreadable_mesh(tmp_path, capsys):
+    bad = tmp_path / "nothing.stl"
+    bad.write_text("not a mesh")
+    rc = cli.main(["serve", "--object", "block", "--mesh", str(bad), "--quiet"])
+    assert rc == 2
+    assert "error" in capsys.readouterr().err

@@ -59,8 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", nargs="+", default=["240x320", "480x640"])
     ap.add_argument("--object", default="gear")
     ap.add_argument("--renders", type=int, default=30)
+    ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     args = ap.parse_args(argv)
-    w = weights.load(args.object)
+    w = weights.load(args.weights or args.object)
     dev = jax.devices()[0]
     print(f"keypoint_net benchmark: {dev.platform} {dev.device_kind}, {os.cpu_count()} CPUs, "
           f"{platform.processor() or platform.machine()}, jax {jax.__version__}, "

@@ -5,12 +5,6 @@ through one library call per matrix; the versions below are written as elementwi
 scalars (unrolled at trace time), which XLA fuses into one vectorised loop over the batch. On the
 2-core reference machine this is about 7x faster for a 6x6 product and 5x for a Cholesky factor
 (see BENCHMARKS.md). All functions accept leading batch dimensions.
-
-Contractions (:func:`matmul`, :func:`matvec`, :func:`dot`, :func:`sum_axis`) are unrolled sums of
-slices rather than ``reduce`` ops: XLA:CPU (jax >= 0.10) hands small reductions to YNNPACK
-library calls, one per reduce, which cost far more than the few multiply-adds they do at these
-sizes; sums of slices stay in XLA's own elementwise loop fusions. The summation order is the
-same sequential order as the reduce's, so the results agree to float rounding.
 """
 
 from __future__ import annotations
@@ -18,40 +12,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def sum_axis(x, axis):
-    """``x.sum(axis)`` for a small static ``axis`` (int or tuple), as an unrolled sum of slices."""
-    axes = (axis,) if isinstance(axis, int) else tuple(axis)
-    axes = sorted((a % x.ndim for a in axes), reverse=True)
-    for a in axes:
-        idx = [slice(None)] * x.ndim
-        total = None
-        for k in range(x.shape[a]):
-            idx[a] = k
-            total = x[tuple(idx)] if total is None else total + x[tuple(idx)]
-        x = total
-    return x
-
-
 def matmul(a, b):
-    """``a @ b`` for small matrices (..., m, n) @ (..., n, p), as an unrolled sum of outer
-    products (fuses under vmap)."""
-    out = a[..., :, 0:1] * b[..., 0:1, :]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k : k + 1] * b[..., k : k + 1, :]
-    return out
+    """``a @ b`` for small matrices, as a broadcast multiply and sum (fuses under vmap)."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 
 
 def matvec(a, x):
     """``a @ x`` for a small matrix ``a`` (..., m, n) and vector ``x`` (..., n)."""
-    out = a[..., :, 0] * x[..., 0:1]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k] * x[..., k : k + 1]
-    return out
-
-
-def dot(x, y):
-    """``sum(x * y, -1)`` for small vectors (..., n)."""
-    return sum_axis(x * y, -1)
+    return (a * x[..., None, :]).sum(-1)
 
 
 def sandwich(a, p):
@@ -105,14 +73,14 @@ def spd_inverse_and_logdet(a):
     """``(inv(a), log det a)`` for SPD ``a`` from one Cholesky factorisation."""
     low = cholesky(a)
     li = tril_inverse(low)
-    logdet = 2.0 * sum_axis(jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)), -1)
+    logdet = 2.0 * jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)).sum(-1)
     return matmul(jnp.swapaxes(li, -1, -2), li), logdet
 
 
 def logdet_spd(a):
     """``log det a`` of an SPD matrix from its Cholesky factor (NaN if not positive definite)."""
     low = cholesky(a)
-    return 2.0 * sum_axis(jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)), -1)
+    return 2.0 * jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)).sum(-1)
 
 
 def inv2(a):

@@ -27,7 +27,6 @@ __all__ = [
     "pbvs_velocity_from_state",
     "velocity_jacobian",
     "velocity_covariance",
-    "velocity_and_covariance",
     "entropy",
     "entropy_scale",
     "smooth_entropy_scale",
@@ -45,15 +44,9 @@ def pbvs_velocity(T_co, T_cdo, gain):
     """
     T_co = as_float(T_co, "T_co", (4, 4))
     T_cdo = as_float(T_cdo, "T_cdo", (4, 4))
-    return _pbvs_velocity_rt(*se3.to_rt(T_co), *se3.to_rt(T_cdo), gain)
-
-
-def _pbvs_velocity_rt(C_co, t_co, C_cdo, t_cdo, gain):
-    """:func:`pbvs_velocity` on rotations and translations (no 4x4 products)."""
-    C_oc = jnp.swapaxes(C_co, -1, -2)
-    C = la.matmul(C_cdo, C_oc)  # C_cdc
-    t = la.matvec(C_cdo, -la.matvec(C_oc, t_co)) + t_cdo  # t_cdc
-    return -gain * jnp.concatenate([la.matvec(jnp.swapaxes(C, -1, -2), t), so3.log(C)])
+    T_cdc = T_cdo @ se3.inverse(T_co)
+    C, t = se3.to_rt(T_cdc)
+    return -gain * jnp.concatenate([C.T @ t, so3.log(C)])
 
 
 def _velocity_of_error(state: ekf.EKFState, T_cdo, gain):
@@ -71,23 +64,8 @@ def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
 
 def velocity_jacobian(state: ekf.EKFState, T_cdo, gain):
     """``J = d v_c / d dx`` (6, 6) at the estimate, by ``jax.jacfwd`` through the injection."""
-    return _velocity_and_jacobian(state, T_cdo, gain)[0]
-
-
-def _velocity_and_jacobian(state: ekf.EKFState, T_cdo, gain):
-    """``(J, v_c)``: one ``jax.jacfwd`` pass gives the Jacobian and, as its primal, the velocity
-    at the estimate (the injection of ``dx = 0`` is exact, so ``v_c`` equals
-    :func:`pbvs_velocity_from_state`)."""
     zero = jnp.zeros((6,), state.t.dtype)
-    f = _velocity_of_error(state, T_cdo, gain)
-    return jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
-
-
-def velocity_and_covariance(state: ekf.EKFState, T_cdo, gain):
-    """``(v_c, Sigma_v)``: :func:`pbvs_velocity_from_state` and :func:`velocity_covariance` from
-    one ``jax.jacfwd`` pass (the velocity is its primal output, not computed a second time)."""
-    J, v = _velocity_and_jacobian(state, T_cdo, gain)
-    return v, la.sandwich(J, state.P)
+    return jax.jacfwd(_velocity_of_error(state, T_cdo, gain))(zero)
 
 
 def velocity_covariance(state: ekf.EKFState, T_cdo, gain):

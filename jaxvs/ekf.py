@@ -136,7 +136,7 @@ def pose(state: EKFState):
 
 def retract(t, C, dx):
     """Inject an error state ``dx`` (6,): ``(t + dx[:3], exp(dx[3:]^) C)``."""
-    return t + dx[:3], la.matmul(so3.exp(dx[3:]), C)
+    return t + dx[:3], so3.exp(dx[3:]) @ C
 
 
 def error(T_true, state: EKFState):
@@ -160,7 +160,7 @@ def motion_model(t, C, v_c, dt, noise=None):
     if noise is not None:
         v_c = v_c + noise
     R = so3.exp(-v_c[3:] * dt)
-    return la.matvec(R, t) - v_c[:3] * dt, la.matmul(R, C)
+    return R @ t - v_c[:3] * dt, R @ C
 
 
 def transition_jacobians(t, C, v_c, dt, propagation: Propagation = "consistent"):
@@ -179,7 +179,7 @@ def transition_jacobians(t, C, v_c, dt, propagation: Propagation = "consistent")
     if propagation == "consistent":
         F = jnp.block([[R, Z], [Z, R]])
         Jl = so3.left_jacobian(wdt)
-        G = jnp.block([[-dt * eye, dt * la.matmul(so3.hat(la.matvec(R, t)), Jl)], [Z, -dt * Jl]])
+        G = jnp.block([[-dt * eye, dt * so3.hat(R @ t) @ Jl], [Z, -dt * Jl]])
     else:
         F = jnp.block([[R, Z], [Z, so3.right_jacobian_inv(so3.log(R @ C))]])
         G = jnp.eye(6, dtype=dtype)
@@ -343,7 +343,7 @@ def update(
     A, b = normal_equations(H, eps)
     P_post = posterior(A)
     dx = la.matvec(P_post, b)
-    nis = jnp.sum(_quad(W, eps)) - la.dot(b, dx)
+    nis = jnp.sum(_quad(W, eps)) - b @ dx
     t_new, C_new = retract(state.t, state.C, dx)
 
     if iterations > 1:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxvs import _linalg as la
 from jaxvs import so3
 from jaxvs._checks import as_float
 
@@ -41,7 +40,7 @@ def exp(xi):
     """Exponential map se(3) -> SE(3): ``xi = [rho, phi]`` (..., 6) -> ``T`` (..., 4, 4)."""
     xi = as_float(xi, "xi", (6,), batch=True)
     rho, phi = xi[..., :3], xi[..., 3:]
-    t = la.matvec(so3.left_jacobian(phi), rho)
+    t = (so3.left_jacobian(phi) * rho[..., None, :]).sum(-1)
     return from_rt(so3.exp(phi), t)
 
 
@@ -49,7 +48,7 @@ def log(T):
     """Logarithm SE(3) -> se(3): ``T`` (..., 4, 4) -> ``xi = [rho, phi]`` (..., 6), ``|phi| <= pi``."""
     C, t = to_rt(T)
     phi = so3.log(C)
-    rho = la.matvec(so3.left_jacobian_inv(phi), t)
+    rho = (so3.left_jacobian_inv(phi) * t[..., None, :]).sum(-1)
     return jnp.concatenate([rho, phi], axis=-1)
 
 
@@ -57,7 +56,7 @@ def inverse(T):
     """``T^-1 = [[C^T, -C^T t], [0, 1]]`` (..., 4, 4), without a general matrix inverse."""
     C, t = to_rt(T)
     Ct = jnp.swapaxes(C, -1, -2)
-    return from_rt(Ct, -la.matvec(Ct, t))
+    return from_rt(Ct, -(Ct * t[..., None, :]).sum(-1))
 
 
 def compose(T_ab, T_bc):
@@ -71,13 +70,13 @@ def transform(T, p):
     """Apply ``T`` (..., 4, 4) to points ``p`` (..., 3): ``C p + t``."""
     C, t = to_rt(T)
     p = as_float(p, "p", (3,), batch=True)
-    return la.matvec(C, p) + t
+    return (C * p[..., None, :]).sum(-1) + t
 
 
 def adjoint(T):
     """Adjoint ``Ad(T) = [[C, t^ C], [0, C]]`` (..., 6, 6) for twists ordered ``[rho, phi]``."""
     C, t = to_rt(T)
-    tC = la.matmul(so3.hat(t), C)
+    tC = so3.hat(t) @ C
     zero = jnp.zeros_like(C)
     top = jnp.concatenate([C, tC], axis=-1)
     bottom = jnp.concatenate([zero, C], axis=-1)

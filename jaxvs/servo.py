@@ -27,7 +27,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
@@ -104,7 +103,8 @@ def _no_slowdown(v, h):
 
 def _velocity_and_covariance(t, C, P, T_cdo, gain):
     state = ekf.EKFState(t=t, C=C, P=P)
-    v, Sigma = control.velocity_and_covariance(state, T_cdo, gain)
+    v = control.pbvs_velocity_from_state(state, T_cdo, gain)
+    Sigma = control.velocity_covariance(state, T_cdo, gain)
     return v, Sigma, control.entropy(Sigma)
 
 
@@ -446,7 +446,7 @@ def episode(
             entropy=ex.entropy,
             scale=ex.scale,
             est_te=jnp.linalg.norm(t_est - t_true),
-            est_re=so3.angle(la.matmul(C_est, jnp.swapaxes(C_true, -1, -2))),
+            est_re=jnp.linalg.norm(so3.log(C_est @ C_true.T)),
             n_used=ex.n_used,
             ok=ex.ok,
             active=~done,

@@ -22,7 +22,6 @@ import math
 
 import jax.numpy as jnp
 
-from jaxvs import _linalg as la
 from jaxvs._checks import as_float
 
 __all__ = [
@@ -34,7 +33,6 @@ __all__ = [
     "left_jacobian_inv",
     "right_jacobian",
     "right_jacobian_inv",
-    "angle",
 ]
 
 
@@ -49,7 +47,7 @@ def _small_angle(dtype) -> float:
 
 def _angle_terms(phi):
     """``(t2, small, t)`` with ``t`` safe to differentiate (1 where the series are used)."""
-    t2 = la.dot(phi, phi)
+    t2 = jnp.sum(phi * phi, axis=-1)
     small = t2 < _small_angle(phi.dtype) ** 2
     t = jnp.sqrt(jnp.where(small, jnp.ones_like(t2), t2))
     return t2, small, t
@@ -128,7 +126,7 @@ def _eye_like(phi):
 def _poly(phi, c1, c2):
     """``I + c1 phi^ + c2 phi^2`` with scalar coefficients (...,)."""
     W = hat(phi)
-    W2 = la.matmul(W, W)
+    W2 = W @ W
     return _eye_like(phi) + c1[..., None, None] * W + c2[..., None, None] * W2
 
 
@@ -202,22 +200,6 @@ def _quaternion(C):
     return jnp.where(q[..., :1] < 0, -q, q)
 
 
-def angle(C):
-    """Rotation angle ``|log(C)|`` in ``[0, pi]`` (...,) of a rotation matrix (..., 3, 3).
-
-    ``atan2(|vee(C - C^T)| / 2, (tr C - 1) / 2)``: the sine from the skew part, the cosine from
-    the trace, so it is accurate at 0 (no ``arccos`` of a number near 1) and at pi (no ``arcsin``
-    near 1), and much cheaper than :func:`log`'s quaternion branches.
-    """
-    C = as_float(C, "C", (3, 3), batch=True)
-    s = vee(C)  # sin(theta) u for a rotation
-    c = 0.5 * (C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2] - 1.0)
-    s2 = la.dot(s, s)
-    pos = s2 > 0
-    sin = jnp.where(pos, jnp.sqrt(jnp.where(pos, s2, jnp.ones_like(s2))), 0.0)  # finite gradient
-    return jnp.arctan2(sin, c)
-
-
 def log(C):
     """Axis-angle vector ``theta u = log(C)^vee`` (..., 3) of a rotation matrix (..., 3, 3).
 
@@ -227,7 +209,7 @@ def log(C):
     C = as_float(C, "C", (3, 3), batch=True)
     q = _quaternion(C)
     w, v = q[..., 0], q[..., 1:]
-    n2 = la.dot(v, v)
+    n2 = jnp.sum(v * v, axis=-1)
     small = n2 < 1e-6
     n = jnp.sqrt(jnp.where(small, jnp.ones_like(n2), n2))
     exact = 2.0 * jnp.arctan2(n, w) / n

@@ -1047,7 +1047,9 @@ class Server:
             keypoints=np.asarray(s.c.X_o, np.float64).tolist(),
             tracking=s.cs is not None,
             image_frames=callable(s.image_detector),
-            compiled=[{"object": o, "method": m, **c.traces} for (o, _, m), c in s.compiled.items()],
+            compiled=[
+                {"object": o, "method": m, **c.traces} for (o, _, m), c in s.compiled.items()
+            ],
         )
 
     def _on_configure(self, h, payloads):

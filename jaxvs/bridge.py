@@ -579,6 +579,18 @@ def _params(cfg: ServoConfig) -> dict:
     )
 
 
+def _cpu_compiler_options() -> dict | None:
+    """XLA options for the server's two programs on the CPU: no YNNPACK fusions. On jax 0.10
+    XLA:CPU hands every small f32 reduction to a YNNPACK library call; for a per-frame step of
+    6x6 matrices the calls cost more than the arithmetic (BENCHMARKS.md, "Episodes" and
+    "Bridge"). Other backends: no options."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return None
+    return {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 # Prior standard deviations (m, rad) of the EKF when it starts from a reset's guess T_co.
 _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 
@@ -651,9 +663,9 @@ class _Compiled:
             )
             return cs, out
 
-        self._init = jax.jit(init)
+        self._init = jax.jit(init, compiler_options=_cpu_compiler_options())
         self._device_put = jax.device_put
-        self._step = jax.jit(step)
+        self._step = jax.jit(step, compiler_options=_cpu_compiler_options())
         self._zero6 = jnp.zeros((6,), jnp.float32)
 
     def put(self, params: dict) -> dict:

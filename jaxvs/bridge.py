@@ -449,9 +449,8 @@ def _parse_keypoints(x, n: int, cfg: ServoConfig, fast: bool = False):
 def _parse_covariances(
     x, mask: np.ndarray, n: int, cfg: ServoConfig, fast: bool = False
 ) -> np.ndarray:
-    Q = np.broadcast_to(np.eye(2) * cfg.sigma_px**2, (n, 2, 2)).copy()
     if x is None:
-        return Q
+        return np.broadcast_to(np.eye(2) * cfg.sigma_px**2, (n, 2, 2)).copy()
     if not isinstance(x, list):
         raise ProtocolError("covariances", f"must be a list of {n} 2x2 matrices, got {_kind(x)}")
     if len(x) != n:
@@ -460,14 +459,16 @@ def _parse_covariances(
     if a is not None:  # fast path: the checks below, vectorised
         d00, d11, d01, d10 = a[:, 0, 0], a[:, 1, 1], a[:, 0, 1], a[:, 1, 0]
         scale = np.maximum(np.maximum(np.abs(d00), np.abs(d11)), 1e-12)
-        if (
-            (np.abs(d01 - d10) <= 1e-6 * scale).all()
-            and (d00 * d11 - d01 * d10 > 0).all()
-            and (d00 >= 1e-6).all()
-            and (d11 >= 1e-6).all()
-            and (np.maximum(d00, d11) <= 1e8).all()
-        ):
+        ok = (
+            (np.abs(d01 - d10) <= 1e-6 * scale)
+            & (d00 * d11 - d01 * d10 > 0)
+            & (d00 >= 1e-6)
+            & (d11 >= 1e-6)
+            & (np.maximum(d00, d11) <= 1e8)
+        )
+        if ok.all():
             return a
+    Q = np.broadcast_to(np.eye(2) * cfg.sigma_px**2, (n, 2, 2)).copy()
     for i, c in enumerate(x):
         f = f"covariances[{i}]"
         if c is None:

@@ -285,6 +285,12 @@ def check_vmap(trials, X_o, K, dtype):
 # --------------------------------------------------------------------------- report
 
 
+def _main_module() -> str:
+    """The benchmark actually run (``benchmarks.bench_episode`` imports this module's helpers)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return spec.name if spec is not None else "benchmarks.bench_step"
+
+
 def machine():
     model = "unknown"
     try:
@@ -311,7 +317,7 @@ def machine():
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", "(unset)"),
         "load average (1, 5, 15 min)": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
         "command": " ".join(
-            [os.path.basename(sys.executable), "-m", "benchmarks.bench_step", *sys.argv[1:]]
+            [os.path.basename(sys.executable), "-m", _main_module(), *sys.argv[1:]]
         ),
     }
 

@@ -193,3 +193,17 @@ def test_cli_evaluate_with_the_network_detector(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["detector"] == "network"
     assert set(summary["results"]["adverse"]) == {"ekf"}
+
+
+def test_a_process_pool_renders_the_same_images_as_this_process():
+    sc = [_scenario(False), _scenario(True, 4)]
+    params = [_params(s, seed=i) for i, s in enumerate(sc)]
+    T = np.stack([np.asarray(s.T_co, np.float64) for s in sc])
+    frames = np.array([0, 7])
+    try:
+        here = closed_loop.render_batch("gear", CFG, T, frames, params, workers=1)
+        pool = closed_loop.render_batch("gear", CFG, T, frames, params, workers=2)
+    finally:
+        closed_loop.close_pools()
+    assert here.shape == (2, 64, 80, 3)
+    np.testing.assert_array_equal(here, pool)

@@ -390,11 +390,25 @@ def _figure(summary, path):
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     p.add_argument("--detector", choices=["synthetic", "network"], default="synthetic")
+    p.add_argument(
+        "--v-tol-lin",
+        type=float,
+        default=None,
+        help="the servo's stop tolerance on the averaged linear speed, m/s, before the grasp "
+        "(default: Table I's, jaxvs.metrics.V_TOL_LIN)",
+    )
     args = p.parse_args(argv)
     if args.detector == "network":
-        print("error: --detector network needs keypoint_net weights (issue 5)", file=sys.stderr)
+        print(
+            "error: --detector network: the grasping table waits for usable keypoint_net "
+            "weights (issue 5); the rendered loop itself runs in "
+            "`python -m experiments.table1_synthetic --detector network`",
+            file=sys.stderr,
+        )
         return 2
     sizes, timer = c.start(args)
+    if args.v_tol_lin is not None:
+        sizes.cfg = dataclasses.replace(sizes.cfg, v_tol_lin=float(args.v_tol_lin))
     counts = dict(QUICK_TRIALS) if args.quick else dict(PAPER_TABLE2["trials"])
     names = list(counts)
     grasp_plans = plans(names)
@@ -476,6 +490,8 @@ def main(argv=None) -> int:
             steps=sizes.cfg.steps,
             dt=sizes.cfg.dt,
             chunk=sizes.chunk,
+            stop_v_tol_lin_m_s=sizes.cfg.v_tol_lin,
+            stop_v_tol_ang_rad_s=sizes.cfg.v_tol_ang,
         ),
         trial_config=dataclasses.asdict(trial_cfg),
         in_view_fraction=float(np.mean(in_view)),

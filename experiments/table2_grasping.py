@@ -389,7 +389,6 @@ def _figure(summary, path):
 
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
-    p.add_argument("--detector", choices=["synthetic", "network"], default="synthetic")
     p.add_argument(
         "--v-tol-lin",
         type=float,
@@ -398,14 +397,6 @@ def main(argv=None) -> int:
         "(default: Table I's, jaxvs.metrics.V_TOL_LIN)",
     )
     args = p.parse_args(argv)
-    if args.detector == "network":
-        print(
-            "error: --detector network: the grasping table waits for usable keypoint_net "
-            "weights (issue 5); the rendered loop itself runs in "
-            "`python -m experiments.table1_synthetic --detector network`",
-            file=sys.stderr,
-        )
-        return 2
     sizes, timer = c.start(args)
     if args.v_tol_lin is not None:
         sizes.cfg = dataclasses.replace(sizes.cfg, v_tol_lin=float(args.v_tol_lin))

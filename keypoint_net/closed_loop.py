@@ -187,6 +187,18 @@ class NetworkDetector:
     height: int = 480
 
     def __call__(self, batch, K, args) -> detector.Detector:
+        """Raises ``ValueError`` when a concrete ``K`` is not the controller camera the keypoints
+        are reported in (:func:`controller_K` of the render's; a traced ``K`` is not checked)."""
+        if not isinstance(K, jax.core.Tracer):
+            want = controller_K(
+                render.camera_matrix(self.render_cfg), self.width / self.render_cfg.width
+            )
+            if not np.allclose(np.asarray(K, np.float64), want, rtol=1e-5):
+                raise ValueError(
+                    f"K must be the controller camera the network's keypoints are reported in, "
+                    f"{want.tolist()} (closed_loop.detectors returns it), got "
+                    f"{np.asarray(K).tolist()}"
+                )
         params, cov_scale = args
         return network_detector(
             self.name, params, cov_scale, self.model_cfg, self.vote_cfg, self.render_cfg,

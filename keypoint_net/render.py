@@ -31,7 +31,7 @@ import numpy as np
 
 from jaxvs import objects
 
-__all__ = ["RenderConfig", "Sample", "Renderer", "camera_matrix", "sample_pose"]
+__all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix", "sample_pose"]
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -229,7 +229,33 @@ def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return (c0 * (1 - t[..., None]) + c1 * t[..., None]).astype(np.float32)
 
 
-class Renderer:
+class MocapCamera:
+    """What every scene renderer here shares: an offscreen OpenGL context ``self.gl`` (freed by
+    :meth:`close` or a ``with`` block) and a camera on the mocap body ``self.cam_mocap`` of
+    ``self.d``, placed by :meth:`_set_camera` at an OpenCV-axes pose ``T_co``."""
+
+    gl = None
+
+    def close(self) -> None:
+        """Free the OpenGL context."""
+        if self.gl is not None:
+            self.gl.close()
+            self.gl = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _set_camera(self, T_co: np.ndarray) -> None:
+        T_wc = np.linalg.inv(np.asarray(T_co, np.float64))
+        R_mj = T_wc[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z, y up
+        self.d.mocap_pos[self.cam_mocap] = T_wc[:3, 3]
+        self.d.mocap_quat[self.cam_mocap] = _mat_to_quat(R_mj)
+
+
+class Renderer(MocapCamera):
     """Renders randomised samples of one part; holds a MuJoCo model and an offscreen context.
 
     ``Renderer(model, cfg).sample(seed, index)`` is deterministic: the same ``(seed, index)``
@@ -269,18 +295,6 @@ class Renderer:
         self.cam_id = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_CAMERA, "kp_cam")
         self._mesh_pts = np.asarray(self.model.mesh.vertices, np.float64)
 
-    def close(self) -> None:
-        """Free the OpenGL context."""
-        if getattr(self, "gl", None) is not None:
-            self.gl.close()
-            self.gl = None
-
-    def __enter__(self) -> Renderer:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     # -- scene randomisation -------------------------------------------------------------
 
     def _hide_all(self) -> None:
@@ -291,12 +305,6 @@ class Renderer:
         q = rng.normal(size=4)
         self.d.mocap_pos[mocap] = pos
         self.d.mocap_quat[mocap] = q / np.linalg.norm(q)
-
-    def _set_camera(self, T_co: np.ndarray) -> None:
-        T_wc = np.linalg.inv(T_co)
-        R_mj = T_wc[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z, y up
-        self.d.mocap_pos[self.cam_mocap] = T_wc[:3, 3]
-        self.d.mocap_quat[self.cam_mocap] = _mat_to_quat(R_mj)
 
     def _randomise_look(self, rng: np.random.Generator) -> None:
         m, aug = self.m, self.cfg.augment

@@ -108,7 +108,7 @@ def _scene_xml(model: objects.ObjectModel, cfg: render.RenderConfig) -> str:
     )
 
 
-class ServoScene:
+class ServoScene(render.MocapCamera):
     """Renders a part's servo scenes; holds a MuJoCo model and an offscreen context.
 
     ``ServoScene(part, cfg).render(T_co, frame, params)`` -> (H, W, 3) uint8, deterministic in
@@ -142,25 +142,7 @@ class ServoScene:
         self.cam_id = name(mujoco.mjtObj.mjOBJ_CAMERA, "sv_cam")
         self._bottom = {}  # distractor part -> z offset standing it on the table
 
-    def close(self) -> None:
-        """Free the OpenGL context."""
-        if getattr(self, "gl", None) is not None:
-            self.gl.close()
-            self.gl = None
-
-    def __enter__(self) -> ServoScene:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     # -- the trial's scene at a frame --------------------------------------------------------
-
-    def _set_camera(self, T_co: np.ndarray) -> None:
-        T_wc = np.linalg.inv(T_co)
-        R_mj = T_wc[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z, y up
-        self.d.mocap_pos[self.cam_mocap] = T_wc[:3, 3]
-        self.d.mocap_quat[self.cam_mocap] = render._mat_to_quat(R_mj)
 
     def _look(self, rng: np.random.Generator, adverse: bool) -> dict:
         """Per-trial appearance; returns the lights' base parameters."""
@@ -264,7 +246,7 @@ class ServoScene:
         self._set_lights(dirs, gains)
 
     def _draw(self, T_co, frame: int, params: SceneParams, segmentation: bool) -> np.ndarray:
-        self._set_camera(np.asarray(T_co, np.float64))
+        self._set_camera(T_co)
         self._place_scene(int(frame), params)
         self._mj.mj_forward(self.m, self.d)
         if segmentation:

@@ -207,3 +207,9 @@ def test_a_process_pool_renders_the_same_images_as_this_process():
         closed_loop.close_pools()
     assert here.shape == (2, 64, 80, 3)
     np.testing.assert_array_equal(here, pool)
+
+
+def test_network_detector_refuses_a_camera_its_keypoints_are_not_in(gear_detector):
+    (factory, args), K = gear_detector
+    with pytest.raises(ValueError, match="K must be the controller camera"):
+        factory(None, jnp.asarray(evaluation.D435_K, jnp.float32) * 1.1, args)

@@ -126,11 +126,6 @@ def test_table2_per_trial_outcomes_follow_the_recorded_rule(table2):
                 assert not pt["converged"][i] or min(margins) <= eps
 
 
-def test_table2_network_detector_is_refused_until_issue_5(capsys):
-    assert t2.main(["--detector", "network", "--quick"]) == 2
-    assert "usable keypoint_net weights (issue 5)" in capsys.readouterr().err
-
-
 # The grasp planner
 
 

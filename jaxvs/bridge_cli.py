@@ -9,6 +9,8 @@ import sys
 
 def add_commands(sub) -> None:
     """Register ``serve`` and ``keys`` on an argparse subparsers object."""
+    from jaxvs.cli import add_part_arguments
+
     s = sub.add_parser(
         "serve",
         help="the servo server a robot talks to over ZeroMQ (see PROTOCOL.md)",
@@ -24,6 +26,7 @@ def add_commands(sub) -> None:
     s.add_argument(
         "--mesh", default=None, help="your part's CAD file (STL/OBJ/PLY; jaxvs.objects.load)"
     )
+    add_part_arguments(s)  # --units, --keypoints, --symmetric: as in train-keypoints
     s.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")
     s.add_argument(
         "--desired-pose",
@@ -71,7 +74,7 @@ def cmd_serve(args) -> int:
     import logging
 
     from jaxvs import bridge
-    from jaxvs.cli import enable_compilation_cache
+    from jaxvs.cli import enable_compilation_cache, part_from_args
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
     if (args.curve_secret is None) != (args.curve_clients is None):
@@ -102,12 +105,11 @@ def cmd_serve(args) -> int:
         if args.desired_pose is not None:
             fields["T_cdo"] = _read_pose(args.desired_pose)
         base = bridge.ServoConfig()
-        if args.mesh is not None:
-            from jaxvs import objects
-
-            mesh = os.path.abspath(args.mesh)
-            objects.load(mesh, name=args.object)  # a clear error now, not at compile time
-            base = bridge.ServoConfig(object=args.object, mesh=mesh)
+        part = part_from_args(args)
+        if part is not None:
+            part = part.resolved()  # an absolute path: the server may change directory
+            part.load(args.object)  # a clear error now, not at compile time
+            base = bridge.ServoConfig(object=args.object, mesh=part)
         cfg = bridge.parse_configure({"type": "configure", **fields}, base)
     except (OSError, ValueError) as err:  # ProtocolError is a ValueError naming the field
         print(f"error: {err}", file=sys.stderr)

@@ -23,6 +23,63 @@ def enable_compilation_cache() -> None:
         pass
 
 
+# jaxvs.objects.UserPart's options -> (argparse dest, flag) of add_part_arguments
+_PART_FLAGS = {
+    "units": ("units", "--units"),
+    "n_keypoints": ("keypoints", "--keypoints"),
+    "symmetric": ("symmetric", "--symmetric"),
+}
+
+
+def add_part_arguments(parser) -> None:
+    """``--units``, ``--keypoints`` and ``--symmetric``: how ``--mesh`` is loaded
+    (:func:`jaxvs.objects.load`); read back by :func:`part_from_args`."""
+    parser.add_argument(
+        "--units",
+        choices=("auto", "m", "mm"),
+        default=None,
+        help="with --mesh: the file's length unit (default auto: more than 1 unit across is mm)",
+    )
+    parser.add_argument(
+        "--keypoints",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --mesh: N surface keypoints by FPS, plus the centre (default 8)",
+    )
+    parser.add_argument(
+        "--symmetric",
+        action="store_true",
+        help="with --mesh: the part has a pose-ambiguous symmetry (scored by ADD-S)",
+    )
+
+
+def part_from_args(args):
+    """The :class:`jaxvs.objects.UserPart` of ``--mesh`` with the options of
+    :func:`add_part_arguments`, or None without ``--mesh``.
+
+    Raises:
+      ValueError: an option given without ``--mesh`` (a built-in part's keypoints are fixed), or
+        ``--keypoints`` below 1.
+    """
+    values = {k: getattr(args, dest) for k, (dest, _) in _PART_FLAGS.items()}
+    given = {k: v for k, v in values.items() if v is not None and v is not False}
+    if getattr(args, "mesh", None) is None:
+        if given:
+            flags = " and ".join(_PART_FLAGS[k][1] for k in given)
+            verb = "applies" if len(given) == 1 else "apply"
+            raise ValueError(
+                f"{flags} {verb} only to your own part: give its CAD file with --mesh PATH (a "
+                "built-in part's units and keypoints are fixed)"
+            )
+        return None
+    if given.get("n_keypoints", 1) < 1:
+        raise ValueError(f"--keypoints must be >= 1, got {args.keypoints}")
+    from jaxvs import objects
+
+    return objects.UserPart(args.mesh, **given)
+
+
 def demo_keypoints():
     """Nine keypoints (N, 3), m, of an asymmetric 6 x 4 x 3 cm L-shaped part (8 corners-ish + centre).
 

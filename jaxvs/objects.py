@@ -29,6 +29,10 @@ come from a low-discrepancy sequence (area-stratified triangle choice, R2 sequen
 triangle), not from a random generator, so keypoints are the same on every run and platform for
 the same mesh. ``diameter`` is the largest distance between two vertices (BOP, LINEMOD).
 
+A user's part travels as a :class:`UserPart`: its file and the :func:`load` options (units,
+keypoint count, symmetry), frozen and hashable, so it can key caches and be stored as JSON
+(:meth:`UserPart.to_json`, :func:`user_part`) next to whatever was made from it.
+
 For MuJoCo, :meth:`ObjectModel.mjcf_asset` writes the mesh inline (``<mesh vertex=... face=...>``,
 no file needed) or refers to a file from :meth:`ObjectModel.write_mesh`;
 :meth:`ObjectModel.mjcf_body` writes a body with the mesh geom, and :meth:`ObjectModel.mjcf_model`
@@ -40,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -50,7 +55,7 @@ import trimesh
 
 from jaxvs._checks import choice
 
-__all__ = ["ObjectModel", "get", "load", "names"]
+__all__ = ["ObjectModel", "UserPart", "get", "load", "names", "user_part"]
 
 _NAMES = ("zigzag", "pipe", "gear", "cat", "connector")
 _FORMATS = (".stl", ".obj", ".ply")
@@ -138,6 +143,73 @@ class ObjectModel:
             f"<mujoco model={quoteattr(self.name)}><asset>{self.mjcf_asset()}</asset>"
             f"<worldbody>{self.mjcf_body(**body_kwargs)}</worldbody></mujoco>"
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class UserPart:
+    """A user's CAD part as :func:`load` reads it: the file and the load options.
+
+    Frozen and hashable (a cache key); :meth:`to_json` / :func:`user_part` store and restore it.
+    The part's name is not part of it (the same file may be served under any name).
+
+    Attributes:
+      path: mesh file (STL, OBJ or PLY), as a string.
+      units: ``"auto"``, ``"m"`` or ``"mm"`` (:func:`load`).
+      n_keypoints: number ``N`` of FPS keypoints (the bounding-box centre is added).
+      symmetric: the part has a pose-ambiguous symmetry (ADD-S instead of ADD).
+
+    Raises:
+      ValueError: an unknown ``units``, ``n_keypoints`` not an int >= 1, ``symmetric`` not a bool.
+    """
+
+    path: str
+    units: str = "auto"
+    n_keypoints: int = 8
+    symmetric: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", os.fspath(self.path))
+        choice(self.units, "units", _UNITS)
+        n = self.n_keypoints
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"n_keypoints must be an int >= 1, got {n!r}")
+        object.__setattr__(self, "n_keypoints", int(n))
+        if not isinstance(self.symmetric, bool | np.bool_):
+            raise ValueError(f"symmetric must be a bool, got {self.symmetric!r}")
+        object.__setattr__(self, "symmetric", bool(self.symmetric))
+
+    def load(self, name: str | None = None) -> ObjectModel:
+        """The part as an :class:`ObjectModel` (:func:`load` with these options)."""
+        return load(self.path, name, self.units, self.n_keypoints, self.symmetric)
+
+    def resolved(self) -> UserPart:
+        """The same part with an absolute, symlink-free path (one part, however it was named)."""
+        return dataclasses.replace(self, path=str(Path(self.path).resolve()))
+
+    def options(self) -> dict:
+        """The load options: ``{"units", "n_keypoints", "symmetric"}``."""
+        return {"units": self.units, "n_keypoints": self.n_keypoints, "symmetric": self.symmetric}
+
+    def to_json(self) -> dict:
+        """``{"path", "units", "n_keypoints", "symmetric"}``; :func:`user_part` reads it back."""
+        return {"path": self.path, **self.options()}
+
+
+def user_part(mesh) -> UserPart | None:
+    """``mesh`` as a :class:`UserPart`: None stays None (a built-in part); a path (str or
+    ``os.PathLike``) is that file with the default options; a :class:`UserPart` is returned as is;
+    a dict is :meth:`UserPart.to_json`'s output.
+
+    Raises:
+      TypeError: anything else. ValueError: bad options (:class:`UserPart`).
+    """
+    if mesh is None or isinstance(mesh, UserPart):
+        return mesh
+    if isinstance(mesh, str | os.PathLike):
+        return UserPart(os.fspath(mesh))
+    if isinstance(mesh, dict):
+        return UserPart(**mesh)
+    raise TypeError(f"mesh must be a path, a UserPart or None, got {type(mesh).__name__}")
 
 
 def names() -> tuple[str, ...]:

@@ -16,13 +16,17 @@ Uses jaxvs only through its public modules (objects, pnp, metrics).
 """
 
 
-def load_detector(object_name: str, weights=None, seed: int = 0):
+def load_detector(object_name: str, weights=None, seed: int = 0, mesh=None):
     """A jitted per-frame detector from shipped or given weights (what ``jaxvs serve`` calls).
 
     Args:
       object_name: a part with shipped weights (``keypoint_net/weights/NAME.npz``).
       weights: optional path of a weights file instead.
       seed: base of the voting's PRNG keys; frame ``i`` uses ``fold_in(seed, i)``.
+      mesh: for a user's part, its CAD file or :class:`jaxvs.objects.UserPart` (file and load
+        options), as the caller servoes on it. The weights must detect that part's keypoints
+        (:func:`keypoint_net.weights.check_keypoints`); a built-in ``object_name`` is checked
+        the same way against its keypoints.
 
     Returns:
       ``detect(image) -> (z (N, 2) px, Q (N, 2, 2) px^2, mask (N,) bool)`` for an ``image``
@@ -34,16 +38,25 @@ def load_detector(object_name: str, weights=None, seed: int = 0):
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: no weights for ``object_name``/``weights``.
+      ValueError: the weights were trained for other keypoints than the part's (another keypoint
+        count, units or mesh).
     """
     import itertools
 
     import jax
     import numpy as np
 
-    from keypoint_net import voting
+    from jaxvs import objects
+    from keypoint_net import data, voting
     from keypoint_net import weights as _weights
 
     w = _weights.load(weights if weights is not None else object_name)
+    part = objects.user_part(mesh)
+    if part is not None:
+        obj = data.part(object_name, part)
+        _weights.check_keypoints(w, obj.keypoints, f"part {object_name!r} ({part})")
+    elif str(object_name).lower() in objects.names():
+        _weights.check_keypoints(w, objects.get(object_name).keypoints, f"part {object_name!r}")
     H, W = w.image_size
     base = jax.random.PRNGKey(seed)
     # Compiled here, ahead of time: a robot's first image frame must not wait for XLA.

@@ -17,9 +17,18 @@ def _objects():
 
 
 def _check_part(args, parser_name: str) -> None:
-    """A built-in part, or a user's part with --mesh; a user's weights default to ./NAME.npz."""
+    """A built-in part, or a user's part with --mesh (``args.part``: its
+    :class:`jaxvs.objects.UserPart`, with --units/--keypoints/--symmetric); a user's weights
+    default to ./NAME.npz."""
     builtin = args.object in _objects()
     mesh = getattr(args, "mesh", None)
+    if hasattr(args, "units"):
+        from jaxvs.cli import part_from_args
+
+        try:
+            args.part = part_from_args(args)
+        except ValueError as err:
+            raise SystemExit(f"error: {err}") from None
     if not builtin and mesh is None and parser_name != "eval":
         raise SystemExit(
             f"error: --object {args.object!r} is not a built-in part {list(_objects())}; "
@@ -36,7 +45,7 @@ def cmd_render(args) -> int:
     cfg = render.RenderConfig(height=args.height, width=args.width)
     occ = {"mix": None, "on": True, "off": False}[args.occlude]
     data.generate(args.out, args.object, args.count, args.seed, cfg, shard_size=args.shard_size,
-                  workers=args.workers, occlude=occ, mesh=args.mesh)  # fmt: skip
+                  workers=args.workers, occlude=occ, mesh=args.part)  # fmt: skip
     print(f"dataset of {args.count} renders of {args.object} in {args.out}")
     return 0
 
@@ -51,7 +60,7 @@ def cmd_train(args) -> int:
     path = pipeline.train_object(
         args.object, steps=args.steps, count=args.count, seed=args.seed, data_dir=args.data,
         out=args.out, weights_path=args.weights, train_cfg=tc, workers=args.workers,
-        mesh=args.mesh, calib_count=args.calib_count,
+        mesh=args.part, calib_count=args.calib_count,
         model_cfg=pipeline.ModelConfig(dtype=args.dtype),
     )  # fmt: skip
     print(f"weights written to {path}")
@@ -87,12 +96,15 @@ def cmd_eval(args) -> int:
 
 def add_commands(sub) -> None:
     """Register the keypoint commands on an argparse subparsers object."""
+    from jaxvs.cli import add_part_arguments
+
     names = _objects()
     part = f"a built-in part ({', '.join(names)}) or, with --mesh, your part's name"
     mesh = "your part's CAD file (STL, OBJ or PLY; see jaxvs.objects.load)"
     p = sub.add_parser("render-keypoints", help="render a synthetic keypoint dataset")
     p.add_argument("--object", required=True, help=part)
     p.add_argument("--mesh", default=None, help=mesh)
+    add_part_arguments(p)
     p.add_argument("--out", required=True, help="dataset folder (resumes if present)")
     p.add_argument("--count", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
@@ -106,6 +118,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("train-keypoints", help="train the keypoint network for one part")
     p.add_argument("--object", required=True, help=part)
     p.add_argument("--mesh", default=None, help=mesh)
+    add_part_arguments(p)
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--data", default=None, help="dataset folder (default: render into cache)")
     p.add_argument("--count", type=int, default=2000, help="renders when --data is not given")
@@ -139,7 +152,11 @@ def add_commands(sub) -> None:
     )
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval-keypoints", help="evaluate keypoint weights on held-out renders")
+    p = sub.add_parser(
+        "eval-keypoints",
+        help="evaluate keypoint weights on held-out renders (a user's part: the mesh file and "
+        "--units/--keypoints/--symmetric recorded in the weights)",
+    )
     p.add_argument("--object", required=True, help=part)
     p.add_argument("--weights", default=None, help="weights file (default: shipped; ./NAME.npz)")
     p.add_argument("--count", type=int, default=100, help="renders per condition")

@@ -1,8 +1,10 @@
 """Sharded, resumable, parallel dataset generation and loading.
 
-A dataset is a folder with ``meta.json`` (object, seed, count, shard size, image size, ``K``) and
-shards ``shard_00000.npz`` ... (compressed), shard ``k`` holding samples ``k * shard_size`` to
-``(k + 1) * shard_size - 1`` of :meth:`keypoint_net.render.Renderer.sample` for ``seed``:
+A dataset is a folder with ``meta.json`` (object, seed, count, shard size, image size, ``K``; for
+a user's part also ``mesh``, its file, and ``mesh_options``, the :func:`jaxvs.objects.load`
+options ``units``, ``n_keypoints``, ``symmetric``) and shards ``shard_00000.npz`` ...
+(compressed), shard ``k`` holding samples ``k * shard_size`` to ``(k + 1) * shard_size - 1``
+of :meth:`keypoint_net.render.Renderer.sample` for ``seed``:
 
   rgb (S, H, W, 3) uint8, mask (S, H, W) bool, keypoints (S, N, 2) float32, T_co (S, 4, 4)
   float32, occlusion (S,) float32.
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["generate", "generate_many", "load", "Dataset", "Spec"]
+__all__ = ["generate", "generate_many", "load", "mesh_of", "part", "Dataset", "Spec"]
 
 _FIELDS = ("rgb", "mask", "keypoints", "T_co", "occlusion")
 
@@ -45,14 +47,30 @@ class Dataset:
 _WORKER: dict = {}
 
 
-def part(name: str, mesh: str | None = None):
-    """The part to render: built-in ``name``, or the user's CAD file ``mesh`` named ``name``."""
+def part(name: str, mesh=None):
+    """The part to render: built-in ``name``, or the user's part ``mesh`` named ``name``.
+
+    ``mesh``: None (built-in), a CAD file path (the default :func:`jaxvs.objects.load` options)
+    or a :class:`jaxvs.objects.UserPart` (file and options).
+    """
     from jaxvs import objects
 
-    return objects.get(name) if mesh is None else objects.load(mesh, name=name)
+    p = objects.user_part(mesh)
+    return objects.get(name) if p is None else p.load(name)
 
 
-def _renderer(name: str, cfg_dict: dict, mesh: str | None = None):
+def mesh_of(meta: dict):
+    """The :class:`jaxvs.objects.UserPart` a dataset's ``meta`` or a weights file's ``info``
+    records (``mesh`` and ``mesh_options``; a file recorded without options was made with the
+    defaults), or None for a built-in part."""
+    from jaxvs import objects
+
+    if meta.get("mesh") is None:
+        return None
+    return objects.UserPart(meta["mesh"], **meta.get("mesh_options", {}))
+
+
+def _renderer(name: str, cfg_dict: dict, mesh=None):
     key = (name, json.dumps(cfg_dict, sort_keys=True), mesh)
     if key not in _WORKER:
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -86,7 +104,8 @@ def _render_shard(job: tuple) -> int:
 @dataclasses.dataclass(frozen=True)
 class Spec:
     """One dataset to render: folder, part, count, seed, :class:`RenderConfig`, occluders,
-    and for a user's part its mesh file (``name`` is then its name)."""
+    and for a user's part its mesh (``name`` is then its name): a file path, or a
+    :class:`jaxvs.objects.UserPart` with the load options; held as a ``UserPart``."""
 
     out: str | Path
     name: str
@@ -95,7 +114,12 @@ class Spec:
     cfg: object = None
     occlude: bool | None = None
     shard_size: int = 64
-    mesh: str | None = None
+    mesh: object = None
+
+    def __post_init__(self):
+        from jaxvs import objects
+
+        object.__setattr__(self, "mesh", objects.user_part(self.mesh))
 
 
 def _jobs(spec: Spec) -> list[tuple]:
@@ -116,12 +140,15 @@ def _jobs(spec: Spec) -> list[tuple]:
         "K": render.camera_matrix(cfg).tolist(),
     }
     meta["render"]["distance"] = list(cfg.distance)
-    mesh = None if spec.mesh is None else str(spec.mesh)
+    mesh = spec.mesh
     if mesh is not None:
-        meta["mesh"] = mesh
+        meta["mesh"] = mesh.path
+        meta["mesh_options"] = mesh.options()
     meta_path = out / "meta.json"
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
+        if old.get("mesh") is not None and "mesh_options" not in old:  # made with the defaults
+            old["mesh_options"] = mesh_of(old).options()
         if old != meta:
             raise ValueError(f"out={out} holds a dataset made with other settings: {old}")
     else:
@@ -173,7 +200,7 @@ def generate(
     workers: int | None = None,
     occlude: bool | None = None,
     progress: bool = True,
-    mesh: str | None = None,
+    mesh=None,
 ) -> Path:
     """Render ``count`` samples of part ``name`` for ``seed`` into the folder ``out``; resumable.
 
@@ -187,8 +214,9 @@ def generate(
       workers: processes (default: the CPU count; 0: in this process).
       occlude: force occluders on or off (default: random, ``cfg.p_occlude``).
       progress: show a tqdm bar.
-      mesh: a user's CAD file (STL, OBJ, PLY; :func:`jaxvs.objects.load`) instead of a
-        built-in part.
+      mesh: a user's part instead of a built-in one: its CAD file (STL, OBJ, PLY;
+        :func:`jaxvs.objects.load` with the default options) or a
+        :class:`jaxvs.objects.UserPart` (file, units, keypoint count, symmetry).
 
     Raises:
       ValueError: ``count`` or ``shard_size`` < 1, or ``out`` holds a dataset made with other

@@ -8,7 +8,9 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
   5 px of their true projections.
 - ``add_01d``: fraction of images with ADD (``jaxvs.metrics.add`` over mesh vertices) below 10 %
   of the part's diameter; the pose is ``jaxvs.pnp.solve`` from the keypoints weighted by their
-  covariances (Huber-robust), ``info.ok`` False counting as a miss.
+  covariances (Huber-robust), ``info.ok`` False counting as a miss. For a part flagged
+  ``symmetric`` (:class:`jaxvs.objects.ObjectModel`) ADD-S (``jaxvs.metrics.add_s``) instead, as
+  BOP and LINEMOD score symmetric objects; ``add_metric`` says which (``"add"`` or ``"add-s"``).
 - ``coverage95``: fraction of usable keypoints whose true position lies in the 95 % ellipse.
 """
 
@@ -68,8 +70,14 @@ def _project(K, T, X):
     return jnp.stack([K[0, 0] * p[..., 0] / z + K[0, 2], K[1, 1] * p[..., 1] / z + K[1, 2]], -1)
 
 
+@jax.jit
+def _add_s(T, T_true, pts):
+    """ADD-S of each pose, one image at a time (all pairwise distances of one image in memory)."""
+    return jax.lax.map(lambda a: metrics.add_s(a[0], a[1], pts), (T, T_true))
+
+
 def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
-    """PnP poses from keypoints ``kps`` and their ADD-0.1d and 2D-projection accuracies."""
+    """PnP poses from keypoints ``kps`` and their ADD(-S)-0.1d and 2D-projection accuracies."""
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     Kj = jnp.asarray(K, jnp.float32)
     T, ok = _solve_all(
@@ -78,12 +86,13 @@ def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
     verts = np.asarray(obj.mesh.vertices, np.float32)
     pts = jnp.asarray(verts[np.linspace(0, len(verts) - 1, min(n_points, len(verts))).astype(int)])
     T_true = jnp.asarray(T_true, jnp.float32)
-    add = np.asarray(metrics.add(T, T_true, pts))
+    add = np.asarray(_add_s(T, T_true, pts) if obj.symmetric else metrics.add(T, T_true, pts))
     proj = np.asarray(
         jnp.mean(jnp.linalg.norm(_project(Kj, T, pts) - _project(Kj, T_true, pts), axis=-1), -1)
     )
     ok = np.asarray(ok) & np.isfinite(add)
     return {
+        "add_metric": "add-s" if obj.symmetric else "add",
         "pnp_ok_rate": float(np.mean(ok)),
         "add_01d": float(np.mean(ok & (add < 0.1 * obj.diameter))),
         "proj2d_5px": float(np.mean(ok & (proj < 5.0))),

@@ -2,14 +2,21 @@
 
 Seeds: training renders use ``seed``; calibration renders ``seed + CALIB_OFFSET``; evaluation
 renders ``seed + EVAL_OFFSET`` (never used for training or calibration).
+
+A user's part (``mesh``: its CAD file, or a :class:`jaxvs.objects.UserPart` with the load options)
+has its cached datasets and default training run keyed by :func:`part_key`, a digest of the
+resolved file path, the options and the file's bytes: changing any of them renders anew.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import os
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,7 +24,11 @@ from keypoint_net import calibrate, data, evaluate, model, render, train, voting
 from keypoint_net.model import ModelConfig
 from keypoint_net.voting import VotingConfig
 
-__all__ = ["CALIB_OFFSET", "EVAL_OFFSET", "cache_dir", "dataset", "train_object", "eval_object"]
+if TYPE_CHECKING:
+    from jaxvs.objects import UserPart
+
+__all__ = ["CALIB_OFFSET", "EVAL_OFFSET", "cache_dir", "dataset", "part_key", "spec",
+           "train_object", "eval_object"]  # fmt: skip
 
 CALIB_OFFSET = 10_000
 EVAL_OFFSET = 20_000
@@ -29,13 +40,34 @@ def cache_dir() -> Path:
     return Path(os.environ.get("JAXVS_KEYPOINT_CACHE", default))
 
 
+def _user_part(mesh):
+    """``mesh`` (None, a path or a UserPart) as a UserPart with a resolved path, or None."""
+    from jaxvs import objects
+
+    part = objects.user_part(mesh)
+    return None if part is None else part.resolved()  # one dataset, however the path is written
+
+
+def part_key(mesh) -> str:
+    """A short digest of a user's part: resolved path, load options and the file's content."""
+    part = _user_part(mesh)
+    h = hashlib.sha256(json.dumps(part.to_json(), sort_keys=True).encode())
+    with open(part.path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
+
 def spec(name, seed, count, cfg, occlude=None, root=None, mesh=None) -> data.Spec:
-    """The cache's dataset specification for these settings."""
+    """The cache's dataset specification for these settings (a user's part: :func:`part_key`
+    in the folder name, so a dataset of another file, content or options is never reused)."""
     tag = {None: "mix", True: "occ", False: "clear"}[occlude]
-    mesh = None if mesh is None else str(Path(mesh).resolve())  # one dataset, however named
+    part = _user_part(mesh)
     root = cache_dir() / "data" if root is None else Path(root)
     path = root / f"{name}_s{seed}_n{count}_{cfg.height}x{cfg.width}_{tag}"
-    return data.Spec(path, name, count, seed, cfg, occlude, mesh=mesh)
+    if part is not None:
+        path = path.with_name(f"{path.name}_{part_key(part)}")
+    return data.Spec(path, name, count, seed, cfg, occlude, mesh=part)
 
 
 def dataset(
@@ -64,35 +96,55 @@ def train_object(
     workers: int | None = None,
     max_seconds: float | None = None,
     progress: bool = True,
-    mesh: str | Path | None = None,
+    mesh: str | Path | UserPart | None = None,
 ) -> Path:
     """Train part ``name`` and write its weights file (calibrated); return the file's path.
 
-    ``mesh``: a user's CAD file (:func:`jaxvs.objects.load`) named ``name``, instead of a
-    built-in part; its path is stored in the weights for evaluation. ``model_cfg.dtype`` is the
+    ``mesh``: a user's part named ``name`` instead of a built-in one: its CAD file (the default
+    :func:`jaxvs.objects.load` options) or a :class:`jaxvs.objects.UserPart` (units, keypoint
+    count, symmetry). The file, its options and the model keypoints are stored in the weights
+    (:func:`keypoint_net.weights.object_model` rebuilds the part from them). With ``data_dir``,
+    the part is the dataset's (``mesh``, if given, must be the same). The network's keypoint
+    count is the dataset's (``model_cfg.n_keypoints`` is set to it). ``model_cfg.dtype`` is the
     training compute dtype (``"bfloat16"`` halves a GPU step); calibration and the saved
     weights use float32 compute, as inference does.
     """
-    mesh = None if mesh is None else str(Path(mesh).resolve())
+    part = _user_part(mesh)
     if data_dir is not None:
         ds = data.load(data_dir)
         if ds.meta["object"] != name:
             raise ValueError(f"data_dir={data_dir} holds renders of {ds.meta['object']!r}")
+        recorded = _user_part(data.mesh_of(ds.meta))
+        if mesh is not None and recorded != part:
+            raise ValueError(f"data_dir={data_dir} holds renders of {recorded}, not of mesh={part}")
+        part = recorded
         seed = int(ds.meta["seed"])
         rc = ds.meta["render"]
         render_cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])})
     else:
         ds = dataset(name, seed, count, render_cfg, workers=workers, progress=progress,
-                     mesh=mesh)  # fmt: skip
+                     mesh=part)  # fmt: skip
+    obj = data.part(name, part)
+    n_kp = int(ds.keypoints.shape[1])
+    if n_kp != len(obj.keypoints):
+        raise ValueError(
+            f"the dataset has {n_kp} keypoints but part {name!r} has {len(obj.keypoints)}"
+        )
+    if model_cfg.n_keypoints not in (n_kp, model.DEFAULT.n_keypoints):
+        raise ValueError(
+            f"model_cfg.n_keypoints={model_cfg.n_keypoints} but the part has {n_kp} keypoints"
+        )
+    model_cfg = dataclasses.replace(model_cfg, n_keypoints=n_kp)
     tc = train_cfg or train.TrainConfig(steps=steps, seed=seed)
-    out = cache_dir() / "runs" / name if out is None else Path(out)
+    run = name if part is None else f"{name}_{part_key(part)}"  # another part: another run
+    out = cache_dir() / "runs" / run if out is None else Path(out)
     t0 = time.perf_counter()
     params, history = train.train(ds, out, tc, model_cfg, progress=progress,
                                   max_seconds=max_seconds)  # fmt: skip
     seconds = time.perf_counter() - t0
     done_steps = int(history[-1][0]) if history else tc.steps
     cal = dataset(name, seed + CALIB_OFFSET, calib_count, render_cfg, workers=workers,
-                  progress=progress, mesh=mesh)  # fmt: skip
+                  progress=progress, mesh=part)  # fmt: skip
     model_cfg = dataclasses.replace(model_cfg, dtype="float32")
     raw = weights.Weights(params, model_cfg, vote_cfg, 1.0, ds.K, ds.rgb.shape[1:3], {})
     kps = evaluate.predict(raw, cal.rgb, cov_scale=1.0)
@@ -106,7 +158,9 @@ def train_object(
         scale, calibrated = 1.0, False
     info = {
         "object": name,
-        "mesh": mesh,
+        "mesh": None if part is None else part.path,
+        **({} if part is None else {"mesh_options": part.options()}),
+        "keypoints": np.asarray(obj.keypoints, np.float64).tolist(),
         "data_seed": seed,
         "n_train": len(ds),
         "steps": done_steps,
@@ -141,10 +195,14 @@ def eval_object(
     workers: int | None = None,
     progress: bool = True,
 ) -> dict:
-    """Metrics of part ``name``'s weights on held-out renders, normal and occluded."""
+    """Metrics of part ``name``'s weights on held-out renders, normal and occluded.
+
+    The part is the one the weights were trained for (:func:`keypoint_net.weights.object_model`:
+    for a user's part, its recorded file and load options); a symmetric part is scored by ADD-S.
+    """
     w = weights.load(name if weights_path is None else weights_path)
-    mesh = w.info.get("mesh")
-    obj = data.part(name, mesh)
+    mesh = data.mesh_of(w.info)
+    obj = weights.object_model(w, name)
     rc = w.info.get("render")
     cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])}) if rc else None
     cfg = cfg or render.RenderConfig()

@@ -16,7 +16,9 @@ occluded fraction. Randomised per sample (a pure function of ``(seed, index)``):
 - part colour and material (specular, shininess, reflectance), 1-3 lights (position, colour,
   intensity), headlight, ambient;
 - background: procedural textures (value noise, gradients, stripes, checkers, rectangles)
-  composited where no geom is hit; 0-6 distractors in view;
+  composited where no geom is hit; 0-6 distractors in view, drawn from six primitives and the
+  built-in parts other than the part itself (:func:`distractor_parts`: four for a built-in
+  part, five for a user's);
 - occluders covering up to ``max_occlusion`` of the part (with probability ``p_occlude``);
 - blur, Gaussian noise, colour jitter (brightness, contrast, saturation, hue).
 """
@@ -31,7 +33,8 @@ import numpy as np
 
 from jaxvs import objects
 
-__all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix", "sample_pose"]
+__all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix", "distractor_parts",
+           "sample_pose"]  # fmt: skip
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -150,8 +153,14 @@ def _mat_to_quat(R: np.ndarray) -> np.ndarray:
     return q
 
 
+def distractor_parts(model: objects.ObjectModel) -> list[str]:
+    """The built-in parts a scene of ``model`` holds as distractors: all but ``model`` itself
+    (four for a built-in part, all five for a user's part)."""
+    return [n for n in objects.names() if n != model.name]
+
+
 def _scene_xml(model: objects.ObjectModel, cfg: RenderConfig) -> str:
-    others = [objects.get(n) for n in objects.names() if n != model.name]
+    others = [objects.get(n) for n in distractor_parts(model)]
     assets = [model.mjcf_asset()] + [o.mjcf_asset() for o in others]
     assets.append('<material name="kp_obj_mat"/>')
     assets.append('<material name="kp_dis_mat"/>')
@@ -281,7 +290,8 @@ class Renderer(MocapCamera):
         body = lambda n: mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
         mocap = lambda n: int(self.m.body_mocapid[body(n)])  # noqa: E731
         self.cam_mocap = mocap("kp_cam")
-        self.mesh_mocap = [mocap(f"kp_mesh{i}") for i in range(len(objects.names()) - 1)]
+        n_parts = len(distractor_parts(self.model))  # every one the scene holds is placed
+        self.mesh_mocap = [mocap(f"kp_mesh{i}") for i in range(n_parts)]
         self.prim_mocap = [mocap(f"kp_prim{i}") for i in range(_N_PRIM)]
         self.occ_mocap = [mocap(f"kp_occ{i}") for i in range(_N_OCC)]
         geom_of = lambda n: int(self.m.body_geomadr[body(n)])  # noqa: E731

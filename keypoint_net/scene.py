@@ -68,7 +68,7 @@ class SceneParams:
 
 
 def _scene_xml(model: objects.ObjectModel, cfg: render.RenderConfig) -> str:
-    others = [objects.get(n) for n in objects.names() if n != model.name]
+    others = [objects.get(n) for n in render.distractor_parts(model)]
     assets = [model.mjcf_asset()] + [o.mjcf_asset() for o in others]
     assets += [
         '<material name="sv_part"/>',
@@ -138,7 +138,8 @@ class ServoScene(render.MocapCamera):
         self.cam_mocap = mocap("sv_cam")
         self.box_mocap = [mocap(f"sv_box{i}") for i in range(2)]
         self.box_geom = [int(self.m.body_geomadr[name(B, f"sv_box{i}")]) for i in range(2)]
-        self.mesh_mocap = [mocap(f"sv_mesh{i}") for i in range(len(objects.names()) - 1)]
+        n_parts = len(render.distractor_parts(self.model))
+        self.mesh_mocap = [mocap(f"sv_mesh{i}") for i in range(n_parts)]
         self.cam_id = name(mujoco.mjtObj.mjOBJ_CAMERA, "sv_cam")
         self._bottom = {}  # distractor part -> z offset standing it on the table
 

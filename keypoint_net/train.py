@@ -188,6 +188,11 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     h, w = dataset.rgb.shape[1:3]
     _model.check_image(dataset.rgb[:1], "dataset.rgb")
+    if dataset.keypoints.shape[1] != model_cfg.n_keypoints:
+        raise ValueError(
+            f"the dataset has {dataset.keypoints.shape[1]} keypoints per image but "
+            f"model_cfg.n_keypoints is {model_cfg.n_keypoints}"
+        )
     step_fn, opt = make_step(cfg, model_cfg)
     key = jax.random.PRNGKey(cfg.seed)
     params = _model.init(key, model_cfg, (h, w))

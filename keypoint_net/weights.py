@@ -2,7 +2,11 @@
 
 A weights file holds the parameters (float16, flattened with ``/``-joined keys) and a JSON
 ``config`` entry: model and voting settings, the covariance scale from calibration, the camera
-``K`` and image size of the training renders, and the training record (data seed, steps).
+``K`` and image size of the training renders, and the training record (data seed, steps) in
+``info``: for a user's part also ``mesh`` (its file) and ``mesh_options`` (the
+:func:`jaxvs.objects.load` options), and for every part trained since they were recorded the
+model ``keypoints`` ``(N + 1, 3)`` the network was trained on, so that :func:`object_model`
+rebuilds the same part and :func:`check_keypoints` refuses a part whose keypoints differ.
 ``manifest.json`` maps each object to its file, training record and the metrics measured by
 ``jaxvs eval-keypoints``. Nothing is downloaded: a missing file is an error.
 """
@@ -21,7 +25,7 @@ from keypoint_net.model import ModelConfig
 from keypoint_net.voting import VotingConfig
 
 __all__ = ["WEIGHTS_DIR", "WeightsNotFoundError", "Weights", "save", "load", "manifest",
-           "update_manifest"]  # fmt: skip
+           "update_manifest", "object_model", "check_keypoints"]  # fmt: skip
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -131,6 +135,48 @@ def load(object_or_path: str | Path) -> Weights:
         image_size=tuple(config["image_size"]),
         info=config["info"],
     )
+
+
+def check_keypoints(w: Weights, keypoints, what: str = "the part") -> None:
+    """Raise ValueError unless the model keypoints ``keypoints`` (N + 1, 3), m, are those the
+    weights ``w`` detect: as many as the network's outputs and, where the file records them
+    (``info["keypoints"]``), the same points (to 1 micrometre)."""
+    X = np.asarray(keypoints, np.float64)
+    n = w.model_cfg.n_keypoints
+    if X.ndim != 2 or X.shape[0] != n:
+        raise ValueError(
+            f"the weights detect {n} keypoints but {what} has {X.shape[0]}: train them for this "
+            "part (its --keypoints/n_keypoints and units must be the ones used in training)"
+        )
+    trained = w.info.get("keypoints")
+    if trained is not None:
+        trained = np.asarray(trained, np.float64)
+        diff = np.abs(trained - X).max() if trained.shape == X.shape else np.inf
+        if not diff <= 1e-6:
+            raise ValueError(
+                f"the keypoints of {what} differ from those the weights were trained on (by up "
+                f"to {diff * 1e3:.3g} mm): its mesh file or load options (units, keypoints) "
+                f"changed since training (recorded: mesh {w.info.get('mesh')!r}, options "
+                f"{w.info.get('mesh_options')})"
+            )
+
+
+def object_model(w: Weights, name: str | None = None):
+    """The :class:`jaxvs.objects.ObjectModel` the weights ``w`` were trained for: the built-in
+    part, or the user's part rebuilt from ``info["mesh"]`` and ``info["mesh_options"]``, named
+    ``name`` (default ``info["object"]``), checked by :func:`check_keypoints`.
+
+    Raises:
+      ValueError: the rebuilt part's keypoints are not the trained ones (the mesh file changed).
+      FileNotFoundError: the recorded mesh file is gone.
+    """
+    from keypoint_net import data
+
+    name = w.info.get("object") if name is None else name
+    part = data.mesh_of(w.info)
+    obj = data.part(name, part)
+    check_keypoints(w, obj.keypoints, f"part {name!r}" + ("" if part is None else f" ({part})"))
+    return obj
 
 
 def manifest(directory: str | Path = WEIGHTS_DIR) -> dict:

@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_reference as npr
-from benchmarks.bench_step import machine, summary
-from jaxvs import detector, objects, servo, trials, worlds
+from benchmarks.bench_step import XLA, jit, machine, summary
+from jaxvs import detector, objects, servo, trials, worlds, xla_options
 
 TARGET_EKF = 1000.0  # episodes/s
 GAIN = 1.0
@@ -46,7 +46,7 @@ def make_run(method, X_o, K, noise, cfg):
     def detect(k, T):
         return detector.synthetic(k, T, X_o, K, noise)
 
-    return jax.jit(lambda key, tr: servo.run(key, tr, world, detect, ctrl, cfg)), world, ctrl
+    return jit(lambda key, tr: servo.run(key, tr, world, detect, ctrl, cfg)), world, ctrl
 
 
 def time_jax(fn, args, calls):
@@ -94,7 +94,7 @@ def profile(X_o, K, tr, noise, cfg, calls):
     run, world, ctrl = make_run("ekf", X_o, K, noise, cfg)
     keys = jax.random.split(jax.random.PRNGKey(1), B)
     meas0 = jax.vmap(lambda k, T: detector.synthetic(k, T, X_o, K, noise))(keys, tr.T_co)
-    cs0 = jax.jit(jax.vmap(ctrl.init))(tr.T_cdo, meas0)
+    cs0 = jit(jax.vmap(ctrl.init))(tr.T_cdo, meas0)
     w0 = jax.vmap(world.reset)(tr)
     v0 = jnp.full((B, 6), 0.01, X_o.dtype)
 
@@ -111,9 +111,9 @@ def profile(X_o, K, tr, noise, cfg, calls):
 
     ctl = scan_of(ctrl_body)
     parts = {
-        "detector (synthetic)": (jax.jit(jax.vmap(det)), (tr.T_co, keys)),
-        "world (free camera)": (jax.jit(jax.vmap(wld)), (w0, keys)),
-        "controller step (ekf)": (jax.jit(jax.vmap(ctl)), (cs0, keys)),
+        "detector (synthetic)": (jit(jax.vmap(det)), (tr.T_co, keys)),
+        "world (free camera)": (jit(jax.vmap(wld)), (w0, keys)),
+        "controller step (ekf)": (jit(jax.vmap(ctl)), (cs0, keys)),
         "servo.run (whole episode)": (run, (jax.random.PRNGKey(2), tr)),
     }
     res = {}
@@ -142,10 +142,18 @@ def main(argv=None):
     p.add_argument("--calls", type=int, default=3, help="timed calls per method after compile")
     p.add_argument("--numpy-episodes", type=int, default=3)
     p.add_argument("--profile", action="store_true")
+    p.add_argument(
+        "--xla",
+        choices=("jaxvs", "defaults"),
+        default="jaxvs",
+        help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
+    )
     opts = p.parse_args(argv)
+    XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
 
     info = machine()
     info["command"] = info["command"].replace("bench_step", "bench_episode")
+    info["XLA compiler options"] = XLA["options"] or "XLA defaults"
     print("Closed-loop episodes: jaxvs servo.run vs a NumPy loop")
     for k, v in info.items():
         print(f"  {k}: {v}")
@@ -173,7 +181,7 @@ def main(argv=None):
     meas0 = jax.vmap(lambda k, T: detector.synthetic(k, T, X_o, K, noise))(
         jax.random.split(jax.random.PRNGKey(4), opts.numpy_episodes), tr.T_co
     )
-    cs0 = jax.jit(jax.vmap(ctrl.init))(tr.T_cdo, meas0)
+    cs0 = jit(jax.vmap(ctrl.init))(tr.T_cdo, meas0)
     f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()

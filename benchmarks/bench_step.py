@@ -38,7 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import numpy_reference as npr  # noqa: E402
-from jaxvs import camera, control, ekf  # noqa: E402
+from jaxvs import camera, control, ekf, xla_options  # noqa: E402
 
 # The servo configuration (paper Section VI; CONVENTIONS.md).
 GAIN = 0.5  # lambda, 1/s
@@ -109,6 +109,16 @@ def take(pool, n):
     return {k: v[idx] for k, v in pool.items()}
 
 
+# XLA options of every timed program: jaxvs's (xla_options.compiler_options(), as its own entry
+# points use) unless --xla defaults; set once by main().
+XLA = {"options": xla_options.compiler_options()}
+
+
+def jit(f, **kw):
+    """``jax.jit`` with the benchmark's XLA options."""
+    return jax.jit(f, compiler_options=XLA["options"], **kw)
+
+
 # --------------------------------------------------------------------------- the steps
 
 
@@ -116,8 +126,7 @@ def jax_step(state, v_c, z, Q, X_o, K, T_cdo):
     """One step from the public API: ``(state, v, Sigma_v, h)``."""
     state = ekf.predict(state, v_c, DT, SIGMA_V, SIGMA_W)
     state, _ = ekf.update(state, z, Q, X_o, K)
-    v = control.pbvs_velocity_from_state(state, T_cdo, GAIN)
-    Sigma_v = control.velocity_covariance(state, T_cdo, GAIN)
+    v, Sigma_v = control.velocity_and_covariance(state, T_cdo, GAIN)
     return state, v, Sigma_v, control.entropy(Sigma_v)
 
 
@@ -359,8 +368,8 @@ def run_dtype(name, pool, X_o, K, opts):
 
     # (a) single-trial latency.
     args = index(jax_args(take(pool, 1), X_o, K, dtype), 0)
-    step = jax.jit(jax_step)
-    floor = jax.jit(lambda s, v, z, Q, X, K, T: (s, v, v, v[0]))  # same arguments, no work
+    step = jit(jax_step)
+    floor = jit(lambda s, v, z, Q, X, K, T: (s, v, v, v[0]))  # same arguments, no work
     calls, rounds = (200, 3) if q else (1000, 5)
     j = summary(time_calls(step, args, calls, rounds, warmup=200))
     f0 = summary(time_calls(floor, args, calls, rounds, warmup=200))
@@ -396,7 +405,7 @@ def run_dtype(name, pool, X_o, K, opts):
         f"{np.median(per) * 1e6:.1f} us per trial-step ({min(per) * 1e6:.1f}-{max(per) * 1e6:.1f}) "
         f"= {fmt_rate(np_rate)} trial-steps/s"
     )
-    vstep = jax.jit(jax.vmap(jax_step, in_axes=STEP_AXES))
+    vstep = jit(jax.vmap(jax_step, in_axes=STEP_AXES))
     for B in opts.batches:
         bargs = jax_args(take(pool, B), X_o, K, dtype)
         s = summary(time_calls(vstep, bargs, 3 if q else 10, 1, warmup=2))
@@ -418,7 +427,7 @@ def run_dtype(name, pool, X_o, K, opts):
     state, v_c, _, Q, Xj, Kj, T_cdo = jax_args(tr, X_o, K, dtype)
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     sargs = (state, v_c, c(tr["t_true"]), c(tr["C_true"]), c(noise), Q, Xj, Kj, T_cdo)
-    episode = jax.jit(jax.vmap(make_episode(T), in_axes=(0, 0, 0, 0, 1, 0, None, None, 0)))
+    episode = jit(jax.vmap(make_episode(T), in_axes=(0, 0, 0, 0, 1, 0, None, None, 0)))
     t0 = time.perf_counter()
     out = jax.block_until_ready(episode(*sargs))
     compile_s = time.perf_counter() - t0
@@ -448,21 +457,21 @@ def profile(pool, X_o, K, dtype, B):
         ("entropy", control.entropy, (0,)),
     ]
     # Inputs of each part: the outputs of the parts before it.
-    s_pred = jax.jit(jax.vmap(parts[0][1]))(state, v_c)
-    s_post = jax.jit(jax.vmap(parts[1][1], in_axes=parts[1][2]))(s_pred, z, Q, Xj, Kj)
-    Sv = jax.jit(jax.vmap(parts[3][1]))(s_post, T_cdo)
+    s_pred = jit(jax.vmap(parts[0][1]))(state, v_c)
+    s_post = jit(jax.vmap(parts[1][1], in_axes=parts[1][2]))(s_pred, z, Q, Xj, Kj)
+    Sv = jit(jax.vmap(parts[3][1]))(s_post, T_cdo)
     inputs = [(state, v_c), (s_pred, z, Q, Xj, Kj), (s_post, T_cdo), (s_post, T_cdo), (Sv,)]
     rows = []
     for (name, fn, axes), args in zip(parts, inputs, strict=True):
-        vfn = jax.jit(jax.vmap(fn, in_axes=axes))
+        vfn = jit(jax.vmap(fn, in_axes=axes))
         per = summary(time_calls(vfn, args, 7, 1, warmup=2))[0] / B
         one = tuple(
             a if ax is None else jax.tree.map(lambda x: x[0], a)
             for a, ax in zip(args, axes, strict=True)
         )
-        single = summary(time_calls(jax.jit(fn), one, 500, 3, warmup=100))[0]
-        rows.append((name, per, single, kernel_counts(jax.jit(fn), one)))
-    vstep = jax.jit(jax.vmap(jax_step, in_axes=STEP_AXES))
+        single = summary(time_calls(jit(fn), one, 500, 3, warmup=100))[0]
+        rows.append((name, per, single, kernel_counts(jit(fn), one)))
+    vstep = jit(jax.vmap(jax_step, in_axes=STEP_AXES))
     full = summary(time_calls(vstep, (state, v_c, z, Q, Xj, Kj, T_cdo), 7, 1, warmup=2))[0] / B
     total = sum(r[1] for r in rows)
     print(
@@ -489,9 +498,17 @@ def main(argv=None):
         "--profile", action="store_true", help="time each part alone (float32, vmap 65536)"
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke test)")
+    p.add_argument(
+        "--xla",
+        choices=("jaxvs", "defaults"),
+        default="jaxvs",
+        help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
+    )
     opts = p.parse_args(argv)
+    XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
 
     info = machine()
+    info["XLA compiler options"] = XLA["options"] or "XLA defaults"
     print("One perception-control step: jaxvs vs NumPy")
     for k, v in info.items():
         print(f"  {k}: {v}")

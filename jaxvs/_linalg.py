@@ -83,6 +83,15 @@ def logdet_spd(a):
     return 2.0 * jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)).sum(-1)
 
 
+def det3(a):
+    """Determinant of 3x3 matrices (..., 3, 3), closed form (no LAPACK call)."""
+    return (
+        a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+        - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
+        + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0])
+    )
+
+
 def inv2(a):
     """Closed-form inverse of 2x2 matrices (..., 2, 2) and their determinants."""
     a00, a01, a10, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]

@@ -38,9 +38,14 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from jaxvs import xla_options
+
+if TYPE_CHECKING:
+    from jaxvs.objects import UserPart
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -102,10 +107,12 @@ class ServoConfig:
     Attributes:
       object: built-in part (:func:`jaxvs.objects.names`) or, with ``mesh``, the name of a
         user's part; changing it recompiles.
-      mesh: the CAD file of a user's part named ``object`` (:func:`jaxvs.objects.load`; its
-        keypoints are the ones ``keypoint_net`` trains for). Server side only (``jaxvs serve
-        --mesh``): ``configure`` cannot set it, and a client that switches ``object`` to a
-        built-in part drops it.
+      mesh: a user's part named ``object``: its CAD file (loaded with the default options) or a
+        :class:`jaxvs.objects.UserPart` (file, units, keypoint count, symmetry; ``jaxvs serve
+        --mesh PATH --units U --keypoints N --symmetric``). Its keypoints are those
+        :func:`jaxvs.objects.load` chooses with these options, the ones ``jaxvs
+        train-keypoints`` trains for with the same options. Server side only: ``configure``
+        cannot set it, and a client that switches ``object`` to a built-in part drops it.
       method: ``"ekf"`` (the paper's), ``"pbvs"`` or ``"ibvs"``; changing it recompiles.
       K: intrinsics (3, 3), px. width, height: image size, px (keypoints must lie inside).
       T_cdo: desired object pose in the desired camera frame (4, 4), m.
@@ -126,7 +133,7 @@ class ServoConfig:
     """
 
     object: str = "gear"
-    mesh: str | None = None
+    mesh: str | UserPart | None = None
     method: str = "ekf"
     K: tuple = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
     width: int = 640
@@ -554,11 +561,19 @@ def limit_velocity(v, v_last, v_max, a_max, dt):
 # The compiled servo: one controller per (object, method), numeric configuration as arguments
 
 
-@functools.lru_cache(maxsize=16)
-def _model_keypoints(name: str, mesh: str | None = None) -> np.ndarray:
+def _part(mesh):
+    """A ServoConfig's ``mesh`` (None, a path or a UserPart) as a UserPart or None."""
     from jaxvs import objects
 
-    obj = objects.get(name) if mesh is None else objects.load(mesh, name=name)
+    return objects.user_part(mesh)
+
+
+@functools.lru_cache(maxsize=16)
+def _model_keypoints(name: str, mesh=None) -> np.ndarray:
+    from jaxvs import objects
+
+    part = _part(mesh)
+    obj = objects.get(name) if part is None else part.load(name)
     return np.asarray(obj.keypoints, _DTYPE)
 
 
@@ -580,18 +595,6 @@ def _params(cfg: ServoConfig) -> dict:
     )
 
 
-def _cpu_compiler_options() -> dict | None:
-    """XLA options for the server's two programs on the CPU: no YNNPACK fusions. On jax 0.10
-    XLA:CPU hands every small f32 reduction to a YNNPACK library call; for a per-frame step of
-    6x6 matrices the calls cost more than the arithmetic (BENCHMARKS.md, "Episodes" and
-    "Bridge"). Other backends: no options."""
-    import jax
-
-    if jax.default_backend() != "cpu":
-        return None
-    return {"xla_cpu_experimental_ynn_fusion_type": ""}
-
-
 # Prior standard deviations (m, rad) of the EKF when it starts from a reset's guess T_co.
 _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 
@@ -599,7 +602,7 @@ _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 class _Compiled:
     """Jitted ``init`` and ``step`` for one object and method (fixed N), float32."""
 
-    def __init__(self, object_name: str, method: str, mesh: str | None = None):
+    def __init__(self, object_name: str, method: str, mesh=None):
         import jax
         import jax.numpy as jnp
 
@@ -664,9 +667,9 @@ class _Compiled:
             )
             return cs, out
 
-        self._init = jax.jit(init, compiler_options=_cpu_compiler_options())
+        self._init = jax.jit(init, compiler_options=xla_options.compiler_options())
         self._device_put = jax.device_put
-        self._step = jax.jit(step, compiler_options=_cpu_compiler_options())
+        self._step = jax.jit(step, compiler_options=xla_options.compiler_options())
         self._zero6 = jnp.zeros((6,), jnp.float32)
 
     def put(self, params: dict) -> dict:
@@ -737,10 +740,12 @@ class _Compiled:
 # Image detection (keypoint_net)
 
 
-def load_image_detector(object_name: str, weights: str | None = None):
+def load_image_detector(object_name: str, weights: str | None = None, mesh=None):
     """``detect(image (H, W, 3) uint8) -> (z (N, 2), Q (N, 2, 2), mask (N,))`` from keypoint_net.
 
-    Expects ``keypoint_net.load_detector(object_name, weights=None)`` returning such a callable.
+    Expects ``keypoint_net.load_detector(object_name, weights=None, mesh=None)`` returning such a
+    callable (``mesh``, a user's part as :class:`ServoConfig` holds it, is passed only when given:
+    the detector refuses weights trained for other keypoints than the part's).
     Raises :class:`ImageDetectorUnavailable` with the reason otherwise.
     """
     try:
@@ -756,8 +761,10 @@ def load_image_detector(object_name: str, weights: str | None = None):
             "keypoint_net has no load_detector(object, weights=None); send keypoints instead"
         )
     try:
-        return factory(object_name, weights=weights)
-    except Exception as err:  # missing weights, unknown object, ...
+        if mesh is None:
+            return factory(object_name, weights=weights)
+        return factory(object_name, weights=weights, mesh=_part(mesh))
+    except Exception as err:  # missing weights, unknown object, other keypoints, ...
         raise ImageDetectorUnavailable(
             f"keypoint_net could not load a detector for {object_name!r}: {err}"
         ) from None
@@ -809,7 +816,7 @@ class _Servo:
 
     # -- configuration -------------------------------------------------------------------
     def apply_config(self, cfg: ServoConfig) -> None:
-        key = (cfg.object, cfg.mesh, cfg.method)
+        key = (cfg.object, _part(cfg.mesh), cfg.method)
         if key not in _COMPILED:
             c = _Compiled(cfg.object, cfg.method, cfg.mesh)
             c.warm_up(cfg, c.put(_params(cfg)))
@@ -1008,7 +1015,7 @@ class Server:
         self._weights = keypoint_weights
         if image_detector is None:
             try:
-                image_detector = load_image_detector(config.object, keypoint_weights)
+                image_detector = load_image_detector(config.object, keypoint_weights, config.mesh)
             except ImageDetectorUnavailable as err:
                 image_detector = str(err)
         self.servo = _Servo(config, image_detector, clock)
@@ -1072,7 +1079,7 @@ class Server:
         self.servo.apply_config(cfg)
         if not self._detector_injected and cfg.object != old:
             try:
-                self.servo.image_detector = load_image_detector(cfg.object, self._weights)
+                self.servo.image_detector = load_image_detector(cfg.object, self._weights, cfg.mesh)
             except ImageDetectorUnavailable as err:
                 self.servo.image_detector = str(err)
         return _reply("configure", "ok", config=cfg.to_json())

@@ -27,6 +27,7 @@ __all__ = [
     "pbvs_velocity_from_state",
     "velocity_jacobian",
     "velocity_covariance",
+    "velocity_and_covariance",
     "entropy",
     "entropy_scale",
     "smooth_entropy_scale",
@@ -72,6 +73,15 @@ def velocity_covariance(state: ekf.EKFState, T_cdo, gain):
     """Velocity covariance ``Sigma_v = J P J^T`` (6, 6), (m/s, rad/s)^2."""
     J = velocity_jacobian(state, T_cdo, gain)
     return la.sandwich(J, state.P)
+
+
+def velocity_and_covariance(state: ekf.EKFState, T_cdo, gain):
+    """``(v_c, Sigma_v)``: :func:`pbvs_velocity_from_state` and :func:`velocity_covariance` from
+    one ``jax.jacfwd`` pass (the twist is its primal output; the law is evaluated once)."""
+    zero = jnp.zeros((6,), state.t.dtype)
+    f = _velocity_of_error(state, T_cdo, gain)
+    J, v = jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
+    return v, la.sandwich(J, state.P)
 
 
 def entropy(Sigma):

@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxvs import _linalg as la
 from jaxvs import camera, se3
 from jaxvs._checks import as_float
 
@@ -255,7 +256,7 @@ def scene_detector(
         uv, depth = project_model(T_co, X_o, K)
         Q = _noise_covariances(ks[2], n, c, 1.0, dtype)
         noise_scale = jnp.where(in_burst, c.burst_noise_factor, 1.0)
-        Lq = jnp.linalg.cholesky(Q)
+        Lq = la.cholesky(Q)  # closed form: no LAPACK call in the scan
         z = uv + noise_scale * (Lq @ jax.random.normal(ks[3], (n, 2, 1), dtype))[..., 0]
 
         # Occlusion by the scene's boxes (object frame).

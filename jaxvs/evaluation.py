@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import camera, control, detector, metrics, objects, scenarios, servo, worlds
+from jaxvs import camera, control, detector, metrics, objects, scenarios, servo, worlds, xla_options
 from jaxvs.trials import TrialConfig
 
 __all__ = [
@@ -218,7 +218,7 @@ def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep, f
         ep, sc = jax.vmap(one, in_axes=(0, 0, None))(keys, b, args)
         return jax.tree.map(lambda x: x[:keep], ep), sc
 
-    return jax.jit(run)
+    return jax.jit(run, compiler_options=xla_options.compiler_options())
 
 
 def run_method(

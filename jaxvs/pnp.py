@@ -108,7 +108,7 @@ def dlt(xy, X_o, valid):
     depth = Pm[2] @ Xh.T  # (N,)
     Pm = jnp.where(jnp.sum(depth * wv) < 0, -Pm, Pm)
     U, S, Vt = jnp.linalg.svd(Pm[:, :3])
-    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(jnp.linalg.det(U @ Vt))))
+    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(la.det3(U @ Vt))))
     R = U @ D @ Vt
     s = jnp.mean(S) + 1e-30
     t = Pm[:, 3] * sigma / s - R @ c
@@ -150,7 +150,7 @@ def homography_start(xy, X_o, valid):
     h1, h2 = Hm[:, 0], Hm[:, 1]
     M = jnp.stack([h1, h2, jnp.cross(h1, h2)], axis=-1)
     U, _, Vt = jnp.linalg.svd(M)
-    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(jnp.linalg.det(U @ Vt))))
+    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(la.det3(U @ Vt))))
     C_cp = U @ D @ Vt
     C = C_cp @ B.T
     # H ~ [r1 r2 t_cp / sigma] since (a, b) = p / sigma; t_cp is the plane origin c in the camera.
@@ -159,6 +159,19 @@ def homography_start(xy, X_o, valid):
     return jnp.where(ok, t, jnp.array([0, 0, 1.0], dtype)), jnp.where(
         ok, C, jnp.eye(3, dtype=dtype)
     )
+
+
+def _after(x, dep):
+    """``x`` unchanged, but computed from ``dep`` (a finite array): a data dependency.
+
+    The two closed-form starts call LAPACK (eigh, SVD) on the CPU. Run concurrently under
+    ``vmap``, two such calls can deadlock XLA's CPU thread pool: each splits its batch over the
+    pool and blocks until the pieces are done, while the pool's threads are the ones blocking
+    (seen with 1024 trials on a 2-core machine). XLA's thunk runtime orders work by data only
+    (``lax.optimization_barrier`` does not survive to it), so the second start is made to read
+    the first's result. ``0 * dep`` is not folded away for floating point.
+    """
+    return x + jnp.zeros_like(x) * jnp.sum(dep)
 
 
 def _canonical_starts(xy, X_o, valid):
@@ -277,7 +290,7 @@ def solve(
     xy = jnp.where(valid[:, None], camera.normalize(K, z), 0.0)
 
     t0, C0 = dlt(xy, X_o, valid)
-    th, Ch = homography_start(xy, X_o, valid)
+    th, Ch = homography_start(_after(xy, C0), _after(X_o, C0), valid)
     ts, Cs = jnp.stack([t0, th]), jnp.stack([C0, Ch])
     if canonical_starts or init is None:
         tc, Cc = _canonical_starts(xy, X_o, valid)

@@ -103,8 +103,7 @@ def _no_slowdown(v, h):
 
 def _velocity_and_covariance(t, C, P, T_cdo, gain):
     state = ekf.EKFState(t=t, C=C, P=P)
-    v = control.pbvs_velocity_from_state(state, T_cdo, gain)
-    Sigma = control.velocity_covariance(state, T_cdo, gain)
+    v, Sigma = control.velocity_and_covariance(state, T_cdo, gain)
     return v, Sigma, control.entropy(Sigma)
 
 

@@ -337,3 +337,15 @@ def test_float32_inputs_give_float32_outputs(name):
 def test_bad_input_raises_value_error_naming_the_argument(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_velocity_and_covariance_equal_the_separate_functions():
+    rng = np.random.default_rng(4)
+    s = state_of(T_CO, random_spd(rng, 6, scale=1e-4))
+    v, Sigma = control.velocity_and_covariance(s, T_CDO, 0.5)
+    np.testing.assert_array_equal(
+        np.asarray(v), np.asarray(control.pbvs_velocity_from_state(s, T_CDO, 0.5))
+    )
+    np.testing.assert_allclose(
+        np.asarray(Sigma), np.asarray(velocity_covariance(s, T_CDO, 0.5)), rtol=1e-12, atol=0
+    )

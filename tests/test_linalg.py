@@ -145,3 +145,14 @@ def test_spd_inverse_under_vmap_equals_per_matrix_calls():
     batched = np.asarray(jax.jit(jax.vmap(la.spd_inverse))(A))
     looped = np.stack([np.asarray(la.spd_inverse(jnp.asarray(a))) for a in A])
     np.testing.assert_allclose(batched, looped, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_det3_equals_numpy_determinant(dtype):
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((7, 3, 3)).astype(dtype)
+    d = la.det3(a)
+    assert d.dtype == dtype and d.shape == (7,)
+    np.testing.assert_allclose(
+        np.asarray(d), np.linalg.det(a.astype(np.float64)), rtol=RTOL[dtype] * 10, atol=1e-6
+    )

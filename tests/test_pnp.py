@@ -385,3 +385,43 @@ def test_bad_arguments_raise_value_error_naming_the_argument(kwargs, name):
     args.update(kwargs)
     with pytest.raises(ValueError, match=rf"\b{re.escape(name)}\b"):
         pnp.solve(**args)
+
+
+def _lapack_calls_are_chained(hlo_text):
+    """Whether every pair of LAPACK custom calls in an HLO module is ordered by data: one is
+    reachable from the other through operands (XLA's CPU runtime runs unordered thunks
+    concurrently)."""
+    defs, calls = {}, []
+    for line in hlo_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?\((.*)", line)
+        if not m:
+            continue
+        name, rest = m.groups()
+        defs[name] = set(re.findall(r"%([\w.\-]+)", rest))
+        if 'custom_call_target="lapack_' in line:
+            calls.append(name)
+
+    def reaches(a, b):
+        seen, stack = set(), [a]
+        while stack:
+            x = stack.pop()
+            if x == b:
+                return True
+            if x not in seen:
+                seen.add(x)
+                stack.extend(defs.get(x, ()))
+        return False
+
+    pairs = itertools.combinations(calls, 2)
+    return len(calls), all(reaches(a, b) or reaches(b, a) for a, b in pairs)
+
+
+def test_batched_solve_runs_its_lapack_calls_one_after_another():
+    # Two batched LAPACK calls at once can deadlock XLA's CPU thread pool (seen with 1024 trials
+    # on 2 cores): the compiled program must order all of them by data.
+    f = jax.jit(jax.vmap(lambda z, Q, m: pnp.solve(z, Q, X_O, K, mask=m)))
+    z = np.zeros((8, N, 2), np.float32)
+    Q = np.broadcast_to(np.eye(2, dtype=np.float32), (8, N, 2, 2))
+    text = f.lower(z, Q, np.ones((8, N), bool)).compile().as_text()
+    n, chained = _lapack_calls_are_chained(text)
+    assert n >= 2 and chained

@@ -1,0 +1,41 @@
+"""Specification of jaxvs.xla_options: compiler options for jaxvs's programs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from helpers import X_O, K
+
+from jaxvs import detector, servo, trials, worlds, xla_options
+
+
+def test_cpu_backend_gets_the_options_and_others_get_xla_defaults():
+    assert xla_options.compiler_options("cpu") == xla_options.CPU_OPTIONS
+    assert xla_options.compiler_options("gpu") is None
+    assert xla_options.compiler_options("tpu") is None
+
+
+def test_options_are_a_fresh_dict_each_call():
+    a = xla_options.compiler_options("cpu")
+    a["xla_cpu_multi_thread_eigen"] = True
+    assert xla_options.CPU_OPTIONS["xla_cpu_multi_thread_eigen"] is False
+
+
+def test_episodes_compiled_with_the_options_equal_the_defaults_to_rounding():
+    X_o = jnp.asarray(X_O, jnp.float32)
+    Kj = jnp.asarray(K, jnp.float32)
+    tr = trials.sample_batch(jax.random.PRNGKey(0), 4, X_o, Kj)
+    world = worlds.free_camera()
+    ctrl = servo.make_controller("ekf", X_o, Kj, 1 / 30)
+    cfg = servo.EpisodeConfig(steps=20)
+    noise = detector.SyntheticNoise(sigma_px=1.0)
+
+    def run(key, tr):
+        det = lambda k, T: detector.synthetic(k, T, X_o, Kj, noise)  # noqa: E731
+        return servo.run(key, tr, world, det, ctrl, cfg).T_co
+
+    key = jax.random.PRNGKey(1)
+    opts = xla_options.compiler_options()
+    tuned = jax.jit(run, compiler_options=opts)(key, tr)
+    plain = jax.jit(run)(key, tr)
+    np.testing.assert_allclose(np.asarray(tuned), np.asarray(plain), atol=1e-4)
+    assert np.isfinite(np.asarray(tuned)).all()

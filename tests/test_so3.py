@@ -497,6 +497,7 @@ CASES = {
     "vee": (so3.vee, lambda i: (np.random.default_rng(i).normal(size=(3, 3)),)),
     "exp": (so3.exp, lambda i: (_phi(i),)),
     "log": (so3.log, lambda i: (rodrigues_ref(_phi(i)),)),
+    "angle": (so3.angle, lambda i: (rodrigues_ref(_phi(i)),)),
     "left_jacobian": (so3.left_jacobian, lambda i: (_phi(i),)),
     "left_jacobian_inv": (so3.left_jacobian_inv, lambda i: (_phi(i),)),
     "right_jacobian": (so3.right_jacobian, lambda i: (_phi(i),)),

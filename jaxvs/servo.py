@@ -445,7 +445,7 @@ def episode(
             entropy=ex.entropy,
             scale=ex.scale,
             est_te=jnp.linalg.norm(t_est - t_true),
-            est_re=so3.angle(C_est @ C_true.T),
+            est_re=jnp.linalg.norm(so3.log(C_est @ C_true.T)),
             n_used=ex.n_used,
             ok=ex.ok,
             active=~done,

@@ -4,6 +4,7 @@
 # so a call cut short still returns what is done).
 #
 #   bash benchmarks/gpu_session.sh train-bench   # gear weights, then the GPU benchmarks with them
+#                                                (BUDGET=seconds of training, default 300)
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
 #
 # Needs the MuJoCo/MJX wheels in .whl/ and the GL runtime debs in .gl/ (see the device notes in
@@ -23,7 +24,7 @@ T="$T --dtype bfloat16 --reserve-s 30"
 clean() { grep -v "render:\|^ \|Traceback\|Exception ig\|TypeError"; }
 case "$phase" in
   train-bench)
-    python3 -m keypoint_net.train_all --out "$OUT" --objects gear $T --budget-s 300 2>&1 \
+    python3 -m keypoint_net.train_all --out "$OUT" --objects gear $T --budget-s "${BUDGET:-300}" 2>&1 \
       | grep -v render: | tee "$OUT/log_gear.txt"
     W="$OUT/gear.npz"
     {

@@ -63,10 +63,17 @@ def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
     return pbvs_velocity(ekf.pose(state), T_cdo, gain)
 
 
+def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
+    """``(J, v_c)`` from one ``jax.jacfwd`` pass: the velocity is its primal output (the
+    injection of ``dx = 0`` is exact, so it equals :func:`pbvs_velocity_from_state`)."""
+    zero = jnp.zeros((6,), state.t.dtype)
+    f = _velocity_of_error(state, T_cdo, gain)
+    return jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
+
+
 def velocity_jacobian(state: ekf.EKFState, T_cdo, gain):
     """``J = d v_c / d dx`` (6, 6) at the estimate, by ``jax.jacfwd`` through the injection."""
-    zero = jnp.zeros((6,), state.t.dtype)
-    return jax.jacfwd(_velocity_of_error(state, T_cdo, gain))(zero)
+    return _jacobian_and_velocity(state, T_cdo, gain)[0]
 
 
 def velocity_covariance(state: ekf.EKFState, T_cdo, gain):
@@ -78,9 +85,7 @@ def velocity_covariance(state: ekf.EKFState, T_cdo, gain):
 def velocity_and_covariance(state: ekf.EKFState, T_cdo, gain):
     """``(v_c, Sigma_v)``: :func:`pbvs_velocity_from_state` and :func:`velocity_covariance` from
     one ``jax.jacfwd`` pass (the twist is its primal output; the law is evaluated once)."""
-    zero = jnp.zeros((6,), state.t.dtype)
-    f = _velocity_of_error(state, T_cdo, gain)
-    J, v = jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
+    J, v = _jacobian_and_velocity(state, T_cdo, gain)
     return v, la.sandwich(J, state.P)
 
 

@@ -98,21 +98,14 @@ def synthetic(key, T_co, X_o, K, noise: SyntheticNoise = SyntheticNoise()) -> Me
     uv, depth = project_model(T_co, X_o, K)
     n = X_o.shape[0]
     z = uv + noise.sigma_px * jax.random.normal(k_noise, uv.shape, dtype)
-    # A failure mode whose probability is 0 draws nothing (the rates are static; each mode has
-    # its own key, so the other draws are the same either way).
-    if noise.p_outlier > 0:
-        outlier = jax.random.uniform(k_out, (n,)) < noise.p_outlier
-        size = jnp.array([noise.width, noise.height], dtype)
-        z = jnp.where(outlier[:, None], jax.random.uniform(k_pos, (n, 2), dtype) * size, z)
+    outlier = jax.random.uniform(k_out, (n,)) < noise.p_outlier
+    size = jnp.array([noise.width, noise.height], dtype)
+    z = jnp.where(outlier[:, None], jax.random.uniform(k_pos, (n, 2), dtype) * size, z)
     seen = (depth > noise.min_depth) & camera.in_image(
         jnp.where(depth[:, None] > 0, uv, -1.0), noise.width, noise.height
     )
-    present = seen
-    if noise.p_dropout > 0:
-        present = seen & (jax.random.uniform(k_drop, (n,)) >= noise.p_dropout)
-    frame_ok = jnp.array(True)
-    if noise.p_frame_drop > 0:
-        frame_ok = jax.random.uniform(k_frame, ()) >= noise.p_frame_drop
+    present = seen & (jax.random.uniform(k_drop, (n,)) >= noise.p_dropout)
+    frame_ok = jax.random.uniform(k_frame, ()) >= noise.p_frame_drop
     mask = present & frame_ok
     z = jnp.where(mask[:, None], z, 0.0)
     Q = jnp.broadcast_to(jnp.eye(2, dtype=dtype) * noise.sigma_px**2, (n, 2, 2))

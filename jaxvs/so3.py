@@ -29,7 +29,6 @@ __all__ = [
     "vee",
     "exp",
     "log",
-    "angle",
     "left_jacobian",
     "left_jacobian_inv",
     "right_jacobian",
@@ -199,23 +198,6 @@ def _quaternion(C):
     b = best[..., None]
     q = jnp.where(b == 0, q_w, jnp.where(b == 1, q_x, jnp.where(b == 2, q_y, q_z)))
     return jnp.where(q[..., :1] < 0, -q, q)
-
-
-def angle(C):
-    """Rotation angle ``theta = |log(C)|`` (...,) in ``[0, pi]``, rad, of rotation matrices (..., 3, 3).
-
-    ``atan2(|vee(C - C^T)| / 2, (tr C - 1) / 2)``: ``sin theta`` from the skew part, ``cos theta``
-    from the trace, accurate to float rounding at 0 and at pi (cheaper than :func:`log`).
-    """
-    C = as_float(C, "C", (3, 3), batch=True)
-    s = jnp.stack(
-        [C[..., 2, 1] - C[..., 1, 2], C[..., 0, 2] - C[..., 2, 0], C[..., 1, 0] - C[..., 0, 1]], -1
-    )
-    n2 = jnp.sum(s * s, axis=-1)
-    pos = n2 > 0
-    sin = jnp.where(pos, 0.5 * jnp.sqrt(jnp.where(pos, n2, jnp.ones_like(n2))), 0.0)  # grad-safe
-    cos = 0.5 * (C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2] - 1.0)
-    return jnp.arctan2(sin, cos)
 
 
 def log(C):

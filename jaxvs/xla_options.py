@@ -11,8 +11,8 @@ the arithmetic here:
   elementwise chains better.
 
 Measured on the 2-core reference machine (BENCHMARKS.md): the EKF episode batch 1024 x 300 steps
-goes from about 430 to 1000 episodes/s, the vmapped perception-control step from 2.0e5 to
-6.4e5 trial-steps/s. The options change only how XLA compiles, not the math: results agree
+goes from 402 to 951-1003 episodes/s, the perception-control step vmapped over 4096 trials from
+1.8e5 to 6.9e5 trial-steps/s. The options change only how XLA compiles, not the math: results agree
 with the defaults to float rounding (float32: about 1e-5 relative), which can flip a trial that
 ends at a success threshold.
 

@@ -52,11 +52,10 @@ def load_detector(object_name: str, weights=None, seed: int = 0, mesh=None):
 
     w = _weights.load(weights if weights is not None else object_name)
     part = objects.user_part(mesh)
-    if part is not None:
+    if part is not None or str(object_name).lower() in objects.names():
         obj = data.part(object_name, part)
-        _weights.check_keypoints(w, obj.keypoints, f"part {object_name!r} ({part})")
-    elif str(object_name).lower() in objects.names():
-        _weights.check_keypoints(w, objects.get(object_name).keypoints, f"part {object_name!r}")
+        what = f"part {object_name!r}" + ("" if part is None else f" ({part})")
+        _weights.check_keypoints(w, obj.keypoints, what)
     H, W = w.image_size
     base = jax.random.PRNGKey(seed)
     # Compiled here, ahead of time: a robot's first image frame must not wait for XLA.

@@ -388,32 +388,36 @@ def test_bad_arguments_raise_value_error_naming_the_argument(kwargs, name):
 
 
 def _lapack_calls_are_chained(hlo_text):
-    """Whether every pair of LAPACK custom calls in an HLO module is ordered by data: one is
-    reachable from the other through operands (XLA's CPU runtime runs unordered thunks
-    concurrently)."""
-    defs, calls = {}, []
-    for line in hlo_text.splitlines():
-        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?\((.*)", line)
-        if not m:
-            continue
-        name, rest = m.groups()
-        defs[name] = set(re.findall(r"%([\w.\-]+)", rest))
-        if 'custom_call_target="lapack_' in line:
-            calls.append(name)
+    """``(n, ok)``: the number of LAPACK custom calls in an HLO module and whether, within each
+    computation (the entry, a while body, ...), every pair is ordered by data: one reachable from
+    the other through operands. XLA's CPU runtime runs unordered thunks concurrently."""
+    n, ok = 0, True
+    for block in re.split(r"\n(?=\S)", hlo_text):  # one computation per unindented header
+        defs, calls = {}, []
+        for line in block.splitlines():
+            m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?\((.*)", line)
+            if not m:
+                continue
+            name, rest = m.groups()
+            defs[name] = set(re.findall(r"%([\w.\-]+)", rest))
+            if 'custom_call_target="lapack_' in line:
+                calls.append(name)
 
-    def reaches(a, b):
-        seen, stack = set(), [a]
-        while stack:
-            x = stack.pop()
-            if x == b:
-                return True
-            if x not in seen:
-                seen.add(x)
-                stack.extend(defs.get(x, ()))
-        return False
+        def reaches(a, b, defs=defs):
+            seen, stack = set(), [a]
+            while stack:
+                x = stack.pop()
+                if x == b:
+                    return True
+                if x not in seen:
+                    seen.add(x)
+                    stack.extend(defs.get(x, ()))
+            return False
 
-    pairs = itertools.combinations(calls, 2)
-    return len(calls), all(reaches(a, b) or reaches(b, a) for a, b in pairs)
+        n += len(calls)
+        pairs = itertools.combinations(calls, 2)
+        ok &= all(reaches(a, b) or reaches(b, a) for a, b in pairs)
+    return n, ok
 
 
 def test_batched_solve_runs_its_lapack_calls_one_after_another():
@@ -424,4 +428,19 @@ def test_batched_solve_runs_its_lapack_calls_one_after_another():
     Q = np.broadcast_to(np.eye(2, dtype=np.float32), (8, N, 2, 2))
     text = f.lower(z, Q, np.ones((8, N), bool)).compile().as_text()
     n, chained = _lapack_calls_are_chained(text)
+    assert n >= 2 and chained
+
+
+@pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
+def test_batched_episodes_run_their_lapack_calls_one_after_another(method):
+    # The same property for whole episodes (start, and the per-frame PnP and IBVS pseudo-inverse).
+    from jaxvs import detector, servo, trials, worlds
+
+    X_o, Kf = jnp.asarray(X_O, jnp.float32), jnp.asarray(K, jnp.float32)
+    tr = trials.sample_batch(jax.random.PRNGKey(0), 8, X_o, Kf)
+    ctrl = servo.make_controller(method, X_o, Kf, 1 / 30)
+    det = lambda k, T: detector.synthetic(k, T, X_o, Kf)  # noqa: E731
+    cfg = servo.EpisodeConfig(steps=3)
+    run = jax.jit(lambda k, b: servo.run(k, b, worlds.free_camera(), det, ctrl, cfg))
+    n, chained = _lapack_calls_are_chained(run.lower(jax.random.PRNGKey(1), tr).compile().as_text())
     assert n >= 2 and chained

@@ -497,7 +497,6 @@ CASES = {
     "vee": (so3.vee, lambda i: (np.random.default_rng(i).normal(size=(3, 3)),)),
     "exp": (so3.exp, lambda i: (_phi(i),)),
     "log": (so3.log, lambda i: (rodrigues_ref(_phi(i)),)),
-    "angle": (so3.angle, lambda i: (rodrigues_ref(_phi(i)),)),
     "left_jacobian": (so3.left_jacobian, lambda i: (_phi(i),)),
     "left_jacobian_inv": (so3.left_jacobian_inv, lambda i: (_phi(i),)),
     "right_jacobian": (so3.right_jacobian, lambda i: (_phi(i),)),
@@ -598,29 +597,3 @@ def test_integer_matrix_raises_naming_the_argument(name, arg):
 def test_wrong_shape_raises_under_jit_at_trace_time():
     with pytest.raises(ValueError, match=r"^phi must have shape"):
         jax.jit(so3.exp)(jnp.zeros(4))
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("theta", [0.0, 1e-9, 1e-4, 0.3, 1.7, math.pi - 1e-4, math.pi - 1e-7])
-def test_angle_is_the_norm_of_log(dtype, theta):
-    axis = np.array([0.3, -0.5, 0.8])
-    phi = (theta * axis / np.linalg.norm(axis)).astype(dtype)
-    C = so3.exp(jnp.asarray(phi))
-    a = so3.angle(C)
-    assert a.dtype == dtype
-    tol = 1e-12 if dtype == np.float64 else 2e-6
-    np.testing.assert_allclose(float(a), float(jnp.linalg.norm(so3.log(C))), atol=tol)
-    np.testing.assert_allclose(float(a), theta, atol=tol)
-
-
-def test_angle_has_a_finite_gradient_at_the_identity():
-    g = jax.grad(lambda p: so3.angle(so3.exp(p)))(jnp.zeros(3))
-    assert np.all(np.isfinite(np.asarray(g)))
-
-
-def test_angle_accepts_leading_batch_dimensions():
-    phi = np.random.default_rng(0).normal(size=(4, 5, 3))
-    C = so3.exp(jnp.asarray(phi))
-    np.testing.assert_allclose(
-        np.asarray(so3.angle(C)), np.linalg.norm(np.asarray(so3.log(C)), axis=-1), atol=1e-12
-    )

@@ -12,6 +12,20 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def materialize(x):
+    """``x``, bit for bit (NaN and inf included), computed once into a buffer of its own.
+
+    XLA:CPU copies cheap elementwise producers into every consumer fusion, also into consumers
+    that read each element many times (reductions, the small products above). A chain such as
+    random-noise generation feeding a ``(N, 2) -> (6,)`` reduction is then recomputed for each
+    output entry. A floating-point divide is one of the ops XLA does not duplicate into such
+    consumers, so ``x / (x == x)`` (1 where ``x`` is a number, 0 where it is NaN, which stays
+    NaN) ends the chain here. Divisors of the same shape as ``x`` also escape XLA's rewrite of
+    ``x / broadcast(c)`` into a multiply.
+    """
+    return x / (x == x).astype(x.dtype)
+
+
 def matmul(a, b):
     """``a @ b`` for small matrices, as a broadcast multiply and sum (fuses under vmap)."""
     return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
@@ -47,7 +61,7 @@ def cholesky(a):
             v = v - cols[k] * cols[k][..., j : j + 1]
         d = jnp.sqrt(v[..., j : j + 1])
         cols.append(jnp.where(below >= j, v / d, 0.0))
-    return jnp.stack(cols, axis=-1)
+    return materialize(jnp.stack(cols, axis=-1))
 
 
 def tril_inverse(low):
@@ -60,7 +74,7 @@ def tril_inverse(low):
         for k in range(i):
             r = r - low[..., i, k : k + 1] * rows[k]
         rows.append(r / low[..., i, i : i + 1])
-    return jnp.stack(rows, axis=-2)
+    return materialize(jnp.stack(rows, axis=-2))
 
 
 def spd_inverse(a):

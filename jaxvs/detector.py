@@ -107,7 +107,7 @@ def synthetic(key, T_co, X_o, K, noise: SyntheticNoise = SyntheticNoise()) -> Me
     present = seen & (jax.random.uniform(k_drop, (n,)) >= noise.p_dropout)
     frame_ok = jax.random.uniform(k_frame, ()) >= noise.p_frame_drop
     mask = present & frame_ok
-    z = jnp.where(mask[:, None], z, 0.0)
+    z = la.materialize(jnp.where(mask[:, None], z, 0.0))  # once, not per consumer (_linalg)
     Q = jnp.broadcast_to(jnp.eye(2, dtype=dtype) * noise.sigma_px**2, (n, 2, 2))
     return Measurement(z=z, Q=Q, mask=mask, frame_ok=frame_ok & jnp.any(mask))
 
@@ -288,7 +288,7 @@ def scene_detector(
         present = seen & ~hidden_missing & (dropped[:n] >= c.p_dropout)
         frame_ok = dropped[n] >= c.p_frame_drop
         reported = present & frame_ok & camera.in_image(z, width, height)
-        z = jnp.where(reported[:, None], z, 0.0)
+        z = la.materialize(jnp.where(reported[:, None], z, 0.0))
         Q = jnp.where(reported[:, None, None], Q, jnp.eye(2, dtype=dtype))
         meas = Measurement(z=z, Q=Q, mask=reported, frame_ok=frame_ok & jnp.any(reported))
         return SceneDetectorState(burst_left, st.conditions, st.occluders, st.distractor), meas

@@ -308,8 +308,8 @@ def update(
     eye2 = jnp.broadcast_to(jnp.eye(2, dtype=dtype), Q.shape)
     z_s = jnp.where(valid[:, None], z, zero2)
     Q_s = jnp.where(valid[:, None, None], Q, eye2)
-    eps = jnp.where(valid[:, None], z_s - uv, zero2)
-    H = jnp.where(valid[:, None, None], H, 0.0)
+    eps = la.materialize(jnp.where(valid[:, None], z_s - uv, zero2))
+    H = la.materialize(jnp.where(valid[:, None, None], H, 0.0))
 
     # Per-keypoint innovation covariance S_i = H_i P H_i^T + Q_i and Mahalanobis distance.
     S = la.matmul(la.matmul(H, state.P[None]), jnp.swapaxes(H, -1, -2)) + Q_s
@@ -321,7 +321,7 @@ def update(
         used = valid & (maha <= gate_d2)
     n_gated = jnp.sum(valid & ~used)
     W, _ = la.inv2(Q_s)
-    W = jnp.where(used[:, None, None], W, 0.0)
+    W = la.materialize(jnp.where(used[:, None, None], W, 0.0))
 
     # Square-root information form: with P = L L^T and M = I + L^T A L = Lm Lm^T (M >= I, so
     # well conditioned), P+ = (P^-1 + A)^-1 = L M^-1 L^T = B B^T with B = L Lm^-T: symmetric

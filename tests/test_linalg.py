@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxvs import _linalg as la
+from jaxvs import xla_options
 
 SETTINGS = settings(max_examples=40, deadline=None)
 DTYPES = [np.float32, np.float64]
@@ -156,3 +157,44 @@ def test_det3_equals_numpy_determinant(dtype):
     np.testing.assert_allclose(
         np.asarray(d), np.linalg.det(a.astype(np.float64)), rtol=RTOL[dtype] * 10, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_materialize_returns_its_input_bit_for_bit_nan_and_inf_included(dtype):
+    x = np.array([0.0, -0.0, 1.5, -3e-30, 7e30, np.inf, -np.inf, np.nan], dtype)
+    y = np.asarray(jax.jit(la.materialize)(x))
+    assert y.dtype == dtype
+    np.testing.assert_array_equal(y.view(np.uint8), x.view(np.uint8))
+    assert float(jax.grad(lambda a: la.materialize(a).sum())(dtype(2.0))) == 1.0
+
+
+def _fusions_computing(hlo: str, opcode: str) -> list[str]:
+    """The root lines of the fused computations of ``hlo`` that contain ``opcode``."""
+    roots = []
+    for block in hlo.split("\n\n"):
+        if block.lstrip().startswith("%fused") and f" {opcode}(" in block:
+            roots += [line for line in block.splitlines() if line.lstrip().startswith("ROOT")]
+    return roots
+
+
+def test_materialize_keeps_a_producer_chain_out_of_a_reducing_consumer():
+    # Noise generation (log1p, then a long chain of cheap ops) feeding a 6x6 product: without
+    # the materialisation XLA:CPU copies the chain after log1p into the product's reduction,
+    # which recomputes it for each of the 36 outputs.
+    W = jnp.asarray(np.random.default_rng(0).normal(size=(6, 6)), jnp.float32)
+
+    def product(key, barrier):
+        noise = jax.random.normal(key, (6, 6), jnp.float32)
+        return la.matmul(W, barrier(noise))
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+
+    def chain_roots(barrier):
+        f = jax.jit(jax.vmap(lambda k: product(k, barrier)))
+        hlo = f.lower(keys).compile(compiler_options=xla_options.compiler_options()).as_text()
+        return _fusions_computing(hlo, "clamp") + _fusions_computing(hlo, "maximum")
+
+    # erf_inv's clamp of its argument sits in the chain after log1p.
+    assert any(" reduce(" in r for r in chain_roots(lambda x: x)), "premise: XLA fuses the chain"
+    roots = chain_roots(la.materialize)
+    assert roots and not any(" reduce(" in r for r in roots)

@@ -122,11 +122,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the figures to this file")
     ap.add_argument("--image", action="store_true", help="480x640 image frames (keypoint_net)")
     ap.add_argument("--weights", default=None, help="keypoint_net weights (default: shipped)")
+    ap.add_argument(
+        "--server-cpu", type=int, default=None, help="pass --cpu CORE to jaxvs serve (pinned)"
+    )
     args = ap.parse_args(argv)
 
     endpoint = f"tcp://127.0.0.1:{_port()}"
     cmd = [sys.executable, "-m", "jaxvs.cli", "serve", "--bind", endpoint, "--quiet"]
     cmd += ["--object", args.object, "--method", args.method]
+    if args.server_cpu is not None:
+        cmd += ["--cpu", str(args.server_cpu)]
     image = None
     if args.image:
         sc, params, K = _scene(args.object)

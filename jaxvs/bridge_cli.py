@@ -47,6 +47,14 @@ def add_commands(sub) -> None:
     s.add_argument("--curve-clients", default=None, help="folder of authorised client .key files")
     s.add_argument("--keypoint-weights", default=None, help="keypoint_net weights for image frames")
     s.add_argument("--quiet", action="store_true", help="no per-connection log lines")
+    s.add_argument(
+        "--cpu",
+        type=int,
+        default=None,
+        metavar="CORE",
+        help="pin the server (all its threads) to this CPU core; on the CPU backend XLA then "
+        "runs each step without cross-core hand-offs (see BENCHMARKS.md, Bridge)",
+    )
     s.set_defaults(func=cmd_serve)
 
     k = sub.add_parser(
@@ -91,6 +99,13 @@ def cmd_serve(args) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.cpu is not None:
+        cores = sorted(os.sched_getaffinity(0))
+        if args.cpu not in cores:
+            print(f"error: --cpu {args.cpu} is not one of this process's cores {cores}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        os.sched_setaffinity(0, {args.cpu})  # before JAX starts its thread pool
     fx, fy, cx, cy = args.intrinsics
     fields = {
         "object": args.object,

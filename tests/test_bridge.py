@@ -358,3 +358,23 @@ def test_serve_refuses_an_unreadable_mesh(tmp_path, capsys):
     rc = cli.main(["serve", "--object", "block", "--mesh", str(bad), "--quiet"])
     assert rc == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_cli_refuses_a_cpu_core_the_process_may_not_use(capsys):
+    assert cli.main(["serve", "--cpu", "100000"]) == 2
+    assert "--cpu 100000" in capsys.readouterr().err
+
+
+def test_cli_pins_the_server_to_the_given_core_before_serving(monkeypatch, capsys):
+    pinned = []
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: pinned.append(set(cores)))
+
+    class Unbindable:  # stops cmd_serve right after configuration, before any socket
+        def __init__(self, *a, **kw):
+            raise RuntimeError("not starting in this test")
+
+    monkeypatch.setattr(bridge, "Server", Unbindable)
+    core = min(os.sched_getaffinity(0))
+    assert cli.main(["serve", "--cpu", str(core), "--quiet"]) == 2
+    assert pinned == [{core}]
+    assert "not starting in this test" in capsys.readouterr().err

@@ -110,12 +110,15 @@ def take(pool, n):
 
 
 # XLA options of every timed program: jaxvs's (xla_options.compiler_options(), as its own entry
-# points use) unless --xla defaults; set once by main().
-XLA = {"options": xla_options.compiler_options()}
+# points use) unless --xla defaults; set once by main(). "jaxvs" is resolved at the first jit, so
+# that importing this module does not start JAX's backend (--cpu-devices must come first).
+XLA = {"options": "jaxvs"}
 
 
 def jit(f, **kw):
     """``jax.jit`` with the benchmark's XLA options."""
+    if XLA["options"] == "jaxvs":
+        XLA["options"] = xla_options.compiler_options()
     return jax.jit(f, compiler_options=XLA["options"], **kw)
 
 
@@ -346,6 +349,28 @@ def fmt_counts(c):
     return f"{c['fusion']} fusions, {c['dot']} dots, {c['custom-call']} custom calls, {c['other']} other"
 
 
+def shard(args, axes):
+    """Batched arguments split along their trial axis over all CPU devices (``--cpu-devices``),
+    shared ones replicated; unchanged with one device. ``jit`` then runs one partition per device."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return args
+    mesh = jax.sharding.Mesh(np.array(devices), ("trials",))
+
+    def put(a, ax):
+        spec = () if ax is None else (None,) * ax + ("trials",)
+        return jax.device_put(
+            a, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*spec))
+        )
+
+    return tuple(put(a, ax) for a, ax in zip(args, axes, strict=True))
+
+
+def shard_note() -> str:
+    n = len(jax.devices())
+    return "" if n == 1 else f" (split over {n} CPU devices)"
+
+
 def run_dtype(name, pool, X_o, K, opts):
     dtype = {"float32": jnp.float32, "float64": jnp.float64}[name]
     ndt = np.dtype(name)
@@ -406,13 +431,19 @@ def run_dtype(name, pool, X_o, K, opts):
         f"= {fmt_rate(np_rate)} trial-steps/s"
     )
     vstep = jit(jax.vmap(jax_step, in_axes=STEP_AXES))
+    where = shard_note()
+    if where:
+        one_device = jax_args(take(pool, 512), X_o, K, dtype)
+        a, b = vstep(*one_device), vstep(*shard(one_device, STEP_AXES))
+        d = max(rel(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+        print(f"    split over the devices vs one device, max relative difference: {d:.1e}")
     for B in opts.batches:
-        bargs = jax_args(take(pool, B), X_o, K, dtype)
+        bargs = shard(jax_args(take(pool, B), X_o, K, dtype), STEP_AXES)
         s = summary(time_calls(vstep, bargs, 3 if q else 10, 1, warmup=2))
         rate = B / s[0]
         ratio = rate / np_rate
         print(
-            f"    vmap {B:6d}: {s[0] * 1e3:8.2f} ms per call [{s[1] * 1e3:.2f}, {s[2] * 1e3:.2f}] "
+            f"    vmap {B:6d}{where}: {s[0] * 1e3:8.2f} ms per call [{s[1] * 1e3:.2f}, {s[2] * 1e3:.2f}] "
             f"= {fmt_rate(rate)} trial-steps/s [{fmt_rate(B / s[2])}, {fmt_rate(B / s[1])}]   "
             f"{verdict(rate >= TARGET_THROUGHPUT)} (>= 1e6)   "
             f"{ratio:6.0f}x NumPy {verdict(ratio >= TARGET_THROUGHPUT_RATIO)} (>= {TARGET_THROUGHPUT_RATIO:g}x)"
@@ -427,14 +458,16 @@ def run_dtype(name, pool, X_o, K, opts):
     state, v_c, _, Q, Xj, Kj, T_cdo = jax_args(tr, X_o, K, dtype)
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     sargs = (state, v_c, c(tr["t_true"]), c(tr["C_true"]), c(noise), Q, Xj, Kj, T_cdo)
-    episode = jit(jax.vmap(make_episode(T), in_axes=(0, 0, 0, 0, 1, 0, None, None, 0)))
+    axes = (0, 0, 0, 0, 1, 0, None, None, 0)
+    sargs = shard(sargs, axes)
+    episode = jit(jax.vmap(make_episode(T), in_axes=axes))
     t0 = time.perf_counter()
     out = jax.block_until_ready(episode(*sargs))
     compile_s = time.perf_counter() - t0
     assert np.all(np.isfinite(np.asarray(out[2]))), "non-finite entropy in the episode"
     s = summary(time_calls(episode, sargs, 2 if q else 5, 1, warmup=1))
     print(
-        f"(c) jit(vmap(scan {T} steps)) over {B} trials, closed loop: {s[0] * 1e3:.1f} ms per call "
+        f"(c) jit(vmap(scan {T} steps)) over {B} trials{where}, closed loop: {s[0] * 1e3:.1f} ms per call "
         f"[{s[1] * 1e3:.1f}, {s[2] * 1e3:.1f}] = {fmt_rate(B * T / s[0])} trial-steps/s "
         f"[{fmt_rate(B * T / s[2])}, {fmt_rate(B * T / s[1])}] (first call, with compilation: {compile_s:.1f} s)"
     )
@@ -504,7 +537,16 @@ def main(argv=None):
         default="jaxvs",
         help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
     )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="(b) and (c) with the trials split over this many XLA CPU devices "
+        "(jax_num_cpu_devices): one program partition per core, no hand-offs between cores",
+    )
     opts = p.parse_args(argv)
+    if opts.cpu_devices > 1:  # before anything starts the backend
+        jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
     XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
 
     info = machine()

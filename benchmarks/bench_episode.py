@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_reference as npr
-from benchmarks.bench_step import XLA, jit, machine, summary
+from benchmarks.bench_step import XLA, jit, machine, shard_note, summary
 from jaxvs import detector, objects, servo, trials, worlds, xla_options
 
 TARGET_EKF = 1000.0  # episodes/s
@@ -47,6 +47,17 @@ def make_run(method, X_o, K, noise, cfg):
         return detector.synthetic(k, T, X_o, K, noise)
 
     return jit(lambda key, tr: servo.run(key, tr, world, detect, ctrl, cfg)), world, ctrl
+
+
+def shard_trials(tr):
+    """The trial batch split along its first axis over all devices (unchanged on one)."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return tr
+    mesh = jax.sharding.Mesh(np.array(devices), ("trials",))
+    return jax.device_put(
+        tr, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
+    )
 
 
 def time_jax(fn, args, calls):
@@ -148,7 +159,15 @@ def main(argv=None):
         default="jaxvs",
         help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
     )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="split the trials over this many XLA CPU devices (jax_num_cpu_devices)",
+    )
     opts = p.parse_args(argv)
+    if opts.cpu_devices > 1:  # before anything starts the backend
+        jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
     XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
 
     info = machine()
@@ -163,13 +182,14 @@ def main(argv=None):
     for method in opts.methods:
         n = opts.trials if method == "ekf" else (opts.pnp_trials or opts.trials)
         X_o, K, tr, noise = setup(n)
+        tr = shard_trials(tr)
         run, _, _ = make_run(method, X_o, K, noise, cfg)
         ep, compile_s, ts = time_jax(run, (jax.random.PRNGKey(3), tr), opts.calls)
         s = summary([ts])
         rates[method] = n / s[0]
         conv = float(np.mean(np.asarray(ep.converged)))
         print(
-            f"  {method:4s} {n:5d} x {opts.steps} steps: {s[0]:8.3f} s per call "
+            f"  {method:4s} {n:5d} x {opts.steps} steps{shard_note()}: {s[0]:8.3f} s per call "
             f"[{min(ts):.3f}, {max(ts):.3f}] = {rates[method]:9.1f} episodes/s "
             f"({n * opts.steps / s[0]:.3g} trial-steps/s); compile {compile_s:.1f} s; "
             f"converged {conv:.0%}"

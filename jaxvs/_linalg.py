@@ -9,6 +9,7 @@ scalars (unrolled at trace time), which XLA fuses into one vectorised loop over 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -115,3 +116,51 @@ def inv2(a):
         / det[..., None, None]
     )
     return inv, det
+
+
+# --------------------------------------------------------------------------------------------
+# LAPACK routines that stay safe on several CPU devices
+
+
+def _one_matrix_at_a_time(fn):
+    """``fn`` whose ``vmap`` is a ``lax.map`` over the batch: one LAPACK call per matrix.
+
+    A batched LAPACK call on the CPU splits its batch over XLA's shared thread pool and blocks
+    until the pieces are done; two such calls at once (two CPU devices each running its partition
+    of a sharded batch) can take every pool thread and wait on each other forever. One matrix per
+    call never splits, so it cannot.
+    """
+    f = jax.custom_batching.custom_vmap(fn)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = tuple(
+            a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
+            for a, b in zip(args, in_batched, strict=True)
+        )
+        out = jax.lax.map(lambda xs: f(*xs), args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
+
+
+def _several_cpu_devices() -> bool:
+    return jax.default_backend() == "cpu" and jax.local_device_count() > 1
+
+
+_eigh_each = _one_matrix_at_a_time(lambda a: jnp.linalg.eigh(a))
+_svd_each = _one_matrix_at_a_time(lambda a: jnp.linalg.svd(a))
+_svd_thin_each = _one_matrix_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False))
+
+
+def eigh(a):
+    """``jnp.linalg.eigh(a)``; under ``vmap`` on several CPU devices, one matrix per LAPACK call
+    (see :func:`_one_matrix_at_a_time`), batched otherwise (faster on one device)."""
+    return _eigh_each(a) if _several_cpu_devices() else jnp.linalg.eigh(a)
+
+
+def svd(a, full_matrices: bool = True):
+    """``jnp.linalg.svd(a, full_matrices)``, on several CPU devices as :func:`eigh`."""
+    if not _several_cpu_devices():
+        return jnp.linalg.svd(a, full_matrices=full_matrices)
+    return (_svd_each if full_matrices else _svd_thin_each)(a)

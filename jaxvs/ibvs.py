@@ -27,6 +27,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
+from jaxvs import _linalg as la
 from jaxvs import camera, se3
 from jaxvs._checks import as_float, choice, same_dim
 
@@ -106,7 +107,7 @@ def interaction_matrices(s, Z):
 
 def _svd_pinv_parts(L, rcond):
     """``(U, 1/sigma, V^T, sigma, keep)`` of ``L = U diag(sigma) V^T``, 1/sigma 0 where dropped."""
-    U, sig, Vt = jnp.linalg.svd(L, full_matrices=False)
+    U, sig, Vt = la.svd(L, full_matrices=False)
     keep = sig > rcond * sig[0]
     inv = jnp.where(keep, 1.0 / jnp.where(keep, sig, jnp.ones_like(sig)), jnp.zeros_like(sig))
     return U, inv, Vt, sig, keep

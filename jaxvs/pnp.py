@@ -103,11 +103,11 @@ def dlt(xy, X_o, valid):
     r1 = jnp.concatenate([Xh, zero, -x * Xh], -1)
     r2 = jnp.concatenate([zero, Xh, -y * Xh], -1)
     A = jnp.concatenate([r1, r2], 0) * jnp.concatenate([wv, wv])[:, None]  # (2N, 12)
-    _, vecs = jnp.linalg.eigh(A.T @ A)
+    _, vecs = la.eigh(A.T @ A)
     Pm = vecs[:, 0].reshape(3, 4)
     depth = Pm[2] @ Xh.T  # (N,)
     Pm = jnp.where(jnp.sum(depth * wv) < 0, -Pm, Pm)
-    U, S, Vt = jnp.linalg.svd(Pm[:, :3])
+    U, S, Vt = la.svd(Pm[:, :3])
     D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(la.det3(U @ Vt))))
     R = U @ D @ Vt
     s = jnp.mean(S) + 1e-30
@@ -133,7 +133,7 @@ def homography_start(xy, X_o, valid):
     nv = jnp.maximum(wv.sum(), 1.0)
     c = (X_o * wv[:, None]).sum(0) / nv
     d = (X_o - c) * wv[:, None]
-    _, B = jnp.linalg.eigh(d.T @ d)  # ascending: B[:, 0] is the normal
+    _, B = la.eigh(d.T @ d)  # ascending: B[:, 0] is the normal
     B = jnp.stack([B[:, 2], B[:, 1], jnp.cross(B[:, 2], B[:, 1])], axis=-1)  # [u1 u2 n], det +1
     p = d @ B  # (N, 3) plane coordinates
     sigma = jnp.sqrt(jnp.sum(p[:, :2] ** 2) / nv) + 1e-12
@@ -143,13 +143,13 @@ def homography_start(xy, X_o, valid):
     r1 = jnp.concatenate([a, b, one, zero, zero, zero, -x * a, -x * b, -x], -1)
     r2 = jnp.concatenate([zero, zero, zero, a, b, one, -y * a, -y * b, -y], -1)
     A = jnp.concatenate([r1, r2], 0) * jnp.concatenate([wv, wv])[:, None]  # (2N, 9)
-    _, vecs = jnp.linalg.eigh(A.T @ A)
+    _, vecs = la.eigh(A.T @ A)
     Hm = vecs[:, 0].reshape(3, 3)
     lam = 2.0 / (jnp.linalg.norm(Hm[:, 0]) + jnp.linalg.norm(Hm[:, 1]) + 1e-30)
     Hm = jnp.where(Hm[2, 2] < 0, -Hm, Hm) * lam  # plane origin in front: t_z > 0
     h1, h2 = Hm[:, 0], Hm[:, 1]
     M = jnp.stack([h1, h2, jnp.cross(h1, h2)], axis=-1)
-    U, _, Vt = jnp.linalg.svd(M)
+    U, _, Vt = la.svd(M)
     D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype).at[2].set(jnp.sign(la.det3(U @ Vt))))
     C_cp = U @ D @ Vt
     C = C_cp @ B.T

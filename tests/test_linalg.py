@@ -198,3 +198,36 @@ def test_materialize_keeps_a_producer_chain_out_of_a_reducing_consumer():
     assert any(" reduce(" in r for r in chain_roots(lambda x: x)), "premise: XLA fuses the chain"
     roots = chain_roots(la.materialize)
     assert roots and not any(" reduce(" in r for r in roots)
+
+
+def _batched_spd(n, batch=5, seed=0):
+    a = np.random.default_rng(seed).normal(size=(batch, n, n))
+    return jnp.asarray(a @ np.swapaxes(a, -1, -2) + n * np.eye(n))
+
+
+def test_one_matrix_at_a_time_eigh_and_svd_equal_the_batched_routines():
+    a = _batched_spd(4)
+    for mine, ref in [
+        (la._eigh_each, jnp.linalg.eigh),
+        (la._svd_each, jnp.linalg.svd),
+        (la._svd_thin_each, lambda m: jnp.linalg.svd(m, full_matrices=False)),
+    ]:
+        for x, y in zip(jax.vmap(mine)(a), ref(a), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    nested = jax.vmap(jax.vmap(la._eigh_each))(jnp.stack([a, 2 * a]))[0]
+    np.testing.assert_allclose(np.asarray(nested[1]), 2 * np.asarray(jnp.linalg.eigh(a)[0]), 1e-5)
+
+
+def test_one_matrix_at_a_time_makes_one_lapack_call_per_matrix_under_vmap():
+    # A batched call splits its batch over XLA's CPU pool and waits: two at once (two devices)
+    # can deadlock. Under vmap the one-at-a-time routines call LAPACK on (n, n) operands only.
+    a = _batched_spd(3, batch=8)
+
+    def lapack_result_shapes(f):
+        hlo = jax.jit(jax.vmap(f)).lower(a).compile().as_text()
+        return [ln.split("=")[1].split("custom-call")[0] for ln in hlo.splitlines()
+                if "custom_call_target=\"lapack" in ln]  # fmt: skip
+
+    assert all("[8," in s for s in lapack_result_shapes(jnp.linalg.eigh)), "premise: batched"
+    shapes = lapack_result_shapes(la._eigh_each)
+    assert shapes and not any("[8," in s for s in shapes)

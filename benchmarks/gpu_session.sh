@@ -7,8 +7,10 @@
 #                                                (BUDGET=seconds of training, default 300)
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
 #
-# Needs the MuJoCo/MJX wheels in .whl/ and the GL runtime debs in .gl/ (see the device notes in
-# BENCHMARKS.md); renders with EGL on the device's GPU.
+# Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
+# GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
+# device's GPU. On 2026-12-15 a 150 s gear training (BUDGET=150) was far too short (ADD-0.1d 0 %,
+# keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
 phase=${1:?phase: train-bench | train-rest}
 OUT=${OUT:?OUT must be set}
@@ -21,7 +23,7 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=0.6 PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 T="--count 4000 --calib-count 150 --eval-count 150 --batch 32 --crop 192 256 --lr 1e-3"
 T="$T --dtype bfloat16 --reserve-s 30"
-clean() { grep -v "render:\|^ \|Traceback\|Exception ig\|TypeError"; }
+clean() { grep -v "render:\|cuda_timer\|Exception ig"; }
 case "$phase" in
   train-bench)
     python3 -m keypoint_net.train_all --out "$OUT" --objects gear $T --budget-s "${BUDGET:-300}" 2>&1 \
@@ -29,7 +31,7 @@ case "$phase" in
     W="$OUT/gear.npz"
     {
       timeout 40 python3 -m benchmarks.bench_keypoints --weights "$W" --frames 50 --renders 20
-      timeout 100 python3 -m benchmarks.bench_closed_loop --batch 1 64 1024 --steps 20 \
+      timeout 240 python3 -m benchmarks.bench_closed_loop --batch 1 64 1024 --steps 20 \
         --workers 16 --weights "$W"
       timeout 45 python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30 --weights "$W"
     } 2>&1 | clean | tee "$OUT/bench.txt"

@@ -128,7 +128,9 @@ def _one_matrix_at_a_time(fn):
     A batched LAPACK call on the CPU splits its batch over XLA's shared thread pool and blocks
     until the pieces are done; two such calls at once (two CPU devices each running its partition
     of a sharded batch) can take every pool thread and wait on each other forever. One matrix per
-    call never splits, so it cannot.
+    call never splits, so it cannot. Not differentiable (``custom_vmap`` has no JVP rule): jaxvs
+    uses these only where nothing is differentiated (PnP's closed-form starts, IBVS's
+    pseudo-inverse); differentiate through those on one device.
     """
     f = jax.custom_batching.custom_vmap(fn)
 

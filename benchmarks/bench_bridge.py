@@ -15,7 +15,8 @@ sends it; the server area-averages it to the network's 240 x 320, runs the shipp
 voting (on the GPU where there is one), then the EKF step. The round trip then includes 0.9 MB
 of payload each way's worth of copying and the network.
 
-Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000] [--image]``.
+Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000] [--image]
+[--server-cpu CORE]`` (the last pins the server: ``jaxvs serve --cpu CORE``).
 Targets (issue 7): median <= 1 ms, p99 <= 5 ms (keypoint frames).
 """
 

@@ -21,8 +21,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_reference as npr
-from benchmarks.bench_step import XLA, jit, machine, shard_note, summary
-from jaxvs import detector, objects, servo, trials, worlds, xla_options
+from benchmarks.bench_step import (
+    XLA,
+    add_xla_arguments,
+    apply_xla_arguments,
+    jit,
+    machine,
+    shard,
+    shard_note,
+    summary,
+)
+from jaxvs import detector, objects, servo, trials, worlds
 
 TARGET_EKF = 1000.0  # episodes/s
 GAIN = 1.0
@@ -47,17 +56,6 @@ def make_run(method, X_o, K, noise, cfg):
         return detector.synthetic(k, T, X_o, K, noise)
 
     return jit(lambda key, tr: servo.run(key, tr, world, detect, ctrl, cfg)), world, ctrl
-
-
-def shard_trials(tr):
-    """The trial batch split along its first axis over all devices (unchanged on one)."""
-    devices = jax.devices()
-    if len(devices) == 1:
-        return tr
-    mesh = jax.sharding.Mesh(np.array(devices), ("trials",))
-    return jax.device_put(
-        tr, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
-    )
 
 
 def time_jax(fn, args, calls):
@@ -153,22 +151,9 @@ def main(argv=None):
     p.add_argument("--calls", type=int, default=3, help="timed calls per method after compile")
     p.add_argument("--numpy-episodes", type=int, default=3)
     p.add_argument("--profile", action="store_true")
-    p.add_argument(
-        "--xla",
-        choices=("jaxvs", "defaults"),
-        default="jaxvs",
-        help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
-    )
-    p.add_argument(
-        "--cpu-devices",
-        type=int,
-        default=1,
-        help="split the trials over this many XLA CPU devices (jax_num_cpu_devices)",
-    )
+    add_xla_arguments(p)
     opts = p.parse_args(argv)
-    if opts.cpu_devices > 1:  # before anything starts the backend
-        jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
-    XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
+    apply_xla_arguments(opts)
 
     info = machine()
     info["command"] = info["command"].replace("bench_step", "bench_episode")
@@ -182,7 +167,7 @@ def main(argv=None):
     for method in opts.methods:
         n = opts.trials if method == "ekf" else (opts.pnp_trials or opts.trials)
         X_o, K, tr, noise = setup(n)
-        tr = shard_trials(tr)
+        (tr,) = shard((tr,), (0,))
         run, _, _ = make_run(method, X_o, K, noise, cfg)
         ep, compile_s, ts = time_jax(run, (jax.random.PRNGKey(3), tr), opts.calls)
         s = summary([ts])

@@ -349,6 +349,30 @@ def fmt_counts(c):
     return f"{c['fusion']} fusions, {c['dot']} dots, {c['custom-call']} custom calls, {c['other']} other"
 
 
+def add_xla_arguments(p) -> None:
+    """``--xla`` and ``--cpu-devices``, shared by the benchmarks that time jitted programs."""
+    p.add_argument(
+        "--xla",
+        choices=("jaxvs", "defaults"),
+        default="jaxvs",
+        help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
+    )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="split the batched trials over this many XLA CPU devices (jax_num_cpu_devices): "
+        "one program partition per core, no hand-offs between cores",
+    )
+
+
+def apply_xla_arguments(opts) -> None:
+    """Set the device count (before anything starts the backend) and the compiler options."""
+    if opts.cpu_devices > 1:
+        jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
+    XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
+
+
 def shard(args, axes):
     """Batched arguments split along their trial axis over all CPU devices (``--cpu-devices``),
     shared ones replicated; unchanged with one device. ``jit`` then runs one partition per device."""
@@ -531,23 +555,9 @@ def main(argv=None):
         "--profile", action="store_true", help="time each part alone (float32, vmap 65536)"
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke test)")
-    p.add_argument(
-        "--xla",
-        choices=("jaxvs", "defaults"),
-        default="jaxvs",
-        help="compiler options: jaxvs.xla_options (default) or XLA's defaults",
-    )
-    p.add_argument(
-        "--cpu-devices",
-        type=int,
-        default=1,
-        help="(b) and (c) with the trials split over this many XLA CPU devices "
-        "(jax_num_cpu_devices): one program partition per core, no hand-offs between cores",
-    )
+    add_xla_arguments(p)
     opts = p.parse_args(argv)
-    if opts.cpu_devices > 1:  # before anything starts the backend
-        jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
-    XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
+    apply_xla_arguments(opts)
 
     info = machine()
     info["XLA compiler options"] = XLA["options"] or "XLA defaults"

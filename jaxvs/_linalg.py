@@ -128,9 +128,8 @@ def _one_matrix_at_a_time(fn):
     A batched LAPACK call on the CPU splits its batch over XLA's shared thread pool and blocks
     until the pieces are done; two such calls at once (two CPU devices each running its partition
     of a sharded batch) can take every pool thread and wait on each other forever. One matrix per
-    call never splits, so it cannot. Not differentiable (``custom_vmap`` has no JVP rule): jaxvs
-    uses these only where nothing is differentiated (PnP's closed-form starts, IBVS's
-    pseudo-inverse); differentiate through those on one device.
+    call never splits, so it cannot. Derivatives are ``fn``'s own, batched as usual (jaxvs
+    differentiates neither PnP's closed-form starts nor IBVS's pseudo-inverse).
     """
     f = jax.custom_batching.custom_vmap(fn)
 
@@ -143,7 +142,10 @@ def _one_matrix_at_a_time(fn):
         out = jax.lax.map(lambda xs: f(*xs), args)
         return out, jax.tree.map(lambda _: True, out)
 
-    return f
+    # custom_vmap has no differentiation rule of its own: derivatives are fn's (batched as usual).
+    g = jax.custom_jvp(lambda *args: f(*args))
+    g.defjvp(lambda primals, tangents: jax.jvp(fn, primals, tangents))
+    return g
 
 
 def _several_cpu_devices() -> bool:

@@ -231,3 +231,15 @@ def test_one_matrix_at_a_time_makes_one_lapack_call_per_matrix_under_vmap():
     assert all("[8," in s for s in lapack_result_shapes(jnp.linalg.eigh)), "premise: batched"
     shapes = lapack_result_shapes(la._eigh_each)
     assert shapes and not any("[8," in s for s in shapes)
+
+
+def test_one_matrix_at_a_time_routines_have_the_derivatives_of_the_batched_ones():
+    a = _batched_spd(3, batch=4)[:, :, :2]  # (4, 3, 2): a thin SVD
+    for mine, ref in [
+        (lambda m: la._svd_thin_each(m)[1].sum(), lambda m: jnp.linalg.svd(m, False)[1].sum()),
+        (lambda m: la._eigh_each(m @ m.T)[0][-1], lambda m: jnp.linalg.eigh(m @ m.T)[0][-1]),
+    ]:
+        for d in (jax.grad, jax.jacfwd):
+            np.testing.assert_allclose(
+                np.asarray(jax.vmap(d(mine))(a)), np.asarray(jax.vmap(d(ref))(a)), 1e-5, 1e-6
+            )

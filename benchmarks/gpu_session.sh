@@ -6,13 +6,15 @@
 #   bash benchmarks/gpu_session.sh train-bench   # gear weights, then the GPU benchmarks with them
 #                                                (BUDGET=seconds of training, default 300)
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
+#   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
+#                                                the GPU (BUDGET seconds each, default 540)
 #
 # Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
 # GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
 # device's GPU. On 2026-12-15 a 150 s gear training (BUDGET=150) was far too short (ADD-0.1d 0 %,
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
-phase=${1:?phase: train-bench | train-rest}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART...}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -39,6 +41,28 @@ case "$phase" in
   train-rest)
     python3 -m keypoint_net.train_all --out "$OUT" --objects zigzag cat pipe connector $T \
       --budget-s 540 2>&1 | grep -v render: | tee "$OUT/log_rest.txt"
+    ;;
+  train-parallel)
+    # Each process trains on the clock (TrainConfig.seconds), so sharing the GPU does not
+    # break the budget; one process's rendering, compiling and evaluation overlap another's
+    # training. The 2026-12-15 H100 step of the 1.24 M-parameter network was 12.8 ms.
+    shift
+    n=$#
+    P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch 32 --lr 2e-3"
+    P="$P --crop ${CROP:-128 160} --dtype bfloat16 --reserve-s 35 --widths 16 32 48 96 128"
+    P="$P --context 2 4 --workers $((16 / n))"
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 2))")
+    for part in "$@"; do
+      python3 -m keypoint_net.train_all --out "$OUT" --objects "$part" --summary "summary_$part.json" $P \
+        --budget-s "${BUDGET:-540}" > "$OUT/log_$part.txt" 2>&1 &
+    done
+    wait
+    {  # one log file: at most 8 files come back from the device
+      cat "$OUT/gpu.txt"
+      for part in "$@"; do echo "== $part"; grep -v "render:" "$OUT/log_$part.txt"; done
+    } > "$OUT/logs.txt"
+    rm -f "$OUT"/log_*.txt "$OUT/gpu.txt"
+    grep -E "ADD|Error|error" "$OUT/logs.txt"
     ;;
   *) echo "unknown phase $phase"; exit 2 ;;
 esac

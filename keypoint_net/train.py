@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import math
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -26,7 +27,15 @@ import optax
 
 from keypoint_net import model as _model
 
-__all__ = ["TrainConfig", "TrainState", "loss_fn", "make_step", "train"]
+__all__ = [
+    "TrainConfig",
+    "TrainState",
+    "init_state",
+    "learning_rate",
+    "loss_fn",
+    "make_step",
+    "train",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +53,10 @@ class TrainConfig:
       crop: (h, w) random crops (multiples of 16) containing the part's centre keypoint, or
         None for whole images. The network is fully convolutional and the vector targets
         translation-equivariant, so crops train the same function at a fraction of the cost.
+      seconds: train for this wall-clock time instead of a step count: the cosine decay runs
+        over the elapsed training time (the warm-up still over the first ``warmup`` steps) and
+        ``steps`` is only a cap. A budget that holds whatever the step time turns out to be
+        (another process sharing the GPU, a slower card); resuming continues the clock.
     """
 
     steps: int = 2000
@@ -58,12 +71,23 @@ class TrainConfig:
     log_every: int = 25
     ckpt_every: int = 500
     crop: tuple[int, int] | None = None
+    seconds: float | None = None
 
 
 class TrainState(NamedTuple):
+    """Parameters, optimiser state, steps done and training seconds so far (float32)."""
+
     params: dict
     opt_state: optax.OptState
     step: jax.Array
+    seconds: jax.Array
+
+
+def init_state(params, opt) -> TrainState:
+    """A fresh :class:`TrainState` for ``params`` and optimiser ``opt``."""
+    return TrainState(
+        params, opt.init(params), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
+    )
 
 
 def target_vectors(kp, h: int, w: int):
@@ -122,28 +146,46 @@ def random_crop(key, rgb, mask, kp, size):
     return jax.vmap(one)(rgb, mask, kp, x0, y0)
 
 
+def learning_rate(cfg: TrainConfig, step: int, seconds: float = 0.0) -> float:
+    """The learning rate of step ``step`` (0-based) after ``seconds`` of training.
+
+    Linear warm-up from 0 over ``cfg.warmup`` steps, then cosine decay from ``cfg.lr`` to
+    ``cfg.lr * cfg.final_lr_ratio``: over the steps after the warm-up, or, with
+    ``cfg.seconds``, over the elapsed time (``min(step / warmup, 1)`` times the cosine of
+    ``seconds / cfg.seconds``).
+    """
+    lo, hi = cfg.lr * cfg.final_lr_ratio, cfg.lr
+    warm = max(min(cfg.warmup, cfg.steps - 1), 1)
+    ramp = min(step / warm, 1.0)
+    if cfg.seconds is not None:
+        f = min(max(seconds / cfg.seconds, 0.0), 1.0)
+    elif step < warm:
+        return hi * ramp
+    else:
+        f = min((step - warm) / max(cfg.steps - warm, 1), 1.0)
+    return ramp * (lo + (hi - lo) * 0.5 * (1.0 + math.cos(math.pi * f)))
+
+
 def make_optimizer(cfg: TrainConfig):
-    """Adam(W) with linear warm-up and cosine decay, gradient clipping at norm 1."""
-    sched = optax.warmup_cosine_decay_schedule(
-        0.0, cfg.lr, min(cfg.warmup, max(cfg.steps - 1, 1)), max(cfg.steps, 2),
-        cfg.lr * cfg.final_lr_ratio,
-    )  # fmt: skip
+    """Adam(W) at unit learning rate after gradient clipping at norm 1; the step scales the
+    update by :func:`learning_rate` (passed in, so the schedule can follow the clock)."""
     return optax.chain(
-        optax.clip_by_global_norm(1.0), optax.adamw(sched, weight_decay=cfg.weight_decay)
-    ), sched
+        optax.clip_by_global_norm(1.0), optax.adamw(1.0, weight_decay=cfg.weight_decay)
+    )
 
 
 @functools.cache
 def make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
-    """A jitted ``step(state, key, rgb, mask, kp) -> (state, (loss, seg, vec))``.
+    """A jitted ``step(state, key, rgb, mask, kp, lr) -> (state, (loss, seg, vec))``.
 
     ``rgb``, ``mask``, ``kp`` are the whole dataset (N, ...); a batch of ``cfg.batch_size``
-    samples is drawn from it with ``key``.
+    samples is drawn from it with ``key``. ``lr`` is this step's learning rate
+    (:func:`learning_rate`). ``state.seconds`` passes through (the host keeps the clock).
     """
-    opt, _ = make_optimizer(cfg)
+    opt = make_optimizer(cfg)
 
     @jax.jit
-    def step(state: TrainState, key, rgb, mask, kp):
+    def step(state: TrainState, key, rgb, mask, kp, lr):
         k_idx, k_crop = jax.random.split(key)
         idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, rgb.shape[0])
         x, m, k = rgb[idx], mask[idx], kp[idx]
@@ -154,8 +196,10 @@ def make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
             state.params, x, m, k, model_cfg, cfg.seg_weight, cfg.seg_balance
         )
         updates, opt_state = opt.update(g, state.opt_state, state.params)
+        updates = jax.tree_util.tree_map(lambda u: (lr * u).astype(u.dtype), updates)
         params = optax.apply_updates(state.params, updates)
-        return TrainState(params, opt_state, state.step + 1), (loss, seg, vec)
+        state = TrainState(params, opt_state, state.step + 1, state.seconds)
+        return state, (loss, seg, vec)
 
     return step, opt
 
@@ -196,7 +240,7 @@ def train(
     step_fn, opt = make_step(cfg, model_cfg)
     key = jax.random.PRNGKey(cfg.seed)
     params = _model.init(key, model_cfg, (h, w))
-    state = TrainState(params, opt.init(params), jnp.zeros((), jnp.int32))
+    state = init_state(params, opt)
     ckpt = out / "checkpoint.msgpack"
     if ckpt.exists():
         state = flax.serialization.from_bytes(state, ckpt.read_bytes())
@@ -204,7 +248,6 @@ def train(
     rgb = jnp.asarray(dataset.rgb)
     mask = jnp.asarray(dataset.mask)
     kp = jnp.asarray(dataset.keypoints)
-    _, sched = make_optimizer(cfg)
     log_path = out / "loss_log.csv"
     new_log = not log_path.exists() or start == 0
     history = []
@@ -215,23 +258,32 @@ def train(
             writer.writerow(["step", "loss", "seg", "vec", "lr", "seconds"])
         bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress)
         stop = cfg.steps if until is None else min(int(until), cfg.steps)
+        clock = float(state.seconds)  # training seconds before this call (resumed runs)
+        t_prev = None
         for s in range(start, stop):
+            lr = learning_rate(cfg, s, clock)
             state, (loss, seg, vec) = step_fn(
-                state, jax.random.fold_in(key, s), rgb, mask, kp
+                state, jax.random.fold_in(key, s), rgb, mask, kp, jnp.float32(lr)
             )  # fmt: skip
+            now = time.perf_counter()  # host time between dispatches: wall time over a run
+            clock += 0.0 if t_prev is None else now - t_prev  # (the compiling call excluded)
+            t_prev = now
             done = s + 1
             if done % cfg.log_every == 0 or done == cfg.steps:
                 losses = [float(loss), float(seg), float(vec)]  # one device sync per row
-                row = [done, *losses, float(sched(s)), round(time.perf_counter() - t0, 3)]
+                row = [done, *losses, lr, round(time.perf_counter() - t0, 3)]
                 writer.writerow(row)
                 f.flush()
                 history.append(row)
                 bar.set_postfix(loss=f"{losses[0]:.4f}")
             bar.update(1)
             if done % cfg.ckpt_every == 0:
-                _save(ckpt, state)
+                _save(ckpt, state._replace(seconds=jnp.float32(clock)))
             if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
                 break
+            if cfg.seconds is not None and clock >= cfg.seconds:
+                break
         bar.close()
+    state = state._replace(seconds=jnp.float32(clock))
     _save(ckpt, state)
     return state.params, history

@@ -3,9 +3,10 @@
 ``python -m keypoint_net.train_all --out DIR [--objects gear pipe ...] [--budget-s 520]``
 
 Renders every part's training, calibration and evaluation sets first (all CPU cores), then
-measures the step time and spreads the remaining wall-clock budget over the parts (the same
-step count for all, so the training step compiles once). After each part it writes
-``DIR/<part>.npz`` (weights) and updates ``DIR/summary.json`` with the evaluation metrics and
+spreads the remaining wall-clock budget over the parts: each trains for its share of seconds
+with the learning-rate schedule on the clock (``TrainConfig.seconds``), so the budget holds
+however fast the steps turn out (several such processes can share one GPU). After each part it writes
+``DIR/<part>.npz`` (weights) and updates ``DIR/summary.json`` (``--summary``) with the evaluation metrics and
 the loss log, so an interrupted run still leaves finished parts behind.
 """
 
@@ -22,6 +23,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--objects", nargs="+", default=None)
+    ap.add_argument("--summary", default="summary.json", help="file name under --out")
     ap.add_argument("--count", type=int, default=3000)
     ap.add_argument("--calib-count", type=int, default=150)
     ap.add_argument("--eval-count", type=int, default=150)
@@ -29,10 +31,14 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--crop", type=int, nargs=2, default=(160, 192))
     ap.add_argument("--lr", type=float, default=2e-3)
-    ap.add_argument("--steps", type=int, default=None, help="fixed steps (default: from budget)")
+    ap.add_argument("--steps", type=int, default=None, help="fixed steps (default: the budget)")
     ap.add_argument("--budget-s", type=float, default=520.0, help="wall-clock budget, all in")
     ap.add_argument("--reserve-s", type=float, default=25.0, help="per part: calib, eval, save")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--widths", type=int, nargs=5, default=None,
+                    help="network channels at strides 1-16 (default: ModelConfig's)")  # fmt: skip
+    ap.add_argument("--context", type=int, nargs="+", default=None,
+                    help="dilations of the stride-16 context blocks (default: ModelConfig's)")  # fmt: skip
     ap.add_argument(
         "--dtype",
         default="float32",
@@ -54,7 +60,7 @@ def main(argv=None) -> int:
     summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
 
     def dump():
-        (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        (out / args.summary).write_text(json.dumps(summary, indent=1, default=str))
 
     t = time.perf_counter()
     specs = []
@@ -68,41 +74,22 @@ def main(argv=None) -> int:
     n_rendered = len(names) * (args.count + args.calib_count + 2 * args.eval_count)
     summary["render_seconds"] = time.perf_counter() - t
     summary["render_fps"] = n_rendered / summary["render_seconds"]
-    dump()
 
     crop = tuple(args.crop) if args.crop else None
-    mcfg = pipeline.ModelConfig(dtype=args.dtype)
-    steps = args.steps
-    if steps is None:  # time 30 steps of a throwaway run to size the budget
-        ds = pipeline.dataset(names[0], args.seed, args.count, cfg)
-        probe = train.TrainConfig(steps=10**6, batch_size=args.batch, lr=args.lr, crop=crop)
-        step_fn, opt = train.make_step(probe, mcfg)
-        import jax.numpy as jnp
-
-        from keypoint_net import model
-
-        p = model.init(jax.random.PRNGKey(0), mcfg, (64, 64))
-        st = train.TrainState(p, opt.init(p), jnp.zeros((), jnp.int32))
-        arrs = (jnp.asarray(ds.rgb), jnp.asarray(ds.mask), jnp.asarray(ds.keypoints))
-        st, _ = step_fn(st, jax.random.PRNGKey(0), *arrs)
-        jax.block_until_ready(st)
-        t = time.perf_counter()
-        for i in range(30):
-            st, _ = step_fn(st, jax.random.PRNGKey(i), *arrs)
-        jax.block_until_ready(st)
-        step_s = (time.perf_counter() - t) / 30
-        left = args.budget_s - (time.perf_counter() - t_start)
-        per = left / len(names) - args.reserve_s - 10.0  # 10 s: compile of the real step
-        steps = max(50, int(per / step_s))
-        summary["step_seconds"] = step_s
-        del arrs, st
-    summary["steps"] = steps
+    arch = {k: tuple(v) for k, v in (("widths", args.widths), ("context", args.context)) if v}
+    mcfg = pipeline.ModelConfig(dtype=args.dtype, **arch)
+    summary["steps"] = args.steps
     dump()
 
-    for name in names:
+    for i, name in enumerate(names):
         t = time.perf_counter()
-        tc = train.TrainConfig(steps=steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                               crop=crop, log_every=50, ckpt_every=10**9)  # fmt: skip
+        seconds = None
+        if args.steps is None:  # the budget left, shared by the parts still to train
+            left = args.budget_s - (t - t_start)
+            seconds = max(5.0, left / (len(names) - i) - args.reserve_s - 10.0)  # 10 s: compile
+        tc = train.TrainConfig(steps=args.steps or 10**7, batch_size=args.batch, lr=args.lr,
+                               seed=args.seed, crop=crop, log_every=50, ckpt_every=10**9,
+                               seconds=seconds)  # fmt: skip
         run_dir = pipeline.cache_dir() / "runs" / name
         shutil.rmtree(run_dir, ignore_errors=True)
         path = pipeline.train_object(

@@ -261,6 +261,8 @@ def train(
         clock = float(state.seconds)  # training seconds before this call (resumed runs)
         t_prev = None
         for s in range(start, stop):
+            if cfg.seconds is not None and clock >= cfg.seconds:
+                break
             lr = learning_rate(cfg, s, clock)
             state, (loss, seg, vec) = step_fn(
                 state, jax.random.fold_in(key, s), rgb, mask, kp, jnp.float32(lr)
@@ -280,8 +282,6 @@ def train(
             if done % cfg.ckpt_every == 0:
                 _save(ckpt, state._replace(seconds=jnp.float32(clock)))
             if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
-                break
-            if cfg.seconds is not None and clock >= cfg.seconds:
                 break
         bar.close()
     state = state._replace(seconds=jnp.float32(clock))

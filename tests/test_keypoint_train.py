@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -79,3 +80,36 @@ def test_network_outputs_have_input_resolution(trained):
     assert out.seg.shape == (2, 32, 48) and out.vectors.shape == (2, 32, 48, 9, 2)
     single = jax.eval_shape(f, jax.ShapeDtypeStruct((32, 48, 3), jnp.float32))
     assert single.seg.shape == (32, 48) and single.vectors.shape == (32, 48, 9, 2)
+
+
+def test_step_schedule_warms_up_then_decays_to_the_floor():
+    tc = train.TrainConfig(steps=200, lr=1e-3, warmup=10, final_lr_ratio=0.02)
+    lrs = np.array([train.learning_rate(tc, s) for s in range(tc.steps + 1)])
+    assert lrs[0] == 0.0 and np.all(np.diff(lrs[:11]) > 0)  # linear warm-up
+    np.testing.assert_allclose(lrs[10], 1e-3, rtol=1e-12)  # the peak after the warm-up
+    assert np.all(np.diff(lrs[10:]) <= 0)  # cosine decay, monotone
+    np.testing.assert_allclose(lrs[-1], 2e-5, rtol=1e-9)  # ends at lr * final_lr_ratio
+
+
+def test_clock_schedule_follows_the_seconds_not_the_steps():
+    tc = train.TrainConfig(steps=10**7, lr=1e-3, warmup=10, seconds=100.0)
+    assert train.learning_rate(tc, 5, 0.0) == pytest.approx(0.5e-3)  # warm-up by steps
+    assert train.learning_rate(tc, 10**5, 0.0) == pytest.approx(1e-3)
+    assert train.learning_rate(tc, 10**5, 50.0) == pytest.approx(0.5 * (1e-3 + 2e-5))
+    assert train.learning_rate(tc, 10**5, 100.0) == pytest.approx(2e-5)
+    assert train.learning_rate(tc, 10**5, 1e4) == pytest.approx(2e-5)  # past the end: the floor
+
+
+def test_clock_budget_stops_training_and_the_checkpoint_keeps_the_seconds(tiny_dataset, tmp_path):
+    import flax.serialization
+
+    tc = dataclasses.replace(TC, steps=10**6, seconds=1.5, ckpt_every=10**9)
+    _, history = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)
+    assert 1 < len(history) < 10**6  # stopped by the clock, not by the step cap
+    step_fn, opt = train.make_step(tc, TINY)
+    like = train.init_state(model.init(jax.random.PRNGKey(0), TINY, (32, 48)), opt)
+    state = flax.serialization.from_bytes(like, (tmp_path / "checkpoint.msgpack").read_bytes())
+    assert 1.5 <= float(state.seconds) < 60.0
+    assert int(state.step) == history[-1][0]
+    _, more = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)
+    assert more == []  # resumed with the budget spent: nothing more to train

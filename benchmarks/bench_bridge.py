@@ -16,7 +16,8 @@ voting (on the GPU where there is one), then the EKF step. The round trip then i
 of payload each way's worth of copying and the network.
 
 Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000] [--image]
-[--server-cpu CORE]`` (the last pins the server: ``jaxvs serve --cpu CORE``).
+[--server-cpu CORE] [--server-dispatch sync|async]`` (``--server-cpu`` pins the server:
+``jaxvs serve --cpu CORE``; ``--server-dispatch`` is passed as ``jaxvs serve --dispatch``).
 Targets (issue 7): median <= 1 ms, p99 <= 5 ms (keypoint frames).
 """
 
@@ -126,6 +127,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--server-cpu", type=int, default=None, help="pass --cpu CORE to jaxvs serve (pinned)"
     )
+    ap.add_argument(
+        "--server-dispatch",
+        choices=("sync", "async"),
+        default="sync",
+        help="pass --dispatch to jaxvs serve (sync: its default)",
+    )
     args = ap.parse_args(argv)
 
     endpoint = f"tcp://127.0.0.1:{_port()}"
@@ -133,6 +140,7 @@ def main(argv=None) -> int:
     cmd += ["--object", args.object, "--method", args.method]
     if args.server_cpu is not None:
         cmd += ["--cpu", str(args.server_cpu)]
+    cmd += ["--dispatch", args.server_dispatch]
     image = None
     if args.image:
         sc, params, K = _scene(args.object)

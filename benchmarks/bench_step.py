@@ -364,10 +364,19 @@ def add_xla_arguments(p) -> None:
         help="split the batched trials over this many XLA CPU devices (jax_num_cpu_devices): "
         "one program partition per core, no hand-offs between cores",
     )
+    p.add_argument(
+        "--dispatch",
+        choices=("async", "sync"),
+        default="async",
+        help="JAX's CPU dispatch: asynchronous (JAX's default) or inline on the calling thread "
+        "(jaxvs.xla_options.sync_dispatch, for one-call-at-a-time loops)",
+    )
 
 
 def apply_xla_arguments(opts) -> None:
-    """Set the device count (before anything starts the backend) and the compiler options."""
+    """Set the device count and the dispatch (before anything starts the backend) and the
+    compiler options."""
+    xla_options.sync_dispatch(getattr(opts, "dispatch", "async") == "sync")
     if opts.cpu_devices > 1:
         jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
     XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
@@ -561,6 +570,9 @@ def main(argv=None):
 
     info = machine()
     info["XLA compiler options"] = XLA["options"] or "XLA defaults"
+    info["dispatch"] = (
+        "async (JAX's default)" if opts.dispatch == "async" else "sync (xla_options.sync_dispatch)"
+    )
     print("One perception-control step: jaxvs vs NumPy")
     for k, v in info.items():
         print(f"  {k}: {v}")

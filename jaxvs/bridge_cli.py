@@ -55,6 +55,13 @@ def add_commands(sub) -> None:
         help="pin the server (all its threads) to this CPU core; on the CPU backend XLA then "
         "runs each step without cross-core hand-offs (see BENCHMARKS.md, Bridge)",
     )
+    s.add_argument(
+        "--dispatch",
+        choices=("sync", "async"),
+        default="sync",
+        help="JAX's CPU dispatch: inline on the serving thread (default; "
+        "jaxvs.xla_options.sync_dispatch) or JAX's asynchronous worker thread",
+    )
     s.set_defaults(func=cmd_serve)
 
     k = sub.add_parser(
@@ -106,6 +113,12 @@ def cmd_serve(args) -> int:
                   file=sys.stderr)  # fmt: skip
             return 2
         os.sched_setaffinity(0, {args.cpu})  # before JAX starts its thread pool
+    from jaxvs import xla_options
+
+    try:
+        xla_options.sync_dispatch(args.dispatch == "sync")  # before JAX's first computation
+    except RuntimeError as err:  # serve called in a process that has computed already
+        print(f"warning: --dispatch {args.dispatch} not applied: {err}", file=sys.stderr)
     fx, fy, cx, cy = args.intrinsics
     fields = {
         "object": args.object,

@@ -19,11 +19,19 @@ ends at a success threshold.
 :func:`compiler_options` returns them on the CPU backend and ``None`` elsewhere (GPU programs keep
 XLA's defaults). jaxvs's own entry points (``jaxvs.evaluation``, the bridge server, the
 benchmarks) compile with them; pass them to your own ``jax.jit`` of ``servo.run`` the same way.
+
+:func:`sync_dispatch` is a process-wide runtime setting for loops that make one small call at a
+time (a real-time servo loop, ``jaxvs serve``): JAX's CPU client then runs each program on the
+calling thread instead of handing it to a worker thread and waking the caller when it is done.
+One perception-control step (``benchmarks/bench_step.py``, float32, one trial): 120 us with
+JAX's default asynchronous dispatch, 35 us with it off. It must be called before JAX's first
+computation (JAX reads it once, when it creates the CPU client); the environment variable
+``JAX_CPU_ENABLE_ASYNC_DISPATCH=false`` does the same from outside.
 """
 
 from __future__ import annotations
 
-__all__ = ["CPU_OPTIONS", "compiler_options"]
+__all__ = ["CPU_OPTIONS", "compiler_options", "sync_dispatch"]
 
 CPU_OPTIONS: dict = {
     "xla_cpu_experimental_ynn_fusion_type": "",
@@ -40,3 +48,26 @@ def compiler_options(backend: str | None = None) -> dict | None:
 
         backend = jax.default_backend()
     return dict(CPU_OPTIONS) if backend == "cpu" else None
+
+
+def sync_dispatch(enabled: bool = True) -> None:
+    """Run CPU programs inline on the calling thread (``enabled``) or, as JAX does by default,
+    asynchronously on a worker thread; process-wide (``jax_cpu_enable_async_dispatch``).
+
+    Raises:
+      RuntimeError: JAX has already created its backends with the other setting (call this
+        before the first JAX computation: the setting would silently have no effect).
+    """
+    import jax
+    from jax._src import xla_bridge
+
+    want_async = not enabled
+    if want_async == jax.config.values["jax_cpu_enable_async_dispatch"]:
+        return
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "sync_dispatch must be called before JAX's first computation: the CPU client "
+            f"already exists with jax_cpu_enable_async_dispatch={not want_async}, and JAX "
+            "reads the setting only when it creates the client"
+        )
+    jax.config.update("jax_cpu_enable_async_dispatch", want_async)

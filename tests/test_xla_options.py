@@ -39,3 +39,31 @@ def test_episodes_compiled_with_the_options_equal_the_defaults_to_rounding():
     plain = jax.jit(run)(key, tr)
     np.testing.assert_allclose(np.asarray(tuned), np.asarray(plain), atol=1e-4)
     assert np.isfinite(np.asarray(tuned)).all()
+
+
+_SYNC_SCRIPT = """
+import jax, jax.numpy as jnp
+from jaxvs import xla_options
+xla_options.sync_dispatch()
+assert jax.config.values["jax_cpu_enable_async_dispatch"] is False
+from jaxvs import so3
+w = so3.log(jax.jit(so3.exp)(jnp.array([0.1, -0.2, 0.3])))
+assert abs(float(w[2]) - 0.3) < 1e-5
+xla_options.sync_dispatch()  # the setting in force: a no-op
+try:
+    xla_options.sync_dispatch(False)
+except RuntimeError as err:
+    assert "before JAX's first computation" in str(err)
+else:
+    raise AssertionError("switching back after the first computation did not raise")
+print("ok")
+"""
+
+
+def test_sync_dispatch_applies_before_the_first_computation_and_refuses_after():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _SYNC_SCRIPT], capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]

@@ -21,7 +21,14 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", default=None, help="output folder (required unless --install)")
+    ap.add_argument(
+        "--install",
+        default=None,
+        metavar="DIR",
+        help="instead of training: copy DIR/<part>.npz into keypoint_net/weights and record "
+        "DIR/summary*.json's training and evaluation in the manifest; print README rows",
+    )
     ap.add_argument("--objects", nargs="+", default=None)
     ap.add_argument("--summary", default="summary.json", help="file name under --out")
     ap.add_argument("--count", type=int, default=3000)
@@ -46,6 +53,12 @@ def main(argv=None) -> int:
         help="training compute dtype (weights are float32 either way)",
     )
     args = ap.parse_args(argv)
+    if args.install is not None:
+        for row in install(args.install, args.objects):
+            print(row)
+        return 0
+    if args.out is None:
+        ap.error("--out is required (or --install DIR)")
     t_start = time.perf_counter()
 
     import jax
@@ -112,6 +125,63 @@ def main(argv=None) -> int:
     dump()
     del evaluate
     return 0
+
+
+def install(src, names=None, directory=None) -> list[str]:
+    """Copy the weights a run wrote into ``src`` into the shipped folder (``directory``, default
+    :data:`keypoint_net.weights.WEIGHTS_DIR`) and merge each part's record (training settings,
+    device, the run's held-out metrics) into the manifest; return README table rows.
+
+    ``names``: the parts to install (default: every part with a summary entry and a file).
+
+    Raises:
+      FileNotFoundError: a named part has no weights file or no summary entry in ``src``.
+    """
+    from keypoint_net import weights
+
+    src = Path(src)
+    directory = weights.WEIGHTS_DIR if directory is None else Path(directory)
+    found: dict = {}
+    for f in sorted(src.glob("summary*.json")):
+        summ = json.loads(f.read_text())
+        for k, v in summ.items():
+            if isinstance(v, dict) and "metrics" in v:
+                found[k] = (v, summ.get("args", {}))
+    names = [n for n in found if (src / f"{n}.npz").exists()] if names is None else names
+    rows = []
+    for name in names:
+        if name not in found or not (src / f"{name}.npz").exists():
+            raise FileNotFoundError(f"{src} has no weights file and summary entry for {name!r}")
+        rec, args = found[name]
+        w = weights.load(src / f"{name}.npz")  # checks the file
+        info = rec["info"]
+        directory.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src / f"{name}.npz", directory / f"{name}.npz")
+        flags = " ".join(
+            f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+            for k, v in args.items()
+            if v is not None and k not in ("out", "objects", "summary", "install", "workers")
+        )
+        entry = {
+            "file": f"{name}.npz",
+            **{k: info.get(k) for k in ("data_seed", "steps", "n_train", "batch_size", "lr")},
+            **{k: info.get(k) for k in ("train_seconds", "crop", "calib_count")},
+            "device": info.get("device", "unknown"),
+            "model": {"widths": list(w.model_cfg.widths), "context": list(w.model_cfg.context)},
+            "cov_scale": w.cov_scale,
+            "metrics": rec["metrics"],
+            "command": f"python -m keypoint_net.train_all --objects {name} {flags}",
+        }
+        weights.update_manifest(name, entry, directory)
+        for cond in ("normal", "occluded"):
+            r = rec["metrics"][cond]
+            rows.append(
+                f"| {name} | {info.get('steps')} ({entry['device'].split(':')[-1]}) | {cond} "
+                f"({r['n_images']}) | {100 * r['add_01d']:.1f} % | {100 * r['proj2d_5px']:.1f} % "
+                f"| {r['kp_err_px']:.1f} / {r['kp_err_median_px']:.1f} | "
+                f"{100 * r['coverage95']:.1f} % | {100 * r['detect_rate']:.0f} % |"
+            )
+    return rows
 
 
 if __name__ == "__main__":

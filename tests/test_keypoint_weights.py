@@ -118,3 +118,30 @@ def test_cli_registers_the_keypoint_commands():
     args = parser.parse_args(["train-keypoints", "--object", "my_part"])
     with pytest.raises(SystemExit, match="--mesh"):  # a user's part needs its CAD file
         args.func(args)
+
+
+def test_install_copies_a_runs_weights_and_records_them_in_the_manifest(tmp_path, gear):
+    import json
+
+    from keypoint_net import train_all
+
+    run = tmp_path / "run"
+    info = {**gear.info, "steps": 1234, "device": "gpu:Some GPU", "train_seconds": 99.0}
+    weights.save(run / "gear.npz", gear.params, gear.model_cfg, gear.vote_cfg, 1.7, gear.K,
+                 gear.image_size, info)  # fmt: skip
+    cond = {"n_images": 150, "add_01d": 0.5, "proj2d_5px": 0.25, "kp_err_px": 3.0,
+            "kp_err_median_px": 2.0, "coverage95": 0.95, "detect_rate": 1.0}  # fmt: skip
+    metrics = {"eval_seed": 20000, "count": 150, "normal": cond, "occluded": cond}
+    summary = {"args": {"batch": 32, "crop": [128, 160], "out": "x", "workers": 3},
+               "gear": {"metrics": metrics, "info": info}}  # fmt: skip
+    (run / "summary_gear.json").write_text(json.dumps(summary))
+    shipped = tmp_path / "shipped"
+    rows = train_all.install(run, directory=shipped)
+    assert (shipped / "gear.npz").read_bytes() == (run / "gear.npz").read_bytes()
+    entry = weights.manifest(shipped)["gear"]
+    assert entry["steps"] == 1234 and entry["device"] == "gpu:Some GPU"
+    assert entry["metrics"] == metrics and entry["cov_scale"] == pytest.approx(1.7)
+    assert "--batch 32 --crop 128 160" in entry["command"] and "--out" not in entry["command"]
+    assert rows[0].startswith("| gear | 1234 (Some GPU) | normal (150) | 50.0 % | 25.0 %")
+    with pytest.raises(FileNotFoundError, match="cat"):
+        train_all.install(run, ["cat"], directory=shipped)

@@ -8,13 +8,16 @@
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
 #   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
 #                                                the GPU (BUDGET seconds each, default 540)
+#   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
+#                                                rendered closed loop with the shipped weights
+#                                                (TRIALS per part and condition, default 10)
 #
 # Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
 # GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
 # device's GPU. On 2026-12-15 a 150 s gear training (BUDGET=150) was far too short (ADD-0.1d 0 %,
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
-phase=${1:?phase: train-bench | train-rest | train-parallel PART...}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | table1-network}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -63,6 +66,16 @@ case "$phase" in
     } > "$OUT/logs.txt"
     rm -f "$OUT"/log_*.txt "$OUT/gpu.txt"
     grep -E "ADD|Error|error" "$OUT/logs.txt"
+    ;;
+  table1-network)
+    {
+      cat "$OUT/gpu.txt"
+      timeout 60 python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30
+      timeout "${T1_TIMEOUT:-480}" python3 -m experiments.table1_synthetic --detector network \
+        --trials "${TRIALS:-10}" --render-workers 16 --out "$OUT"
+    } 2>&1 | clean > "$OUT/logs.txt"
+    rm -f "$OUT/gpu.txt"
+    tail -40 "$OUT/logs.txt"
     ;;
   *) echo "unknown phase $phase"; exit 2 ;;
 esac

@@ -55,10 +55,16 @@ def cmd_train(args) -> int:
 
     _check_part(args, "train")
     crop = tuple(args.crop) if args.crop else None
-    tc = train.TrainConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                           crop=crop)  # fmt: skip
+    if args.seconds is not None and args.seconds <= 0:
+        raise SystemExit(f"error: --seconds must be > 0, got {args.seconds}")
+    if args.steps is None:  # 2000 by default; a cap far away when training on the clock
+        steps = 2000 if args.seconds is None else 10**7
+    else:
+        steps = args.steps
+    tc = train.TrainConfig(steps=steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                           crop=crop, seconds=args.seconds)  # fmt: skip
     path = pipeline.train_object(
-        args.object, steps=args.steps, count=args.count, seed=args.seed, data_dir=args.data,
+        args.object, steps=steps, count=args.count, seed=args.seed, data_dir=args.data,
         out=args.out, weights_path=args.weights, train_cfg=tc, workers=args.workers,
         mesh=args.part, calib_count=args.calib_count,
         model_cfg=pipeline.ModelConfig(dtype=args.dtype),
@@ -119,7 +125,14 @@ def add_commands(sub) -> None:
     p.add_argument("--object", required=True, help=part)
     p.add_argument("--mesh", default=None, help=mesh)
     add_part_arguments(p)
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (default 2000)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="train for this wall-clock time, the learning-rate decay on the clock (--steps is "
+        "then only a cap; default none)",
+    )
     p.add_argument("--data", default=None, help="dataset folder (default: render into cache)")
     p.add_argument("--count", type=int, default=2000, help="renders when --data is not given")
     p.add_argument("--batch", type=int, default=16)

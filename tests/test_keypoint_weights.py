@@ -120,6 +120,16 @@ def test_cli_registers_the_keypoint_commands():
         args.func(args)
 
 
+def test_train_keypoints_takes_a_clock_budget_and_refuses_a_non_positive_one():
+    parser = argparse.ArgumentParser()
+    cli.add_commands(parser.add_subparsers(dest="cmd"))
+    args = parser.parse_args(["train-keypoints", "--object", "gear", "--seconds", "600"])
+    assert args.seconds == 600.0 and args.steps is None
+    args = parser.parse_args(["train-keypoints", "--object", "gear", "--seconds", "0"])
+    with pytest.raises(SystemExit, match="--seconds must be > 0"):
+        args.func(args)
+
+
 def test_install_copies_a_runs_weights_and_records_them_in_the_manifest(tmp_path, gear):
     import json
 

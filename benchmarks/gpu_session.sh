@@ -8,6 +8,7 @@
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
 #   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
 #                                                the GPU (BUDGET seconds each, default 540)
+#   bash benchmarks/gpu_session.sh bridge        # the image-frame bridge benchmark alone
 #   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
 #                                                rendered closed loop with the shipped weights
 #                                                (TRIALS per part and condition, default 10)
@@ -17,7 +18,7 @@
 # device's GPU. On 2026-12-15 a 150 s gear training (BUDGET=150) was far too short (ADD-0.1d 0 %,
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | table1-network}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -66,6 +67,10 @@ case "$phase" in
     } > "$OUT/logs.txt"
     rm -f "$OUT"/log_*.txt "$OUT/gpu.txt"
     grep -E "ADD|Error|error" "$OUT/logs.txt"
+    ;;
+  bridge)
+    { cat "$OUT/gpu.txt"; timeout 80 python3 -m benchmarks.bench_bridge --image --frames 300 \
+        --warmup 30 --json "$OUT/bridge_image.json"; } 2>&1 | clean | tee "$OUT/logs.txt"
     ;;
   table1-network)
     {

@@ -174,14 +174,25 @@ def make_optimizer(cfg: TrainConfig):
     )
 
 
-@functools.cache
+# What the compiled step does not depend on (the schedule is an argument; the host loops).
+_NOT_IN_STEP = dict(steps=2, lr=0.0, warmup=1, final_lr_ratio=0.0, seed=0, log_every=1,
+                    ckpt_every=1, seconds=None)  # fmt: skip
+
+
 def make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
     """A jitted ``step(state, key, rgb, mask, kp, lr) -> (state, (loss, seg, vec))``.
 
     ``rgb``, ``mask``, ``kp`` are the whole dataset (N, ...); a batch of ``cfg.batch_size``
     samples is drawn from it with ``key``. ``lr`` is this step's learning rate
     (:func:`learning_rate`). ``state.seconds`` passes through (the host keeps the clock).
+    Configurations that differ only in their schedule, seed or logging share one step (one
+    compile, e.g. for several parts trained for different budgets).
     """
+    return _make_step(dataclasses.replace(cfg, **_NOT_IN_STEP), model_cfg)
+
+
+@functools.cache
+def _make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
     opt = make_optimizer(cfg)
 
     @jax.jit

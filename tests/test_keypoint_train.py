@@ -113,3 +113,13 @@ def test_clock_budget_stops_training_and_the_checkpoint_keeps_the_seconds(tiny_d
     assert int(state.step) == history[-1][0]
     _, more = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)
     assert more == []  # resumed with the budget spent: nothing more to train
+
+
+def test_configs_differing_only_in_schedule_share_one_compiled_step():
+    a = train.TrainConfig(steps=100, lr=1e-3, seed=1)
+    b = dataclasses.replace(a, steps=10**7, seconds=300.0, lr=5e-4, seed=2, warmup=7)
+    assert train.make_step(a, TINY)[0] is train.make_step(b, TINY)[0]
+    assert (
+        train.make_step(a, TINY)[0]
+        is not train.make_step(dataclasses.replace(a, batch_size=a.batch_size + 1), TINY)[0]
+    )

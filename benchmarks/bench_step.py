@@ -327,6 +327,9 @@ def machine():
         "devices": ", ".join(str(d) for d in jax.devices()),
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "(unset)"),
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", "(unset)"),
+        "dispatch": "async (JAX's default)"
+        if jax.config.values["jax_cpu_enable_async_dispatch"]
+        else "sync (xla_options.sync_dispatch)",
         "load average (1, 5, 15 min)": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
         "command": " ".join(
             [os.path.basename(sys.executable), "-m", _main_module(), *sys.argv[1:]]
@@ -376,7 +379,7 @@ def add_xla_arguments(p) -> None:
 def apply_xla_arguments(opts) -> None:
     """Set the device count and the dispatch (before anything starts the backend) and the
     compiler options."""
-    xla_options.sync_dispatch(getattr(opts, "dispatch", "async") == "sync")
+    xla_options.sync_dispatch(opts.dispatch == "sync")
     if opts.cpu_devices > 1:
         jax.config.update("jax_num_cpu_devices", opts.cpu_devices)
     XLA["options"] = xla_options.compiler_options() if opts.xla == "jaxvs" else None
@@ -570,9 +573,6 @@ def main(argv=None):
 
     info = machine()
     info["XLA compiler options"] = XLA["options"] or "XLA defaults"
-    info["dispatch"] = (
-        "async (JAX's default)" if opts.dispatch == "async" else "sync (xla_options.sync_dispatch)"
-    )
     print("One perception-control step: jaxvs vs NumPy")
     for k, v in info.items():
         print(f"  {k}: {v}")

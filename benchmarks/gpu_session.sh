@@ -30,6 +30,9 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 T="--count 4000 --calib-count 150 --eval-count 150 --batch 32 --crop 192 256 --lr 1e-3"
 T="$T --dtype bfloat16 --reserve-s 30"
 clean() { grep -v "render:\|cuda_timer\|Exception ig"; }
+bridge_image() {  # the image-frame bridge benchmark (issue 7), network on the GPU
+  timeout "$1" python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30 "${@:2}"
+}
 case "$phase" in
   train-bench)
     python3 -m keypoint_net.train_all --out "$OUT" --objects gear $T --budget-s "${BUDGET:-300}" 2>&1 \
@@ -39,7 +42,7 @@ case "$phase" in
       timeout 40 python3 -m benchmarks.bench_keypoints --weights "$W" --frames 50 --renders 20
       timeout 240 python3 -m benchmarks.bench_closed_loop --batch 1 64 1024 --steps 20 \
         --workers 16 --weights "$W"
-      timeout 45 python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30 --weights "$W"
+      bridge_image 45 --weights "$W"
     } 2>&1 | clean | tee "$OUT/bench.txt"
     ;;
   train-rest)
@@ -49,7 +52,8 @@ case "$phase" in
   train-parallel)
     # Each process trains on the clock (TrainConfig.seconds), so sharing the GPU does not
     # break the budget; one process's rendering, compiling and evaluation overlap another's
-    # training. The 2026-12-15 H100 step of the 1.24 M-parameter network was 12.8 ms.
+    # training. The 1.24 M-parameter network's step on one H100 (160 x 192 crops, batch 32,
+    # timed by train_all's former probe) was 9.6 ms.
     shift
     n=$#
     P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch 32 --lr 2e-3"
@@ -69,13 +73,13 @@ case "$phase" in
     grep -E "ADD|Error|error" "$OUT/logs.txt"
     ;;
   bridge)
-    { cat "$OUT/gpu.txt"; timeout 80 python3 -m benchmarks.bench_bridge --image --frames 300 \
-        --warmup 30 --json "$OUT/bridge_image.json"; } 2>&1 | clean | tee "$OUT/logs.txt"
+    { cat "$OUT/gpu.txt"; bridge_image 80 --json "$OUT/bridge_image.json"; } 2>&1 | clean \
+      | tee "$OUT/logs.txt"
     ;;
   table1-network)
     {
       cat "$OUT/gpu.txt"
-      timeout 60 python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30
+      bridge_image 60
       timeout "${T1_TIMEOUT:-480}" python3 -m experiments.table1_synthetic --detector network \
         --trials "${TRIALS:-10}" --render-workers 16 --out "$OUT"
     } 2>&1 | clean > "$OUT/logs.txt"

@@ -215,6 +215,24 @@ def _make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
     return step, opt
 
 
+def _load(path: Path, like: TrainState) -> TrainState:
+    """The checkpoint at ``path`` in ``like``'s structure; one written before the training clock
+    existed (no ``seconds``) resumes with the clock at 0.
+
+    Raises:
+      ValueError: the file is not a checkpoint of this network and optimiser.
+    """
+    try:
+        raw = flax.serialization.msgpack_restore(path.read_bytes())
+        raw.setdefault("seconds", 0.0)
+        return flax.serialization.from_state_dict(like, raw)
+    except Exception as err:  # msgpack or structure mismatch: say which file and why
+        raise ValueError(
+            f"{path} is not a training checkpoint of this network and optimiser ({err}); "
+            "remove it or train into another folder"
+        ) from err
+
+
 def _save(path: Path, state: TrainState) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_bytes(flax.serialization.to_bytes(jax.device_get(state)))
@@ -254,7 +272,7 @@ def train(
     state = init_state(params, opt)
     ckpt = out / "checkpoint.msgpack"
     if ckpt.exists():
-        state = flax.serialization.from_bytes(state, ckpt.read_bytes())
+        state = _load(ckpt, state)
     start = int(state.step)
     rgb = jnp.asarray(dataset.rgb)
     mask = jnp.asarray(dataset.mask)

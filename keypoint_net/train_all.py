@@ -5,9 +5,10 @@
 Renders every part's training, calibration and evaluation sets first (all CPU cores), then
 spreads the remaining wall-clock budget over the parts: each trains for its share of seconds
 with the learning-rate schedule on the clock (``TrainConfig.seconds``), so the budget holds
-however fast the steps turn out (several such processes can share one GPU). After each part it writes
-``DIR/<part>.npz`` (weights) and updates ``DIR/summary.json`` (``--summary``) with the evaluation metrics and
-the loss log, so an interrupted run still leaves finished parts behind.
+however fast the steps turn out (several such processes can share one GPU). After each part
+it writes ``DIR/<part>.npz`` (weights) and updates ``DIR/summary.json`` (``--summary``) with
+the evaluation metrics and the loss log, so an interrupted run still leaves finished parts
+behind. ``--install DIR`` ships a finished run (:func:`install`).
 """
 
 from __future__ import annotations

@@ -123,3 +123,23 @@ def test_configs_differing_only_in_schedule_share_one_compiled_step():
         train.make_step(a, TINY)[0]
         is not train.make_step(dataclasses.replace(a, batch_size=a.batch_size + 1), TINY)[0]
     )
+
+
+def test_a_checkpoint_from_before_the_clock_resumes_with_the_clock_at_zero(tiny_dataset, tmp_path):
+    import flax.serialization
+
+    tc = dataclasses.replace(TC, steps=3, ckpt_every=10**9)
+    train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)
+    ckpt = tmp_path / "checkpoint.msgpack"
+    raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
+    del raw["seconds"]  # the layout written before TrainState had the clock
+    ckpt.write_bytes(flax.serialization.msgpack_serialize(raw))
+    _, more = train.train(tiny_dataset, tmp_path, dataclasses.replace(tc, steps=5), TINY,
+                          progress=False)  # fmt: skip
+    assert [row[0] for row in more] == [4, 5]
+
+
+def test_a_foreign_checkpoint_is_a_value_error_naming_the_file(tiny_dataset, tmp_path):
+    (tmp_path / "checkpoint.msgpack").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint.msgpack is not a training checkpoint"):
+        train.train(tiny_dataset, tmp_path, TC, TINY, progress=False)

@@ -12,6 +12,9 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
   ``symmetric`` (:class:`jaxvs.objects.ObjectModel`) ADD-S (``jaxvs.metrics.add_s``) instead, as
   BOP and LINEMOD score symmetric objects; ``add_metric`` says which (``"add"`` or ``"add-s"``).
 - ``coverage95``: fraction of usable keypoints whose true position lies in the 95 % ellipse.
+
+:func:`add_ceiling` scores exact keypoints plus Gaussian pixel noise the same way: the ADD-0.1d
+that a network of a given pixel accuracy can reach on a camera and workspace, at most.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import numpy as np
 from jaxvs import metrics, pnp
 from keypoint_net import calibrate, voting
 
-__all__ = ["predict", "pose_metrics", "evaluate"]
+__all__ = ["predict", "pose_metrics", "add_ceiling", "evaluate"]
 
 
 @functools.partial(jax.jit, static_argnames=("model_cfg", "vote_cfg"))
@@ -76,13 +79,17 @@ def _add_s(T, T_true, pts):
     return jax.lax.map(lambda a: metrics.add_s(a[0], a[1], pts), (T, T_true))
 
 
-def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
-    """PnP poses from keypoints ``kps`` and their ADD(-S)-0.1d and 2D-projection accuracies."""
+def _pose_errors(uv, cov, ok, T_true, obj, K, n_points: int = 500):
+    """Per image: PnP solved, ADD(-S) (m) and mean 2D-projection error (px) of the PnP pose.
+
+    ``uv`` (N, K, 2), ``cov`` (N, K, 2, 2), ``ok`` (N, K); ``T_true`` (N, 4, 4).
+    Returns numpy ``(solved (N,) bool, add (N,), proj (N,))``; a failed solve is not solved.
+    """
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     Kj = jnp.asarray(K, jnp.float32)
-    T, ok = _solve_all(
-        jnp.asarray(kps.uv), jnp.asarray(kps.cov), jnp.asarray(kps.ok), X_o, Kj
-    )  # fmt: skip
+    T, solved = _solve_all(
+        jnp.asarray(uv, jnp.float32), jnp.asarray(cov, jnp.float32), jnp.asarray(ok), X_o, Kj
+    )
     verts = np.asarray(obj.mesh.vertices, np.float32)
     pts = jnp.asarray(verts[np.linspace(0, len(verts) - 1, min(n_points, len(verts))).astype(int)])
     T_true = jnp.asarray(T_true, jnp.float32)
@@ -90,14 +97,106 @@ def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
     proj = np.asarray(
         jnp.mean(jnp.linalg.norm(_project(Kj, T, pts) - _project(Kj, T_true, pts), axis=-1), -1)
     )
-    ok = np.asarray(ok) & np.isfinite(add)
+    return np.asarray(solved) & np.isfinite(add), add, proj
+
+
+def _pose_scores(solved, add, proj, obj) -> dict:
     return {
         "add_metric": "add-s" if obj.symmetric else "add",
-        "pnp_ok_rate": float(np.mean(ok)),
-        "add_01d": float(np.mean(ok & (add < 0.1 * obj.diameter))),
-        "proj2d_5px": float(np.mean(ok & (proj < 5.0))),
-        "add_median_mm": float(np.median(np.where(ok, add, np.inf)) * 1e3),
+        "pnp_ok_rate": float(np.mean(solved)),
+        "add_01d": float(np.mean(solved & (add < 0.1 * obj.diameter))),
+        "proj2d_5px": float(np.mean(solved & (proj < 5.0))),
+        "add_median_mm": float(np.median(np.where(solved, add, np.inf)) * 1e3),
     }
+
+
+def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
+    """PnP poses from keypoints ``kps`` and their ADD(-S)-0.1d and 2D-projection accuracies."""
+    errs = _pose_errors(kps.uv, kps.cov, kps.ok, T_true, obj, K, n_points)
+    return _pose_scores(*errs, obj)
+
+
+def add_ceiling(
+    obj,
+    cfg=None,
+    sigmas_px=(0.5, 1.0, 2.0, 4.0),
+    count: int = 400,
+    seed: int = 0,
+    distance_bins=(0.1, 0.2, 0.3, 0.45),
+) -> dict:
+    """The pose accuracy that keypoints of a given pixel accuracy allow on a camera and
+    workspace, before any network is trained: what a network's ADD-0.1d should be read against.
+    The errors here are independent and Gaussian; a network's are not (one wrong symmetry flip
+    moves several keypoints together), so it is a guide rather than a strict bound.
+
+    Poses ``T_co`` are drawn as the renders' (:func:`keypoint_net.render.sample_pose` under
+    ``cfg``, default :data:`keypoint_net.render.DEFAULT`: its image size, field of view and
+    distance range); the keypoints are the exact projections of ``obj.keypoints`` plus
+    ``N(0, sigma^2 I)`` pixel noise, every one usable, and the poses are solved and scored as
+    :func:`evaluate` scores the network's (``jaxvs.pnp.solve`` weighted by ``sigma^2 I``,
+    Huber-robust; ADD-S for a symmetric part). The same poses and the same unit noise draws
+    serve every ``sigma``, so the curve is monotone up to PnP's own failures.
+
+    Args:
+      obj: a :class:`jaxvs.objects.ObjectModel`.
+      cfg: a :class:`keypoint_net.render.RenderConfig`.
+      sigmas_px: noise standard deviations, px per axis (the median keypoint error of isotropic
+        Gaussian noise is ``1.18 sigma``), each > 0.
+      count: poses.
+      distance_bins: edges (m) of the depth bins of ``by_distance``.
+
+    Returns:
+      ``{"sigma_px", "add_01d", "proj2d_5px", "add_median_mm"}`` (lists over ``sigmas_px``),
+      ``"by_distance": {"edges_m", "count", "add_01d"}`` (``add_01d`` one list over the bins per
+      sigma), ``"add_metric"``, ``"diameter_mm"``, ``"K"``, ``"image"`` ``[H, W]``, ``"count"``.
+
+    Raises:
+      ValueError: a ``sigma`` that is not positive, or ``count < 1``.
+    """
+    from keypoint_net import render
+
+    cfg = render.DEFAULT if cfg is None else cfg
+    sigmas = [float(s) for s in sigmas_px]
+    if not sigmas or min(sigmas) <= 0 or not all(np.isfinite(sigmas)):
+        raise ValueError(f"sigmas_px must be positive pixel deviations, got {sigmas_px!r}")
+    if int(count) < 1:
+        raise ValueError(f"count must be >= 1, got {count!r}")
+    rng = np.random.default_rng(seed)
+    K = render.camera_matrix(cfg)
+    X_o = np.asarray(obj.keypoints, np.float64)
+    T_true = np.stack([render.sample_pose(rng, obj, cfg) for _ in range(int(count))])
+    p_c = np.einsum("nij,kj->nki", T_true[:, :3, :3], X_o) + T_true[:, None, :3, 3]
+    uv = np.stack([K[0, 0] * p_c[..., 0] / p_c[..., 2] + K[0, 2],
+                   K[1, 1] * p_c[..., 1] / p_c[..., 2] + K[1, 2]], -1)  # fmt: skip
+    unit = rng.standard_normal(uv.shape)
+    depth = T_true[:, 2, 3] + np.einsum("nj,j->n", T_true[:, 2, :3], X_o[-1])  # centre's Z
+    edges = [float(e) for e in distance_bins]
+    which = np.digitize(depth, edges[1:-1])
+    ok = np.ones(uv.shape[:2], bool)
+    out = {"sigma_px": sigmas, "add_01d": [], "proj2d_5px": [], "add_median_mm": []}
+    by_bin = []
+    for s in sigmas:
+        cov = np.broadcast_to(np.eye(2) * s * s, (*uv.shape[:2], 2, 2))
+        solved, add, proj = _pose_errors(uv + s * unit, cov, ok, T_true, obj, K)
+        sc = _pose_scores(solved, add, proj, obj)
+        for k in ("add_01d", "proj2d_5px", "add_median_mm"):
+            out[k].append(sc[k])
+        hit = solved & (add < 0.1 * obj.diameter)
+        by_bin.append([float(np.mean(hit[which == b])) if np.any(which == b) else None
+                       for b in range(len(edges) - 1)])  # fmt: skip
+    out["by_distance"] = {
+        "edges_m": edges,
+        "count": [int(np.sum(which == b)) for b in range(len(edges) - 1)],
+        "add_01d": by_bin,
+    }
+    out.update(
+        add_metric="add-s" if obj.symmetric else "add",
+        diameter_mm=float(obj.diameter * 1e3),
+        K=K.tolist(),
+        image=[cfg.height, cfg.width],
+        count=int(count),
+    )
+    return out
 
 
 def evaluate(w, dataset, obj, batch: int = 8, seed: int = 0) -> dict:

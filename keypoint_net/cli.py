@@ -86,6 +86,12 @@ def cmd_eval(args) -> int:
             f"2D-proj<5px {100 * r['proj2d_5px']:5.1f} %  kp err {r['kp_err_px']:6.2f} px  "
             f"coverage95 {100 * r['coverage95']:5.1f} %  detected {100 * r['detect_rate']:5.1f} %"
         )
+        bins = r["add_01d_by_distance"]
+        e, a = bins["edges_m"], bins["add_01d"][0]
+        print(" " * 21 + "ADD-0.1d by depth: " + ", ".join(
+            f"{e[i]:.2f}-{e[i + 1]:.2f} m {'-' if x is None else f'{100 * x:.1f} %'} ({n})"
+            for i, (x, n) in enumerate(zip(a, bins["count"], strict=True))
+        ))  # fmt: skip
     if args.update_manifest:
         w = weights.load(args.object if args.weights is None else args.weights)
         entry = {

@@ -12,6 +12,7 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
   ``symmetric`` (:class:`jaxvs.objects.ObjectModel`) ADD-S (``jaxvs.metrics.add_s``) instead, as
   BOP and LINEMOD score symmetric objects; ``add_metric`` says which (``"add"`` or ``"add-s"``).
 - ``coverage95``: fraction of usable keypoints whose true position lies in the 95 % ellipse.
+- ``add_01d_by_distance``: ``add_01d`` per depth bin of the part's centre (:data:`DISTANCE_BINS`).
 
 :func:`add_ceiling` scores exact keypoints plus Gaussian pixel noise the same way: the ADD-0.1d
 that a network of a given pixel accuracy can reach on a camera and workspace, at most.
@@ -110,6 +111,31 @@ def _pose_scores(solved, add, proj, obj) -> dict:
     }
 
 
+DISTANCE_BINS = (0.1, 0.2, 0.3, 0.45)
+"""Depth bins (m) of the part's centre for ``by_distance``: the renders' 0.1-0.45 m range, with
+the servo's goal (0.15 m above the part, :mod:`jaxvs.trials`) in the first."""
+
+
+def _centre_depth(T_co, obj) -> np.ndarray:
+    T_co = np.asarray(T_co, np.float64)
+    return T_co[..., 2, 3] + T_co[..., 2, :3] @ np.asarray(obj.keypoints[-1], np.float64)
+
+
+def _by_distance(hits, depth, edges) -> dict:
+    """ADD-0.1d per depth bin: ``hits`` (S, N) bool over S settings, ``depth`` (N,) m."""
+    edges = [float(e) for e in edges]
+    which = np.digitize(depth, edges[1:-1])
+    bins = range(len(edges) - 1)
+    return {
+        "edges_m": edges,
+        "count": [int(np.sum(which == b)) for b in bins],
+        "add_01d": [
+            [float(np.mean(h[which == b])) if np.any(which == b) else None for b in bins]
+            for h in hits
+        ],  # fmt: skip
+    }
+
+
 def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
     """PnP poses from keypoints ``kps`` and their ADD(-S)-0.1d and 2D-projection accuracies."""
     errs = _pose_errors(kps.uv, kps.cov, kps.ok, T_true, obj, K, n_points)
@@ -122,7 +148,7 @@ def add_ceiling(
     sigmas_px=(0.5, 1.0, 2.0, 4.0),
     count: int = 400,
     seed: int = 0,
-    distance_bins=(0.1, 0.2, 0.3, 0.45),
+    distance_bins=DISTANCE_BINS,
 ) -> dict:
     """The pose accuracy that keypoints of a given pixel accuracy allow on a camera and
     workspace, before any network is trained: what a network's ADD-0.1d should be read against.
@@ -169,26 +195,17 @@ def add_ceiling(
     uv = np.stack([K[0, 0] * p_c[..., 0] / p_c[..., 2] + K[0, 2],
                    K[1, 1] * p_c[..., 1] / p_c[..., 2] + K[1, 2]], -1)  # fmt: skip
     unit = rng.standard_normal(uv.shape)
-    depth = T_true[:, 2, 3] + np.einsum("nj,j->n", T_true[:, 2, :3], X_o[-1])  # centre's Z
-    edges = [float(e) for e in distance_bins]
-    which = np.digitize(depth, edges[1:-1])
     ok = np.ones(uv.shape[:2], bool)
     out = {"sigma_px": sigmas, "add_01d": [], "proj2d_5px": [], "add_median_mm": []}
-    by_bin = []
+    hits = []
     for s in sigmas:
         cov = np.broadcast_to(np.eye(2) * s * s, (*uv.shape[:2], 2, 2))
         solved, add, proj = _pose_errors(uv + s * unit, cov, ok, T_true, obj, K)
         sc = _pose_scores(solved, add, proj, obj)
         for k in ("add_01d", "proj2d_5px", "add_median_mm"):
             out[k].append(sc[k])
-        hit = solved & (add < 0.1 * obj.diameter)
-        by_bin.append([float(np.mean(hit[which == b])) if np.any(which == b) else None
-                       for b in range(len(edges) - 1)])  # fmt: skip
-    out["by_distance"] = {
-        "edges_m": edges,
-        "count": [int(np.sum(which == b)) for b in range(len(edges) - 1)],
-        "add_01d": by_bin,
-    }
+        hits.append(solved & (add < 0.1 * obj.diameter))
+    out["by_distance"] = _by_distance(hits, _centre_depth(T_true, obj), distance_bins)
     out.update(
         add_metric="add-s" if obj.symmetric else "add",
         diameter_mm=float(obj.diameter * 1e3),
@@ -214,5 +231,10 @@ def evaluate(w, dataset, obj, batch: int = 8, seed: int = 0) -> dict:
         "coverage95": calibrate.coverage(kps.uv, kps.cov, truth, ok),
         "mean_occlusion": float(np.mean(dataset.occlusion)),
     }
-    res.update(pose_metrics(kps, dataset.T_co, obj, dataset.K))
+    solved, add, proj = _pose_errors(kps.uv, kps.cov, kps.ok, dataset.T_co, obj, dataset.K)
+    res.update(_pose_scores(solved, add, proj, obj))
+    hit = solved & (add < 0.1 * obj.diameter)
+    res["add_01d_by_distance"] = _by_distance(
+        [hit], _centre_depth(dataset.T_co, obj), DISTANCE_BINS
+    )
     return res

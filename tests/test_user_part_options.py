@@ -296,3 +296,15 @@ def test_eval_of_weights_for_a_symmetric_user_part_scores_add_s(trained, tmp_pat
     monkeypatch.setenv("JAXVS_KEYPOINT_CACHE", str(tmp_path))
     res = pipeline.eval_object("plate", trained.path, count=1, workers=0, progress=False)
     assert res["normal"]["add_metric"] == res["occluded"]["add_metric"] == "add-s"
+
+
+def test_eval_reports_add_per_depth_bin_over_every_image(trained, tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXVS_KEYPOINT_CACHE", str(tmp_path))
+    res = pipeline.eval_object("plate", trained.path, count=2, workers=0, progress=False)
+    for cond in ("normal", "occluded"):
+        bins = res[cond]["add_01d_by_distance"]
+        assert bins["edges_m"] == list(evaluate.DISTANCE_BINS)
+        assert sum(bins["count"]) == res[cond]["n_images"] == 2
+        (row,) = bins["add_01d"]
+        assert all(x is None or 0.0 <= x <= 1.0 for x in row)
+        assert [x is None for x in row] == [n == 0 for n in bins["count"]]

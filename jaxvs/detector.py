@@ -9,6 +9,7 @@ reported with an over-confident covariance, dropouts), all as a pure function of
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -199,6 +200,8 @@ class SceneDetectorState:
     conditions: Conditions
     occluders: Any
     distractor: jax.Array
+    bias: jax.Array
+    bias_cov: jax.Array
 
 
 def _noise_covariances(key, n, cond: Conditions, scale, dtype):
@@ -215,7 +218,7 @@ def _noise_covariances(key, n, cond: Conditions, scale, dtype):
 
 
 def scene_detector(
-    X_o, K, width: int = 640, height: int = 480, min_depth: float = 0.02
+    X_o, K, width: int = 640, height: int = 480, min_depth: float = 0.02, persistent: float = 0.0
 ) -> Detector:
     """The synthetic stand-in for the keypoint network under a scenario's conditions.
 
@@ -224,7 +227,20 @@ def scene_detector(
     ``distractor`` point (3,) (object frame). Keypoints hidden by an occluder (ray cast from the
     camera centre) are missing or confidently wrong; lighting bursts are a two-state Markov
     process carried in the detector state.
+
+    ``persistent`` (static, in [0, 1]) is the fraction ``f`` of the keypoint noise's variance
+    that persists over the episode: the error is ``sqrt(1 - f) e_t + sqrt(f) b``, with ``e_t ~
+    N(0, Q_t)`` the per-frame noise of the conditions and ``b ~ N(0, Q_b)`` drawn once per
+    keypoint and episode, ``Q_b`` from the same distribution as ``Q_t`` (bursts scale ``e_t``
+    only). The reported covariance is the error's, ``(1 - f) Q_t + f Q_b``, so each frame is
+    calibrated and the marginal error does not depend on ``f``; what ``f`` changes is the
+    correlation between frames. 0 (the default, Table I's model): white noise, which a filter
+    averages away while the camera stands still; 1: a network's error at one view, the same in
+    every frame of it (a filter that takes frames as independent grows over-confident).
     """
+    persistent = float(persistent)
+    if not 0.0 <= persistent <= 1.0:
+        raise ValueError(f"persistent must be a fraction in [0, 1], got {persistent!r}")
     from jaxvs import raycast  # local: raycast is only needed for scene detectors
 
     X_o = jnp.asarray(X_o)
@@ -234,11 +250,20 @@ def scene_detector(
     size = jnp.array([width, height], dtype)
 
     def init(key, scenario):
+        c = scenario.conditions.astype(dtype)
+        if persistent:
+            k_cov, k_bias = jax.random.split(key)
+            bias_cov = _noise_covariances(k_cov, n, c, 1.0, dtype)
+            bias = (la.cholesky(bias_cov) @ jax.random.normal(k_bias, (n, 2, 1), dtype))[..., 0]
+        else:  # nothing carried: the white-noise program stays the one Table I was run with
+            bias, bias_cov = jnp.zeros((0, 2), dtype), jnp.zeros((0, 2, 2), dtype)
         return SceneDetectorState(
             burst_left=jnp.zeros((), jnp.int32),
-            conditions=scenario.conditions.astype(dtype),
+            conditions=c,
             occluders=scenario.occluders,
             distractor=jnp.asarray(scenario.distractor, dtype),
+            bias=bias,
+            bias_cov=bias_cov,
         )
 
     def measure(st: SceneDetectorState, key, T_co):
@@ -257,7 +282,13 @@ def scene_detector(
         Q = _noise_covariances(ks[2], n, c, 1.0, dtype)
         noise_scale = jnp.where(in_burst, c.burst_noise_factor, 1.0)
         Lq = la.cholesky(Q)  # closed form: no LAPACK call in the scan
-        z = uv + noise_scale * (Lq @ jax.random.normal(ks[3], (n, 2, 1), dtype))[..., 0]
+        e = (Lq @ jax.random.normal(ks[3], (n, 2, 1), dtype))[..., 0]
+        if persistent:
+            z = uv + noise_scale * (math.sqrt(1.0 - persistent) * e)
+            z = z + math.sqrt(persistent) * st.bias
+            Q = (1.0 - persistent) * Q + persistent * st.bias_cov
+        else:
+            z = uv + noise_scale * e
 
         # Occlusion by the scene's boxes (object frame).
         C, t = se3.to_rt(T_co)
@@ -291,6 +322,7 @@ def scene_detector(
         z = la.materialize(jnp.where(reported[:, None], z, 0.0))
         Q = jnp.where(reported[:, None, None], Q, jnp.eye(2, dtype=dtype))
         meas = Measurement(z=z, Q=Q, mask=reported, frame_ok=frame_ok & jnp.any(reported))
-        return SceneDetectorState(burst_left, st.conditions, st.occluders, st.distractor), meas
+        state = dataclasses.replace(st, burst_left=burst_left)
+        return state, meas
 
     return Detector(init=init, measure=measure)

@@ -32,6 +32,8 @@ __all__ = [
     "default_world",
     "make_world",
     "reachable",
+    "SceneDetector",
+    "scene_detector",
 ]
 
 _DEFAULT_CFG = servo.EpisodeConfig()
@@ -157,6 +159,19 @@ def reachable(batch: Batch, world: str, dt: float = _DEFAULT_CFG.dt) -> np.ndarr
         return np.ones(B, bool)
     w = make_world("arm", dt)  # same IK for both arm backends, without building the MJX model
     return np.asarray(jax.jit(jax.vmap(lambda sc: w.reset(sc).ik_ok))(batch.scenario))
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneDetector:
+    """A detector factory (see :func:`scene_detector`) of the synthetic scene detector with its
+    static options: ``persistent``, the fraction of the keypoint noise that persists over an
+    episode (:func:`jaxvs.detector.scene_detector`). ``SceneDetector()`` is the default's model;
+    hashable, so one compiled program per option value."""
+
+    persistent: float = 0.0
+
+    def __call__(self, b: Batch, K, args) -> detector.Detector:
+        return detector.scene_detector(b.X_o, K, persistent=self.persistent)
 
 
 def scene_detector(b: Batch, K, args) -> detector.Detector:

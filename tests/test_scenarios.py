@@ -25,9 +25,9 @@ def batches():
 
 
 @functools.cache
-def _measure_fn(frames):
+def _measure_fn(frames, persistent=0.0):
     """Jitted: ``frames`` measurements per scenario at its initial pose (compiled once per size)."""
-    det = detector.scene_detector(X_O, K)
+    det = detector.scene_detector(X_O, K, persistent=persistent)
 
     def one(k, s):
         def body(st, kk):
@@ -39,10 +39,10 @@ def _measure_fn(frames):
     return jax.jit(jax.vmap(one))
 
 
-def _measure_many(sc, frames, key=0):
+def _measure_many(sc, frames, key=0, persistent=0.0):
     """``frames`` measurements per scenario of the batch ``sc`` at its initial pose."""
     n = sc.T_co.shape[0]
-    return _measure_fn(frames)(jax.random.split(jax.random.PRNGKey(key), n), sc)
+    return _measure_fn(frames, persistent)(jax.random.split(jax.random.PRNGKey(key), n), sc)
 
 
 def test_normal_scenes_have_no_occluders_and_adverse_scenes_have_two(batches):
@@ -161,3 +161,55 @@ def test_clutter_pulls_keypoints_to_the_distractor():
     uv_d = np.asarray(camera.project(K, C @ jnp.array([0.05, 0.0, 0.0]) + t))
     err = np.linalg.norm(np.asarray(ms.z) - uv_d, axis=-1)[np.asarray(ms.mask)]
     assert err.size > 0 and np.percentile(err, 99) < 6 * cond.sigma_px * cond.anisotropy
+
+
+# Persistent noise: the fraction of the keypoint noise that stays the same over an episode.
+
+QUIET = dataclasses.replace(detector.NORMAL, p_dropout=0.0)
+
+
+def _errors(persistent, n=256, frames=6):
+    """Pixel errors (n, frames, N, 2) and reported covariances of ``n`` copies of one scene."""
+    sc = _fixed_scene(QUIET, n)
+    uv = detector.project_model(sc.T_co[0], X_O, K)[0]
+    ms = _measure_many(sc, frames, persistent=persistent)
+    assert bool(jnp.all(ms.mask))
+    return np.asarray(ms.z) - np.asarray(uv), np.asarray(ms.Q)
+
+
+def test_fully_persistent_noise_is_the_same_offset_in_every_frame():
+    e, Q = _errors(1.0)
+    np.testing.assert_allclose(e, np.broadcast_to(e[:, :1], e.shape), atol=1e-4)
+    np.testing.assert_array_equal(Q, np.broadcast_to(Q[:, :1], Q.shape))
+    assert np.std(e[:, 0]) > 0.5  # but differs from episode to episode
+
+
+def test_white_noise_changes_from_frame_to_frame():
+    e, _ = _errors(0.0)
+    r = np.corrcoef(e[:, 0].ravel(), e[:, 1].ravel())[0, 1]
+    assert abs(r) < 0.1
+
+
+def test_half_persistent_noise_correlates_frames_by_one_half():
+    e, _ = _errors(0.5)
+    r = np.corrcoef(e[:, 0].ravel(), e[:, 1].ravel())[0, 1]
+    assert 0.4 < r < 0.6
+
+
+@pytest.mark.parametrize("persistent", [0.5, 1.0])
+def test_persistence_leaves_the_marginal_spread_unchanged(persistent):
+    white, _ = _errors(0.0)
+    e, _ = _errors(persistent)
+    assert np.std(e[:, 0]) / np.std(white[:, 0]) == pytest.approx(1.0, abs=0.1)
+
+
+def test_reported_covariance_is_calibrated_under_persistent_noise():
+    e, Q = _errors(1.0)
+    d2 = np.einsum("...i,...ij,...j->...", e, np.linalg.inv(Q), e)[:, 0]  # test-side reference
+    assert np.mean(d2) == pytest.approx(2.0, rel=0.1)  # chi-square, 2 dof
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
+def test_persistent_outside_the_unit_interval_is_an_error_naming_it(bad):
+    with pytest.raises(ValueError, match="persistent"):
+        detector.scene_detector(X_O, K, persistent=bad)

@@ -210,7 +210,15 @@ def cmd_evaluate(args) -> int:
             return 2
     world = args.world or evaluation.default_world()
     cfg = servo.EpisodeConfig(steps=args.steps)
-    K, detectors = evaluation.D435_K, None
+    K, detectors, detector = evaluation.D435_K, None, None
+    if not 0.0 <= args.persistent <= 1.0:
+        print(f"error: --persistent must be in [0, 1], got {args.persistent}", file=sys.stderr)
+        return 2
+    if args.persistent and args.detector != "synthetic":
+        print("error: --persistent applies to --detector synthetic only", file=sys.stderr)
+        return 2
+    if args.persistent:
+        detector = evaluation.SceneDetector(persistent=args.persistent)
     if args.detector == "network":
         try:
             from keypoint_net import closed_loop
@@ -244,6 +252,7 @@ def cmd_evaluate(args) -> int:
             progress=bar.update,
             K=K,
             detectors=detectors,
+            detector=detector,
         )
     elapsed = time.perf_counter() - t0
     if detectors is not None:
@@ -252,6 +261,7 @@ def cmd_evaluate(args) -> int:
         seed=args.seed,
         world=world,
         detector=args.detector,
+        persistent=args.persistent,
         steps=args.steps,
         gain=args.gain,
         seconds=round(elapsed, 1),
@@ -298,6 +308,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="synthetic",
         help="synthetic: the scene model of keypoint noise, occlusion and outliers; network: "
         "render every frame (MuJoCo) and detect with the shipped keypoint network",
+    )
+    e.add_argument(
+        "--persistent",
+        type=float,
+        default=0.0,
+        help="synthetic detector: fraction of the keypoint noise that stays the same over an "
+        "episode (0: new every frame, Table I's model; 1: a network's error at one view)",
     )
     e.add_argument(
         "--render-workers",

@@ -315,6 +315,7 @@ def evaluate(
     progress=None,
     K=D435_K,
     detectors: dict | None = None,
+    detector=None,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
 
@@ -322,8 +323,11 @@ def evaluate(
     the arm reaches (1.0 for the free camera). ``K`` (3, 3) is the controllers' camera.
     ``detectors`` maps each object name to ``(factory, args)`` (see :func:`run_method`), e.g.
     ``keypoint_net.closed_loop.detectors`` for rendered images and the trained network; each
-    object's trials then run as their own batch (their own weights). Default: the synthetic
+    object's trials then run as their own batch (their own weights). ``detector``: one factory
+    for all objects instead (e.g. ``SceneDetector(persistent=1.0)``). Default: the synthetic
     scene detector for all."""
+    if detectors is not None and detector is not None:
+        raise ValueError("give detectors (one per object) or detector (one for all), not both")
     if detectors is not None:
         missing = [o for o in object_names if o not in detectors]
         if missing:
@@ -346,7 +350,7 @@ def evaluate(
         # The same run key for every method: identical measurement noise streams per trial.
         kw = dict(world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress, K=K)
         if detectors is None:
-            sc, ex = run_method(m, batch, k_run, **kw)
+            sc, ex = run_method(m, batch, k_run, detector=detector, **kw)
         else:
             sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw)
         per_trial[m], examples[m] = sc, ex

@@ -79,6 +79,29 @@ def test_cli_rejects_unknown_method_and_object(capsys):
     assert "--objects" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "argv, message",
+    [(["--persistent", "1.5"], "--persistent"), (["--persistent", "-0.5"], "--persistent"),
+     (["--persistent", "0.5", "--detector", "network"], "--persistent")],
+)  # fmt: skip
+def test_cli_rejects_a_persistent_fraction_outside_its_range_or_detector(argv, message, capsys):
+    assert cli.main(["evaluate", *argv, "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_persistent_noise_changes_the_episodes_and_the_default_is_white_noise():
+    key = jax.random.PRNGKey(5)
+    white = evaluation.evaluate(key, methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
+    same = evaluation.evaluate(
+        key, methods=["ekf"], cfg=CFG, detector=evaluation.SceneDetector(), **SMALL
+    )[1]["ekf"]
+    held = evaluation.evaluate(
+        key, methods=["ekf"], cfg=CFG, detector=evaluation.SceneDetector(1.0), **SMALL
+    )[1]["ekf"]
+    np.testing.assert_array_equal(white["path"], same["path"])
+    assert not np.allclose(white["path"], held["path"])
+
+
 def test_same_seed_same_numbers_different_seed_different_trials():
     a = evaluation.evaluate(jax.random.PRNGKey(5), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
     b = evaluation.evaluate(jax.random.PRNGKey(5), methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]

@@ -15,7 +15,7 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
 - ``add_01d_by_distance``: ``add_01d`` per depth bin of the part's centre (:data:`DISTANCE_BINS`).
 
 :func:`add_ceiling` scores exact keypoints plus Gaussian pixel noise the same way: the ADD-0.1d
-that a network of a given pixel accuracy can reach on a camera and workspace, at most.
+that keypoints of a given pixel accuracy allow on a camera and workspace.
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ def _by_distance(hits, depth, edges) -> dict:
         "add_01d": [
             [float(np.mean(h[which == b])) if np.any(which == b) else None for b in bins]
             for h in hits
-        ],  # fmt: skip
+        ],
     }
 
 

@@ -11,6 +11,11 @@ keypoint in every frame of an episode, as a network's error at one view is. A ne
 lies between: it changes as the view does. The reported covariances follow the noise, as a
 calibrated network's do. The network works at 320x240 (:mod:`keypoint_net.closed_loop`), so its
 errors count twice here: ``network_px_240 = sigma_px / 2``.
+
+A second part (``inflation``) runs EKF-PBVS under persistent noise with its measurement
+covariance inflated (``jaxvs.servo.ekf_controller(q_inflation=k)``) and reports, beside SR, the
+calibration of ``Sigma_v`` as Fig. 7 measures it (the fraction of active steps whose velocity
+error lies in the 95 % region).
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ LABELS = {"ibvs": "IBVS", "pbvs": "PBVS", "ekf": "EKF-PBVS"}
 SIGMAS_FULL = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 SIGMAS_QUICK = (1.0, 16.0)
 MODELS = {"white": 0.0, "persistent": 1.0}
+INFLATION_SIGMAS_FULL, INFLATION_SIGMAS_QUICK = (1.0, 4.0), (1.0,)
+INFLATIONS_FULL, INFLATIONS_QUICK = (1.0, 10.0, 30.0), (1.0, 30.0)
 
 
 def with_noise(batch: evaluation.Batch, sigma_px: float) -> evaluation.Batch:
@@ -99,6 +106,34 @@ def main(argv=None) -> int:
                     results[model][cond][m].append(entry)
                     line.append(f"{cond[:3]} {LABELS[m]} {100 * entry['sr']:5.1f}")
             print(f"{model:<10} sigma {s:5.2f} px: " + "  ".join(line), flush=True)
+    inflation = []
+    q95 = c.chi2_quantile(0.95, 6)
+    T_cdo = np.asarray(batch.scenario.T_cdo)
+    quick = args.quick
+    persistent = evaluation.SceneDetector(persistent=1.0)
+    for s in INFLATION_SIGMAS_QUICK if quick else INFLATION_SIGMAS_FULL:
+        b = with_noise(batch, s)
+        for k in INFLATIONS_QUICK if quick else INFLATIONS_FULL:
+            # One chunk of all trials, so that every episode is recorded (keep <= chunk).
+            sc, ex = evaluation.run_method("ekf", b, k_run, cfg=sizes.cfg, chunk=len(adverse),
+                                           keep=len(adverse), detector=persistent,
+                                           options={"q_inflation": k})  # fmt: skip
+            _, _, d2 = c.velocity_errors(ex, T_cdo)
+            use = np.asarray(ex.active) & np.asarray(ex.ok) & np.isfinite(d2)
+            row = dict(sigma_px=s, q_inflation=k)
+            for cond in c.CONDITIONS:
+                sel = adverse == (cond == "adverse")
+                u = use & sel[:, None]
+                row[cond] = dict(
+                    sr=float(np.mean(sc["success"][sel])),
+                    sigma_v_coverage_95=c.finite(np.mean(d2[u] < q95)) if u.any() else None,
+                    mahalanobis2_median=c.finite(np.median(d2[u])) if u.any() else None,
+                )
+            inflation.append(row)
+            print(f"persistent sigma {s:4.1f} px, q_inflation {k:4.0f}: " + "  ".join(
+                f"{cond} SR {100 * row[cond]['sr']:5.1f} Sigma_v cov95 "
+                f"{100 * (row[cond]['sigma_v_coverage_95'] or 0):5.1f}" for cond in c.CONDITIONS
+            ), flush=True)  # fmt: skip
     res = dict(
         experiment=NAME,
         seed=args.seed,
@@ -112,6 +147,10 @@ def main(argv=None) -> int:
         "same marginal spread); the trials and run key of Table I for every sigma and method",
         persistent_fraction=MODELS,
         results=results,
+        inflation=inflation,
+        inflation_definitions="EKF-PBVS under persistent noise with the update's Q multiplied "
+        "by q_inflation; sigma_v_coverage_95: fraction of active steps with d2 = e^T Sigma_v^-1 e "
+        "< chi2_6(0.95) for the velocity error e (as fig7_uncertainty); 0.95 is calibrated",
         figures=["keypoint_noise.png"],
     )
     os.makedirs(args.out, exist_ok=True)

@@ -133,6 +133,7 @@ def ekf_controller(
     iterations: int = 1,
     slowdown: Slowdown | None = None,
     P0_floor=(1e-3, 1e-3, 1e-3, 0.02, 0.02, 0.02),
+    q_inflation: float = 1.0,
 ) -> Controller:
     """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
     estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
@@ -146,7 +147,13 @@ def ekf_controller(
       slowdown: the uncertainty-aware reduction, or None (off, as the paper's Table I).
       P0_floor: standard deviations (m, rad) added in quadrature to the PnP covariance that
         initialises the filter.
+      q_inflation: the update uses ``q_inflation * Q`` (static, >= 1): for a detector whose
+        errors repeat from frame to frame (a network at one view), which a filter that takes
+        frames as independent over-weights. 1 (the default) is the paper's update.
     """
+    q_inflation = float(q_inflation)
+    if not q_inflation >= 1.0:
+        raise ValueError(f"q_inflation must be >= 1, got {q_inflation!r}")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
@@ -165,8 +172,9 @@ def ekf_controller(
 
     def step(cs: EKFControllerState, meas: Measurement):
         pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
+        Q = meas.Q if q_inflation == 1.0 else q_inflation * meas.Q
         post, info = ekf.update(
-            pred, meas.z, meas.Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
+            pred, meas.z, Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
         )
         v, Sigma, h = _velocity_and_covariance(post.t, post.C, post.P, cs.T_cdo, gain)
         v, s = scale_fn(v, h)

@@ -52,3 +52,16 @@ def test_the_sweep_covers_every_model_condition_method_and_sigma(sweep):
 def test_the_small_noise_end_converges_in_normal_conditions(sweep):
     ekf = sweep[2]["results"]["white"]["normal"]["ekf"]
     assert ekf[0]["sr"] >= 0.6  # sigma 1 px: Table I's own noise
+
+
+def test_the_inflation_part_reports_sr_and_sigma_v_coverage(sweep):
+    rows = sweep[2]["inflation"]
+    got = [(r["sigma_px"], r["q_inflation"]) for r in rows]
+    assert got == [(s, k) for s in keypoint_noise.INFLATION_SIGMAS_QUICK
+                   for k in keypoint_noise.INFLATIONS_QUICK]  # fmt: skip
+    for r in rows:
+        for cond in ("normal", "adverse"):
+            assert 0.0 <= r[cond]["sr"] <= 1.0
+            assert 0.0 <= r[cond]["sigma_v_coverage_95"] <= 1.0
+    # Inflating Q widens Sigma_v, so the coverage rises (full size: 9.9 -> 89.8 % at 1 px).
+    assert rows[-1]["normal"]["sigma_v_coverage_95"] >= rows[0]["normal"]["sigma_v_coverage_95"]

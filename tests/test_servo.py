@@ -289,6 +289,42 @@ def test_ekf_slowdown_above_threshold_scales_the_first_command():
     np.testing.assert_array_equal(ex.Sigma_v, ex0.Sigma_v)
 
 
+@functools.cache
+def inflated_steps():
+    """First EKF step on one frame with the measurement covariance as given and inflated 10x."""
+    tr = trial_at(MODERATE)
+
+    def f(key):
+        meas = detect(key, tr.T_co)
+        state0 = servo.EKFControllerState(
+            filter=ekf.init(tr.T_co, jnp.asarray(prior_covariance(), F32)),
+            v_prev=jnp.zeros(6, F32),
+            T_cdo=tr.T_cdo,
+            initialised=jnp.array(True),
+        )
+        return {
+            k: servo.ekf_controller(X32, K32, CFG.dt, q_inflation=k).step(state0, meas)
+            for k in (1.0, 10.0)
+        }
+
+    return jax.device_get(jax.jit(f)(jax.random.PRNGKey(3)))
+
+
+def test_ekf_q_inflation_leaves_a_larger_posterior_and_velocity_covariance():
+    out = inflated_steps()
+    (s1, _, e1), (s10, _, e10) = out[1.0], out[10.0]
+    # Less information from the same frame: P grows in the Loewner order, and Sigma_v with it.
+    assert np.linalg.eigvalsh(np.asarray(s10.filter.P - s1.filter.P, np.float64)).min() > -1e-9
+    assert np.trace(s10.filter.P) > 1.5 * np.trace(s1.filter.P)
+    assert float(e10.entropy) > float(e1.entropy)
+
+
+@pytest.mark.parametrize("bad", [0.5, 0.0, float("nan")])
+def test_ekf_q_inflation_below_one_is_an_error_naming_it(bad):
+    with pytest.raises(ValueError, match="q_inflation"):
+        servo.ekf_controller(X32, K32, CFG.dt, q_inflation=bad)
+
+
 def test_ibvs_desired_mode_uses_desired_depths_without_pnp():
     # mode="desired": the interaction matrix at s* with the desired depths; no per-frame PnP,
     # so the law is ibvs.velocity_pixels on the raw keypoints and the pose estimate is not

@@ -242,6 +242,15 @@ def finite(x):
     return x if math.isfinite(x) else None
 
 
+def finish(out: str, name: str, data: dict, timer) -> int:
+    """An experiment's last lines: ``data["seconds"]`` from ``timer``, ``data`` written as
+    ``out/name`` (:func:`write_json`) and the path printed; returns the exit code 0."""
+    data["seconds"] = timer()
+    path = write_json(out, name, data)
+    print(f"wrote {path} ({data['seconds']} s)")
+    return 0
+
+
 def write_json(out: str, name: str, data: dict) -> str:
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, name)

@@ -113,10 +113,7 @@ def main(argv=None) -> int:
     )
     os.makedirs(args.out, exist_ok=True)
     _figure(res, sigmas, os.path.join(args.out, "add_ceiling.png"))
-    res["seconds"] = timer()
-    path = c.write_json(args.out, "add_ceiling.json", res)
-    print(f"wrote {path} ({res['seconds']} s)")
-    return 0
+    return c.finish(args.out, "add_ceiling.json", res, timer)
 
 
 if __name__ == "__main__":

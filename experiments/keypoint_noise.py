@@ -155,10 +155,7 @@ def main(argv=None) -> int:
     )
     os.makedirs(args.out, exist_ok=True)
     _figure(res, os.path.join(args.out, "keypoint_noise.png"))
-    res["seconds"] = timer()
-    path = c.write_json(args.out, "keypoint_noise.json", res)
-    print(f"wrote {path} ({res['seconds']} s)")
-    return 0
+    return c.finish(args.out, "keypoint_noise.json", res, timer)
 
 
 if __name__ == "__main__":

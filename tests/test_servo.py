@@ -244,33 +244,32 @@ def test_ibvs_extras_have_no_velocity_covariance():
     np.testing.assert_array_equal(ep.scale, 1.0)
 
 
-@functools.cache
-def first_steps():
-    """First EKF step on one frame without slow-down and with one that is always on."""
+def _first_steps(controllers: dict):
+    """Each controller's first EKF step on one frame of the moderate trial, from the state init()
+    would give, built by hand (no PnP to compile): the true pose with a diagonal prior."""
     tr = trial_at(MODERATE)
-    variants = {
-        "none": None,
-        "always": servo.Slowdown(threshold=-1e9, slow_factor=0.25),
-    }
 
     def f(key):
         meas = detect(key, tr.T_co)
-        # The state init() would give, built by hand (no PnP to compile): the true pose with a
-        # diagonal prior.
         state0 = servo.EKFControllerState(
             filter=ekf.init(tr.T_co, jnp.asarray(prior_covariance(), F32)),
             v_prev=jnp.zeros(6, F32),
             T_cdo=tr.T_cdo,
             initialised=jnp.array(True),
         )
-        out = {}
-        for name, sd in variants.items():
-            c = servo.ekf_controller(X32, K32, CFG.dt, slowdown=sd)
-            state, v, ex = c.step(state0, meas)
-            out[name] = (state, v, ex)
-        return out
+        return {name: c.step(state0, meas) for name, c in controllers.items()}
 
     return jax.device_get(jax.jit(f)(jax.random.PRNGKey(3)))
+
+
+@functools.cache
+def first_steps():
+    """First EKF step on one frame without slow-down and with one that is always on."""
+    always = servo.Slowdown(threshold=-1e9, slow_factor=0.25)
+    return _first_steps({
+        "none": servo.ekf_controller(X32, K32, CFG.dt),
+        "always": servo.ekf_controller(X32, K32, CFG.dt, slowdown=always),
+    })  # fmt: skip
 
 
 def test_ekf_slowdown_above_threshold_scales_the_first_command():
@@ -292,22 +291,9 @@ def test_ekf_slowdown_above_threshold_scales_the_first_command():
 @functools.cache
 def inflated_steps():
     """First EKF step on one frame with the measurement covariance as given and inflated 10x."""
-    tr = trial_at(MODERATE)
-
-    def f(key):
-        meas = detect(key, tr.T_co)
-        state0 = servo.EKFControllerState(
-            filter=ekf.init(tr.T_co, jnp.asarray(prior_covariance(), F32)),
-            v_prev=jnp.zeros(6, F32),
-            T_cdo=tr.T_cdo,
-            initialised=jnp.array(True),
-        )
-        return {
-            k: servo.ekf_controller(X32, K32, CFG.dt, q_inflation=k).step(state0, meas)
-            for k in (1.0, 10.0)
-        }
-
-    return jax.device_get(jax.jit(f)(jax.random.PRNGKey(3)))
+    return _first_steps(
+        {k: servo.ekf_controller(X32, K32, CFG.dt, q_inflation=k) for k in (1.0, 10.0)}
+    )
 
 
 def test_ekf_q_inflation_leaves_a_larger_posterior_and_velocity_covariance():

@@ -12,6 +12,10 @@
 #   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
 #                                                rendered closed loop with the shipped weights
 #                                                (TRIALS per part and condition, default 10)
+#   bash benchmarks/gpu_session.sh table1-shard gear zigzag  # the full network Table I (30
+#                                                trials), one shard per part, one process each,
+#                                                while BUDGET (default 540) lasts; merge the
+#                                                shards with table1_synthetic --merge
 #
 # Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
 # GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
@@ -19,7 +23,7 @@
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
 t_call=$(date +%s)  # budgets count from here: the call's setup (debs, wheels) is on its clock
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART...}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -98,6 +102,26 @@ case "$phase" in
       bridge_image 60
       timeout "${T1_TIMEOUT:-480}" python3 -m experiments.table1_synthetic --detector network \
         --trials "${TRIALS:-10}" --render-workers 16 --out "$OUT"
+    } 2>&1 | clean > "$OUT/logs.txt"
+    rm -f "$OUT/gpu.txt"
+    tail -40 "$OUT/logs.txt"
+    ;;
+  table1-shard)
+    # One process per part, so a call cut short keeps the parts it finished; each part is
+    # 3 methods x 60 trials x 300 rendered frames (54 000 frames).
+    shift
+    (( $# )) || { echo "table1-shard: name at least one part"; exit 2; }
+    {
+      cat "$OUT/gpu.txt"
+      for part in "$@"; do
+        left=$(( ${BUDGET:-540} - ($(date +%s) - t_call) ))
+        (( left >= 150 )) || { echo "table1-shard: $left s of BUDGET left, $part not run"; break; }
+        echo "== $part at $(( $(date +%s) - t_call )) s, $left s left"
+        timeout "$left" python3 -m experiments.table1_synthetic --detector network \
+          --run-objects "$part" --render-workers "${WORKERS:-16}" --out "$OUT"
+        echo "exit status $? at $(( $(date +%s) - t_call )) s"
+        rm -f "$OUT/table1_network_${part}_sr.png"  # at most 8 files come back
+      done
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     tail -40 "$OUT/logs.txt"

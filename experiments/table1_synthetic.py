@@ -5,11 +5,19 @@ only) for IBVS, PBVS and EKF-PBVS, normal and adverse, side by side with the pap
 (:mod:`keypoint_net.closed_loop`: every frame rendered with MuJoCo, keypoints and covariances
 from the shipped network) and writes ``table1_network.json``; ``--trials`` and ``--steps``
 shrink it (each frame of each trial is a render and a network pass).
+
+The network table is too long for one 10-minute device call, so it runs in shards:
+``--run-objects gear zigzag`` runs those objects' trials only (the very trials of the whole
+table: every object's trials are made, the others are not run) and writes
+``table1_network_gear_zigzag.json`` with the per-trial scores; ``--merge SHARD...`` checks that
+the shards are of one table and together ran every object once, and writes
+``table1_network.json`` as one run would.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
 
@@ -72,14 +80,110 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
     plt.close(fig)
 
 
+SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc")
+"""The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads)."""
+_SAME = ("experiment", "objects", "conditions", "trials", "seed", "sizes", "world", "paper")
+
+
+def _shard_scores(scores, batch, run_objects, objects) -> dict:
+    """The run trials' scores, JSON-ready: their indices into the whole table's batch, their
+    objects and conditions, and per method the ``SCORE_KEYS`` arrays at those indices."""
+    obj_id = np.asarray(batch.object_id)
+    idx = np.nonzero(np.isin(obj_id, [objects.index(o) for o in run_objects]))[0]
+    return {
+        "trial_index": idx.tolist(),
+        "object_id": obj_id[idx].tolist(),
+        "adverse": np.asarray(batch.adverse)[idx].tolist(),
+        "scores": {
+            m: {k: np.asarray(sc[k])[idx].tolist() for k in SCORE_KEYS} for m, sc in scores.items()
+        },
+        "dtypes": {k: str(np.asarray(next(iter(scores.values()))[k]).dtype) for k in SCORE_KEYS},
+    }
+
+
+def merge(paths) -> dict:
+    """One summary from shards written with ``--run-objects``: they must be of one table (same
+    objects, conditions, trials, seed, sizes) and together run every object exactly once."""
+    shards = []
+    for path in paths:
+        with open(path) as f:
+            shards.append(json.load(f))
+    first = shards[0]
+    for path, sh in zip(paths, shards, strict=True):
+        if "per_trial" not in sh:
+            raise ValueError(f"{path} is not a shard (written with --run-objects): no per_trial")
+        for k in _SAME:
+            if sh.get(k) != first.get(k):
+                raise ValueError(
+                    f"{path} is of another table: {k} {sh.get(k)!r} != {first.get(k)!r}"
+                )
+    objects, conditions, trials = first["objects"], first["conditions"], first["trials"]
+    ran = [o for sh in shards for o in sh["run_objects"]]
+    if sorted(ran) != sorted(objects):
+        raise ValueError(f"the shards must run every object of {objects} once, they ran {ran}")
+    B = len(objects) * len(conditions) * trials
+    methods = list(first["per_trial"]["scores"])
+    dtypes = first["per_trial"]["dtypes"]  # the run's own: the summary is then the run's
+    per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in SCORE_KEYS} for m in methods}
+    object_id, adverse, seen = np.zeros(B, int), np.zeros(B, bool), np.zeros(B, int)
+    for sh in shards:
+        pt = sh["per_trial"]
+        idx = np.asarray(pt["trial_index"], int)
+        seen[idx] += 1
+        object_id[idx], adverse[idx] = pt["object_id"], pt["adverse"]
+        for m in methods:
+            for k in SCORE_KEYS:
+                per_trial[m][k][idx] = pt["scores"][m][k]
+    if not (seen == 1).all():
+        raise ValueError(f"the shards must hold each of the {B} trials once, got {seen.tolist()}")
+    summary = {k: first[k] for k in _SAME if k in first}
+    summary.update(
+        reachable={  # each shard's fraction is over its own objects' trials
+            cond: sum(sh["reachable"][cond] * len(sh["run_objects"]) for sh in shards)
+            / len(objects)
+            for cond in conditions
+        },
+        results=evaluation.summarize_scores(per_trial, object_id, adverse, objects, conditions),
+        detector="; ".join(sh["detector"] for sh in shards),
+        seconds=round(sum(sh["seconds"] for sh in shards), 1),
+        shards=[{"run_objects": sh["run_objects"], "seconds": sh["seconds"]} for sh in shards],
+        note=first["note"],
+    )
+    return summary
+
+
+def _write(summary, out, name, label) -> None:
+    print(format_side_by_side(summary))
+    print(evaluation.format_table(summary))
+    path = c.write_json(out, name, summary)
+    _figure(summary, path.replace(".json", "_sr.png"), label)
+    print(f"wrote {path} ({summary['seconds']} s)")
+
+
 def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     p.add_argument("--detector", choices=["synthetic", "network"], default="synthetic")
     p.add_argument("--trials", type=int, default=None, help="override trials per condition")
     p.add_argument("--steps", type=int, default=None, help="override the episode length")
     p.add_argument("--render-workers", type=int, default=1, help="--detector network only")
+    p.add_argument(
+        "--run-objects", nargs="+", default=None, metavar="PART",
+        help="--detector network: run these parts' trials only (a shard, for --merge)",
+    )  # fmt: skip
+    p.add_argument(
+        "--merge", nargs="+", default=None, metavar="SHARD",
+        help="write table1_network.json from shards (no episodes run)",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    if args.merge:
+        _write(merge(args.merge), args.out, "table1_network.json", "jaxvs (network)")
+        return 0
     sizes, timer = c.start(args)
+    run = None if args.run_objects is None else list(args.run_objects)
+    if run is not None and args.detector != "network":
+        p.error("--run-objects is for --detector network")
+    if run is not None and any(o not in sizes.objects for o in run):
+        p.error(f"--run-objects must be among {list(sizes.objects)}, got {run}")
     if args.trials is not None:
         sizes.trials = args.trials
     if args.steps is not None:
@@ -88,10 +192,11 @@ def main(argv=None) -> int:
     if args.detector == "network":
         from keypoint_net import closed_loop, weights
 
-        dets, K = closed_loop.detectors(sizes.objects, workers=args.render_workers)
-        kw = dict(K=K, detectors=dets)
+        names = sizes.objects if run is None else run
+        dets, K = closed_loop.detectors(names, workers=args.render_workers)
+        kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
-            ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in sizes.objects) + ")"
+            ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in names) + ")"
         )
     summary, scores, _, batch = evaluation.evaluate(
         jax.random.PRNGKey(args.seed),
@@ -116,12 +221,12 @@ def main(argv=None) -> int:
         note="SR with its Wilson 95 % interval; TE (m), RE (rad), LR mean and std over the "
         "successful trials only. The paper's numbers are real-robot runs with PVNet keypoints.",
     )
-    print(format_side_by_side(summary))
-    print(evaluation.format_table(summary))
     name = "table1.json" if args.detector == "synthetic" else "table1_network.json"
-    path = c.write_json(args.out, name, summary)
-    _figure(summary, path.replace(".json", "_sr.png"), f"jaxvs ({args.detector})")
-    print(f"wrote {path} ({summary['seconds']} s)")
+    if run is not None:
+        summary["run_objects"] = run  # also when it is every part (evaluate omits it then)
+        summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects))
+        name = f"table1_network_{'_'.join(run)}.json"
+    _write(summary, args.out, name, f"jaxvs ({args.detector})")
     return 0
 
 

@@ -27,6 +27,7 @@ __all__ = [
     "make_batch",
     "run_method",
     "evaluate",
+    "summarize_scores",
     "D435_K",
     "WORLDS",
     "default_world",
@@ -316,6 +317,7 @@ def evaluate(
     K=D435_K,
     detectors: dict | None = None,
     detector=None,
+    run_objects: Sequence[str] | None = None,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
 
@@ -325,25 +327,46 @@ def evaluate(
     ``keypoint_net.closed_loop.detectors`` for rendered images and the trained network; each
     object's trials then run as their own batch (their own weights). ``detector``: one factory
     for all objects instead (e.g. ``SceneDetector(persistent=1.0)``). Default: the synthetic
-    scene detector for all."""
+    scene detector for all.
+
+    ``run_objects`` (with ``detectors`` only): a shard of the evaluation. The trials of every
+    object in ``object_names`` are made, so each trial is the one the whole evaluation has, but
+    only those of ``run_objects`` are run; the summary covers them, and the other trials' scores
+    are zeros. :func:`summarize_scores` merges the per-trial scores of shards that together ran
+    every object."""
     if detectors is not None and detector is not None:
         raise ValueError("give detectors (one per object) or detector (one for all), not both")
+    run_objects = list(object_names) if run_objects is None else list(run_objects)
+    unknown = [o for o in run_objects if o not in object_names]
+    if unknown or not run_objects:
+        raise ValueError(
+            f"run_objects must be a non-empty subset of object_names {list(object_names)}, "
+            f"got {run_objects}"
+        )
+    if detectors is None and run_objects != list(object_names):
+        raise ValueError(
+            "run_objects needs detectors (one per object): each object's trials then run as "
+            "their own batch, with the same noise as in the whole evaluation"
+        )
     if detectors is not None:
-        missing = [o for o in object_names if o not in detectors]
+        missing = [o for o in run_objects if o not in detectors]
         if missing:
             raise ValueError(f"detectors has no entry for objects {missing}")
     k_batch, k_run = jax.random.split(key)
     batch = make_batch(k_batch, object_names, conditions, trials, K=K)
     obj_id = np.asarray(batch.object_id)
     adverse = np.asarray(batch.adverse)
+    ran = np.isin(obj_id, [object_names.index(o) for o in run_objects])
     summary: dict = {
         "objects": list(object_names),
         "conditions": list(conditions),
         "trials": trials,
     }
+    if run_objects != list(object_names):
+        summary["run_objects"] = run_objects
     reach = reachable(batch, world, cfg.dt)
     summary["reachable"] = {
-        cond: float(np.mean(reach[adverse == (cond == "adverse")])) for cond in conditions
+        cond: float(np.mean(reach[ran & (adverse == (cond == "adverse"))])) for cond in conditions
     }
     per_trial, examples = {}, {}
     for m in methods:
@@ -352,27 +375,49 @@ def evaluate(
         if detectors is None:
             sc, ex = run_method(m, batch, k_run, detector=detector, **kw)
         else:
-            sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw)
+            sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw, run_objects)
         per_trial[m], examples[m] = sc, ex
-        for cond in conditions:
-            sel = adverse == (cond == "adverse")
-            entry = _summarize(sc, sel)
-            entry["per_object"] = {
-                name: _summarize(sc, sel & (obj_id == i)) for i, name in enumerate(object_names)
-            }
-            summary.setdefault("results", {}).setdefault(cond, {})[m] = entry
+    summary["results"] = summarize_scores(per_trial, obj_id, adverse, object_names, conditions, ran)
     return summary, per_trial, examples, batch
 
 
-def _run_per_object(method, batch: Batch, key, object_names, detectors, kw):
-    """:func:`run_method` on each object's trials with its own detector; scores scattered back
-    into batch order, examples from the first object."""
+def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ran=None) -> dict:
+    """``summary["results"]`` of :func:`evaluate` from per-trial scores.
+
+    Args:
+      per_trial: ``{method: scores}``, each a dict of (B,) arrays with at least ``success``,
+        ``te``, ``re``, ``lr``, ``converged`` and ``pearson_unc`` (:func:`run_method`).
+      object_id: (B,) int, each trial's index into ``object_names``.
+      adverse: (B,) bool.
+      ran: (B,) bool, the trials that were run (default: all).
+
+    Returns ``{condition: {method: entry}}``, each entry :func:`jaxvs.metrics.summarize`'s dict
+    plus ``converged``, ``pearson_unc_mean`` and ``per_object`` (the same per object name).
+    """
+    object_id, adverse = np.asarray(object_id), np.asarray(adverse).astype(bool)
+    ran = np.ones(object_id.shape, bool) if ran is None else np.asarray(ran, bool)
+    results: dict = {}
+    for m, sc in per_trial.items():
+        for cond in conditions:
+            sel = ran & (adverse == (cond == "adverse"))
+            entry = _summarize(sc, sel)
+            entry["per_object"] = {
+                name: _summarize(sc, sel & (object_id == i)) for i, name in enumerate(object_names)
+            }
+            results.setdefault(cond, {})[m] = entry
+    return results
+
+
+def _run_per_object(method, batch: Batch, key, object_names, detectors, kw, run_objects):
+    """:func:`run_method` on each object's trials with its own detector (those of
+    ``run_objects`` only); scores scattered back into batch order (zeros for the trials not
+    run), examples from the first object run."""
     obj_id = np.asarray(batch.object_id)
     out: dict = {}
     examples = None
     for i, name in enumerate(object_names):
         idx = np.nonzero(obj_id == i)[0]
-        if idx.size == 0:
+        if idx.size == 0 or name not in run_objects:
             continue
         sub = jax.tree.map(lambda x, idx=idx: x[idx], batch)
         factory, args = detectors[name]

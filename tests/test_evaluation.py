@@ -168,3 +168,79 @@ def test_sharded_over_four_cpu_devices_equals_one_device():
         np.testing.assert_allclose(np.asarray(sharded[k]), one[k], rtol=1e-3, atol=1e-5, err_msg=k)
     np.testing.assert_allclose(np.asarray(sharded["re"]), one["re"], rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(np.asarray(sharded["lr"]), one["lr"], rtol=1e-3)
+
+
+# Shards: run_objects
+
+
+def _per_object_detectors(names):
+    return {o: (evaluation.scene_detector, None) for o in names}
+
+
+@pytest.fixture(scope="module")
+def shards():
+    """The same two-part evaluation whole and as two one-part shards."""
+    kw = dict(cfg=CFG, chunk=4, detectors=_per_object_detectors(["gear", "pipe"]))
+    args = (jax.random.PRNGKey(3), ["gear", "pipe"], ["ekf"], ["normal", "adverse"], 2)
+    whole = evaluation.evaluate(*args, **kw)
+    parts = [evaluation.evaluate(*args, run_objects=[o], **kw) for o in ("gear", "pipe")]
+    return whole, parts
+
+
+def test_a_shard_runs_exactly_the_trials_of_the_whole_evaluation(shards):
+    (_, whole, _, batch), parts = shards
+    obj_id = np.asarray(batch.object_id)
+    for i, (_, sc, _, _) in enumerate(parts):
+        sel = obj_id == i
+        for k in ("success", "te", "re", "lr", "steps"):
+            np.testing.assert_array_equal(sc["ekf"][k][sel], whole["ekf"][k][sel], err_msg=k)
+        assert not sc["ekf"]["success"][~sel].any()  # the other part's trials did not run
+
+
+def test_a_shards_summary_covers_its_own_objects_only(shards):
+    (whole, *_), parts = shards
+    gear = parts[0][0]
+    assert gear["run_objects"] == ["gear"] and "run_objects" not in whole
+    for cond in ("normal", "adverse"):
+        entry = gear["results"][cond]["ekf"]
+        assert entry["n_trials"] == 2
+        assert entry["per_object"]["pipe"]["n_trials"] == 0
+        assert entry["per_object"]["gear"] == whole["results"][cond]["ekf"]["per_object"]["gear"]
+
+
+def test_summarize_scores_of_merged_shards_is_the_whole_summary(shards):
+    (whole, _, _, batch), parts = shards
+    obj_id = np.asarray(batch.object_id)
+    merged = {
+        k: np.where(obj_id == 0, parts[0][1]["ekf"][k], parts[1][1]["ekf"][k])
+        for k in parts[0][1]["ekf"]
+        if parts[0][1]["ekf"][k].shape == obj_id.shape
+    }
+    results = evaluation.summarize_scores(
+        {"ekf": merged}, obj_id, batch.adverse, ["gear", "pipe"], ["normal", "adverse"]
+    )
+    assert results == whole["results"]
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(run_objects=["cat"]), "run_objects must be a non-empty subset"),
+        (dict(run_objects=[]), "run_objects must be a non-empty subset"),
+        (dict(run_objects=["gear"], detectors=None), "run_objects needs detectors"),
+    ],
+)
+def test_run_objects_is_checked(kw, match):
+    kw = {"detectors": _per_object_detectors(["gear", "pipe"]), **kw}
+    with pytest.raises(ValueError, match=match):
+        evaluation.evaluate(
+            jax.random.PRNGKey(0), ["gear", "pipe"], ["ekf"], ["normal"], 1, cfg=CFG, **kw
+        )
+
+
+def test_a_shard_needs_detectors_only_for_its_own_objects():
+    summary = evaluation.evaluate(
+        jax.random.PRNGKey(0), ["gear", "pipe"], ["ekf"], ["normal"], 1, cfg=CFG, chunk=4,
+        detectors=_per_object_detectors(["pipe"]), run_objects=["pipe"],
+    )[0]  # fmt: skip
+    assert summary["results"]["normal"]["ekf"]["n_trials"] == 1

@@ -63,6 +63,68 @@ def test_table1_with_the_network_detector_runs_the_rendered_loop(tmp_path):
         assert set(out["results"][cond]) == {"ibvs", "pbvs", "ekf"}
 
 
+# Shards of the network table: --run-objects and --merge
+
+
+def _shard_files(tmp_path, split):
+    """Shard JSON files as ``main --run-objects`` writes them, of one two-part table run with
+    the synthetic detector per part (the network's path through ``evaluate``, but fast)."""
+    import jax
+
+    from jaxvs import evaluation, servo
+
+    objects, dets = (
+        ["gear", "pipe"],
+        {o: (evaluation.scene_detector, None) for o in ["gear", "pipe"]},
+    )
+    common = dict(experiment="table1_synthetic", seed=0, sizes={"steps": 150}, world="free",
+                  paper=_common.PAPER_TABLE1, note="n")  # fmt: skip
+    args = (jax.random.PRNGKey(0), objects, ["ekf", "pbvs"], ["normal", "adverse"], 2)
+    kw = dict(cfg=servo.EpisodeConfig(steps=150), chunk=4, detectors=dets)
+    paths = []
+    for run in split:
+        summary, scores, _, batch = evaluation.evaluate(*args, run_objects=run, **kw)
+        summary.update(common, detector=f"net {run}", seconds=1.5)
+        summary["per_trial"] = table1_synthetic._shard_scores(scores, batch, run, objects)
+        path = tmp_path / f"shard_{'_'.join(run)}.json"
+        path.write_text(json.dumps(summary))
+        paths.append(str(path))
+    whole = evaluation.evaluate(*args, **kw)[0]
+    return paths, whole
+
+
+def test_merged_shards_give_the_whole_tables_results(tmp_path):
+    paths, whole = _shard_files(tmp_path, [["pipe"], ["gear"]])
+    out = tmp_path / "merged"
+    assert table1_synthetic.main(["--merge", *paths, "--out", str(out)]) == 0
+    merged = json.loads((out / "table1_network.json").read_text())
+    assert merged["results"] == json.loads(json.dumps(whole["results"]))
+    assert [s["run_objects"] for s in merged["shards"]] == [["pipe"], ["gear"]]
+    assert merged["seconds"] == 3.0 and (out / "table1_network_sr.png").exists()
+
+
+def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
+    paths, _ = _shard_files(tmp_path, [["gear"]])
+    with pytest.raises(ValueError, match="every object"):
+        table1_synthetic.merge(paths)
+    with pytest.raises(ValueError, match="every object"):
+        table1_synthetic.merge(paths + paths)
+    other = json.loads(pathlib.Path(paths[0]).read_text())
+    other["trials"] = 3
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: trials"):
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    whole = tmp_path / "whole.json"
+    whole.write_text(json.dumps({k: v for k, v in other.items() if k != "per_trial"}))
+    with pytest.raises(ValueError, match="not a shard"):
+        table1_synthetic.merge([str(whole)])
+
+
+def test_run_objects_is_only_for_the_network_detector(tmp_path):
+    with pytest.raises(SystemExit):
+        table1_synthetic.main(["--quick", "--run-objects", "gear", "--out", str(tmp_path)])
+
+
 # Helpers
 
 

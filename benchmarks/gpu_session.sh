@@ -115,7 +115,7 @@ case "$phase" in
       cat "$OUT/gpu.txt"
       for part in "$@"; do
         left=$(( ${BUDGET:-540} - ($(date +%s) - t_call) ))
-        (( left >= 150 )) || { echo "table1-shard: $left s of BUDGET left, $part not run"; break; }
+        (( left >= ${MIN_LEFT:-200} )) || { echo "table1-shard: $left s of BUDGET left, $part not run"; break; }
         echo "== $part at $(( $(date +%s) - t_call )) s, $left s left"
         timeout "$left" python3 -m experiments.table1_synthetic --detector network \
           --run-objects "$part" --render-workers "${WORKERS:-16}" --out "$OUT"

@@ -87,7 +87,7 @@ def cmd_eval(args) -> int:
             f"coverage95 {100 * r['coverage95']:5.1f} %  detected {100 * r['detect_rate']:5.1f} %"
         )
         bins = r["add_01d_by_distance"]
-        e, a = bins["edges_m"], bins["add_01d"][0]
+        e, a = bins["edges_m"], bins["add_01d"]
         print(" " * 21 + "ADD-0.1d by depth: " + ", ".join(
             f"{e[i]:.2f}-{e[i + 1]:.2f} m {'-' if x is None else f'{100 * x:.1f} %'} ({n})"
             for i, (x, n) in enumerate(zip(a, bins["count"], strict=True))

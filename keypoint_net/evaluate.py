@@ -12,7 +12,8 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
   ``symmetric`` (:class:`jaxvs.objects.ObjectModel`) ADD-S (``jaxvs.metrics.add_s``) instead, as
   BOP and LINEMOD score symmetric objects; ``add_metric`` says which (``"add"`` or ``"add-s"``).
 - ``coverage95``: fraction of usable keypoints whose true position lies in the 95 % ellipse.
-- ``add_01d_by_distance``: ``add_01d`` per depth bin of the part's centre (:data:`DISTANCE_BINS`).
+- ``add_01d_by_distance``: ``{"edges_m", "count", "add_01d"}``, ``add_01d`` per depth bin of the
+  part's centre (:data:`DISTANCE_BINS`; ``None`` for an empty bin).
 
 :func:`add_ceiling` scores exact keypoints plus Gaussian pixel noise the same way: the ADD-0.1d
 that keypoints of a given pixel accuracy allow on a camera and workspace.
@@ -234,7 +235,6 @@ def evaluate(w, dataset, obj, batch: int = 8, seed: int = 0) -> dict:
     solved, add, proj = _pose_errors(kps.uv, kps.cov, kps.ok, dataset.T_co, obj, dataset.K)
     res.update(_pose_scores(solved, add, proj, obj))
     hit = solved & (add < 0.1 * obj.diameter)
-    res["add_01d_by_distance"] = _by_distance(
-        [hit], _centre_depth(dataset.T_co, obj), DISTANCE_BINS
-    )
+    bins = _by_distance([hit], _centre_depth(dataset.T_co, obj), DISTANCE_BINS)
+    res["add_01d_by_distance"] = {**bins, "add_01d": bins["add_01d"][0]}  # one list over bins
     return res

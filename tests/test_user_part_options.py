@@ -305,6 +305,7 @@ def test_eval_reports_add_per_depth_bin_over_every_image(trained, tmp_path, monk
         bins = res[cond]["add_01d_by_distance"]
         assert bins["edges_m"] == list(evaluate.DISTANCE_BINS)
         assert sum(bins["count"]) == res[cond]["n_images"] == 2
-        (row,) = bins["add_01d"]
+        row = bins["add_01d"]
+        assert len(row) == len(bins["count"])
         assert all(x is None or 0.0 <= x <= 1.0 for x in row)
         assert [x is None for x in row] == [n == 0 for n in bins["count"]]

@@ -7,6 +7,8 @@
 (c) The entropy-based slow-down on against off (``ekf``), adverse conditions, with safety
     measures: the minimum clearance of the camera centre to the scene's occluder boxes, near
     misses (< 2 cm), and excursions of the part's keypoints out of the image.
+(d) The filter's initialisation: ``ekf`` (Cauchy-robust PnP on the first frame) against
+    ``ekf-plain-init`` (plain PnP): SR, and the estimate's translation error on the first frame.
 """
 
 from __future__ import annotations
@@ -52,7 +54,9 @@ def _nees_replay(batch: evaluation.Batch, T_co, v, active, key, dt):
     def one(k, b, T_seq, v_seq):
         det = detector.scene_detector(b.X_o, K)
         ctrls = [
-            servo.make_controller("ekf", b.X_o, K, dt, gate=None, propagation=prop)
+            servo.make_controller(
+                "ekf", b.X_o, K, dt, gate=None, propagation=prop, init_robust="cauchy"
+            )
             for prop in ("consistent", "paper")
         ]
         k_det, k0, k_run = jax.random.split(k, 3)
@@ -152,7 +156,7 @@ def _safety(eps, batch, sel):
 
 def _figure(res, path):
     plt = c.plt()
-    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig, ax = plt.subplots(1, 4, figsize=(18, 3.8))
     a = res["a_propagation"]
     for k, lab in (("consistent", "consistent"), ("paper", "paper (Eqs. 7-11)")):
         h = np.asarray(a["nees_hist"][k])
@@ -181,6 +185,13 @@ def _figure(res, path):
     ax[2].set_xlabel("minimum clearance to occluders (mm)")
     ax[2].set_title("(c) slow-down, adverse")
     ax[2].legend(fontsize=8)
+    for j, (m, lab) in enumerate((("ekf-plain-init", "plain PnP"), ("ekf", "Cauchy PnP"))):
+        sr = [100 * res["d_init"][m][cond]["sr"] for cond in c.CONDITIONS]
+        ax[3].bar(x + 0.4 * j - 0.2, sr, 0.4, label=lab)
+    ax[3].set_xticks(x, list(c.CONDITIONS))
+    ax[3].set_ylabel("SR (%)")
+    ax[3].set_title("(d) the filter's initialisation")
+    ax[3].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -193,7 +204,8 @@ def main(argv=None) -> int:
     batch = c.trial_batch(args, sizes)
     adverse = np.asarray(batch.adverse)
     key = jax.random.PRNGKey(args.seed + 1)  # the same noise streams for every variant
-    runs = {m: c.episodes(m, batch, key, sizes) for m in ("ekf", "ekf-nogate", "ekf-paper")}
+    methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init")
+    runs = {m: c.episodes(m, batch, key, sizes) for m in methods}
 
     # (a) propagation
     nees_c, nees_p = _nees_replay(
@@ -261,7 +273,24 @@ def main(argv=None) -> int:
         "true pose, not counting keypoints that are outside the image at the desired pose (some "
         "desired poses, 15 cm above with +-5 cm offsets, clip the part); the off run is the ekf run of (b) (same trials, same noise streams)",
     )
-    res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res)
+    # (d) initialisation
+    d_res = {}
+    for m in ("ekf-plain-init", "ekf"):
+        e0 = np.asarray(runs[m][1].est_te, float)[:, 0]
+        d_res[m] = {
+            cond: dict(
+                _summary(runs[m][0], sel),
+                first_frame_est_te_mm=np.percentile(1e3 * e0[sel], [10, 50, 90]).round(1),
+                first_frame_est_te_over_30mm=float(np.mean(e0[sel] > 0.03)),
+            )
+            for cond, sel in (("normal", normal), ("adverse", adverse))
+        }
+    d_res["note"] = (
+        "first_frame_est_te_mm: 10th/50th/90th percentiles of the filter's translation error "
+        "after the first frame's update; the adverse first frame often holds occluded keypoints "
+        "reported displaced with their nominal covariance (jaxvs.detector.Conditions)"
+    )
+    res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res, d_init=d_res)
     os.makedirs(args.out, exist_ok=True)
     _figure(res, os.path.join(args.out, "ablations.png"))
     data = dict(
@@ -289,6 +318,15 @@ def main(argv=None) -> int:
             f"{s['mean_steps']:.0f}, min clearance {s['safety']['min_clearance_mm_min']:.1f} mm, "
             f"near misses {s['safety']['near_miss_episodes']}, out-of-view steps "
             f"{100 * s['safety']['out_of_view_step_fraction']:.2f} %"
+        )
+    for m in ("ekf-plain-init", "ekf"):
+        print(
+            f"init {m:<15} "
+            + "  ".join(
+                f"{cond} SR {100 * d_res[m][cond]['sr']:.1f} (first-frame error > 30 mm: "
+                f"{100 * d_res[m][cond]['first_frame_est_te_over_30mm']:.1f} %)"
+                for cond in c.CONDITIONS
+            )
         )
     print(f"wrote {path} ({data['seconds']} s)")
     return 0

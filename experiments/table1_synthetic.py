@@ -82,7 +82,17 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
 
 SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc")
 """The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads)."""
-_SAME = ("experiment", "objects", "conditions", "trials", "seed", "sizes", "world", "paper")
+_SAME = (
+    "experiment",
+    "objects",
+    "conditions",
+    "trials",
+    "seed",
+    "sizes",
+    "world",
+    "paper",
+    "methods",
+)
 
 
 def _shard_scores(scores, batch, run_objects, objects) -> dict:
@@ -214,6 +224,7 @@ def main(argv=None) -> int:
         experiment=NAME,
         detector=detector,
         world="free",
+        methods={m: evaluation.METHODS[m][1] for m in METHODS},  # the options each ran with
         seed=args.seed,
         sizes=sizes.as_dict(),
         paper=c.PAPER_TABLE1,

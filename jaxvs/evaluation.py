@@ -48,13 +48,19 @@ METHODS: dict[str, tuple[str, dict]] = {
     "ibvs-mean": ("ibvs", dict(mode="mean")),
     "pbvs": ("pbvs", dict(robust="none")),
     "pbvs-huber": ("pbvs", dict(robust="huber")),
-    "ekf": ("ekf", dict(gate=0.99)),
-    "ekf-nogate": ("ekf", dict(gate=None)),
-    "ekf-paper": ("ekf", dict(gate=None, propagation="paper")),
+    "pbvs-cauchy": ("pbvs", dict(robust="cauchy")),
+    "ekf": ("ekf", dict(gate=0.99, init_robust="cauchy")),
+    "ekf-nogate": ("ekf", dict(gate=None, init_robust="cauchy")),
+    "ekf-paper": ("ekf", dict(gate=None, propagation="paper", init_robust="cauchy")),
+    "ekf-plain-init": ("ekf", dict(gate=0.99)),
 }
 """Named strategies. ``ekf`` is our default EKF-PBVS (consistent propagation, 99 % Mahalanobis
-gate); ``ekf-paper`` is the paper's literal filter (its propagation, no gating); the baselines
-``ibvs`` and ``pbvs`` are the paper's (PVNet-style uncertainty PnP without a robust kernel)."""
+gate, initialised by a Cauchy-robust PnP); ``ekf-paper`` is the paper's literal filter (its
+propagation, no gating; the paper does not say how its PnP initialisation treats outliers, so it
+shares ours, and the ablations isolate one change at a time); ``ekf-plain-init`` is ``ekf``
+initialised by the plain PnP (our ``ekf`` until 2026-12-15); the baselines ``ibvs`` and ``pbvs``
+are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-huber`` and
+``pbvs-cauchy`` the same PBVS on a robust per-frame PnP."""
 
 
 @jax.tree_util.register_dataclass

@@ -134,6 +134,7 @@ def ekf_controller(
     slowdown: Slowdown | None = None,
     P0_floor=(1e-3, 1e-3, 1e-3, 0.02, 0.02, 0.02),
     q_inflation: float = 1.0,
+    init_robust: pnp.Robust = "none",
 ) -> Controller:
     """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
     estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
@@ -150,17 +151,25 @@ def ekf_controller(
       q_inflation: the update uses ``q_inflation * Q`` (static, >= 1): for a detector whose
         errors repeat from frame to frame (a network at one view), which a filter that takes
         frames as independent over-weights. 1 (the default) is the paper's update.
+      init_robust: the robust kernel of the PnP that initialises the filter (``"none"``,
+        ``"huber"`` or ``"cauchy"``; :func:`jaxvs.pnp.solve`). With ``"none"`` (the default),
+        a first frame with a few confidently wrong keypoints (occluded ones voted onto an
+        occluder) starts the filter far off and confident, its gate then rejects every correct
+        keypoint, and the robot servos on the prediction alone: the commonest adverse failure
+        in ``experiments/ablations.py`` (d). ``evaluation.METHODS["ekf"]`` uses ``"cauchy"``.
     """
     q_inflation = float(q_inflation)
     if not q_inflation >= 1.0:
         raise ValueError(f"q_inflation must be >= 1, got {q_inflation!r}")
+    if init_robust not in ("none", "huber", "cauchy"):
+        raise ValueError(f"init_robust must be 'none', 'huber' or 'cauchy', got {init_robust!r}")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
     scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
 
     def init(T_cdo, meas: Measurement):
-        T, info = pnp.solve(meas.z, meas.Q, X_o, K, mask=meas.mask)
+        T, info = pnp.solve(meas.z, meas.Q, X_o, K, mask=meas.mask, robust=init_robust)
         fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
         P0 = jnp.where(info.ok, info.cov + jnp.diag(floor), fallback_P)
         return EKFControllerState(

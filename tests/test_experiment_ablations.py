@@ -23,10 +23,21 @@ def abl(tmp_path_factory):
 # Ablations
 
 
-def test_ablations_exit_zero_with_the_three_parts(abl):
+def test_ablations_exit_zero_with_the_four_parts(abl):
     rc, _, d = abl
     assert rc == 0
-    assert set(d["results"]) == {"a_propagation", "b_gating", "c_slowdown"}
+    assert set(d["results"]) == {"a_propagation", "b_gating", "c_slowdown", "d_init"}
+
+
+def test_ablation_d_compares_plain_and_robust_initialisation_on_both_conditions(abl):
+    d = abl[2]["results"]["d_init"]
+    for m in ("ekf", "ekf-plain-init"):
+        for cond in ("normal", "adverse"):
+            e = d[m][cond]
+            assert 0 <= e["sr"] <= 1 and e["n_trials"] == 5
+            lo, mid, hi = e["first_frame_est_te_mm"]
+            assert 0 <= lo <= mid <= hi
+            assert 0 <= e["first_frame_est_te_over_30mm"] <= 1
 
 
 def test_ablation_a_nees_is_positive_and_finite_for_both_propagations(abl):

@@ -78,7 +78,7 @@ def _shard_files(tmp_path, split):
         {o: (evaluation.scene_detector, None) for o in ["gear", "pipe"]},
     )
     common = dict(experiment="table1_synthetic", seed=0, sizes={"steps": 150}, world="free",
-                  paper=_common.PAPER_TABLE1, note="n")  # fmt: skip
+                  paper=_common.PAPER_TABLE1, note="n", methods={"ekf": {"gate": 0.99}})  # fmt: skip
     args = (jax.random.PRNGKey(0), objects, ["ekf", "pbvs"], ["normal", "adverse"], 2)
     kw = dict(cfg=servo.EpisodeConfig(steps=150), chunk=4, detectors=dets)
     paths = []
@@ -110,6 +110,10 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     with pytest.raises(ValueError, match="every object"):
         table1_synthetic.merge(paths + paths)
     other = json.loads(pathlib.Path(paths[0]).read_text())
+    other["methods"] = {"ekf": {"gate": None}}  # a shard of another version of the methods
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: methods"):
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
     other["trials"] = 3
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: trials"):

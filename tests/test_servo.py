@@ -17,7 +17,7 @@ import pytest
 import scipy.linalg
 from helpers import X_O, K, pose, prior_covariance, rot, rotvec
 
-from jaxvs import detector, ekf, ibvs, metrics, se3, servo, trials, worlds
+from jaxvs import camera, detector, ekf, ibvs, metrics, se3, servo, trials, worlds
 
 F32 = np.float32
 X32 = jnp.asarray(X_O, F32)
@@ -309,6 +309,35 @@ def test_ekf_q_inflation_leaves_a_larger_posterior_and_velocity_covariance():
 def test_ekf_q_inflation_below_one_is_an_error_naming_it(bad):
     with pytest.raises(ValueError, match="q_inflation"):
         servo.ekf_controller(X32, K32, CFG.dt, q_inflation=bad)
+
+
+@functools.cache
+def initialised_on_a_frame_with_displaced_keypoints():
+    """The EKF controller's init on one exact frame of the moderate trial in which two of the nine
+    keypoints are displaced by 40 px (the scene detector's occluded keypoints) and one by 234 px
+    (a gross outlier), all reported with the nominal 1 px covariance:
+    ``{init_robust: translation error of the init, m}``."""
+    tr = trial_at(MODERATE)
+    uv = jax.vmap(lambda X: camera.project(K32, (tr.T_co[:3, :3] @ X) + tr.T_co[:3, 3]))(X32)
+    uv = uv.at[jnp.array([0, 3, 6])].add(jnp.array([[40.0, 0.0], [0.0, -40.0], [-180.0, 150.0]]))
+    meas = detector.Measurement.create(uv, jnp.broadcast_to(jnp.eye(2, dtype=F32), (9, 2, 2)))
+    out = {}
+    for kind in ("none", "huber", "cauchy"):
+        c = servo.ekf_controller(X32, K32, CFG.dt, gate=0.99, init_robust=kind)
+        s = jax.jit(c.init)(tr.T_cdo, meas)
+        out[kind] = float(jnp.linalg.norm(s.filter.t - tr.T_co[:3, 3]))
+    return out
+
+
+def test_ekf_robust_initialisation_is_not_pulled_by_confidently_wrong_keypoints():
+    err = initialised_on_a_frame_with_displaced_keypoints()
+    assert err["cauchy"] < 2e-3  # m: the six correct keypoints decide
+    assert err["none"] > 1e-2  # seen: 27 mm
+
+
+def test_ekf_init_robust_must_name_a_kernel():
+    with pytest.raises(ValueError, match="init_robust"):
+        servo.ekf_controller(X32, K32, CFG.dt, init_robust="tukey")
 
 
 def test_ibvs_desired_mode_uses_desired_depths_without_pnp():

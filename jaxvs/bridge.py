@@ -114,6 +114,13 @@ class ServoConfig:
         train-keypoints`` trains for with the same options. Server side only: ``configure``
         cannot set it, and a client that switches ``object`` to a built-in part drops it.
       method: ``"ekf"`` (the paper's), ``"pbvs"`` or ``"ibvs"``; changing it recompiles.
+      gate: the EKF's per-keypoint Mahalanobis gate, a chi-square probability in (0, 1), or None
+        (off, the paper's filter); changing it recompiles.
+      init_robust: the robust kernel (``"none"``, ``"huber"``, ``"cauchy"``) of the PnP that
+        (re-)initialises the EKF, and of the PnP whose RMS error accepts the initialisation;
+        changing it recompiles. The defaults (0.99 and ``"cauchy"``) are ``jaxvs evaluate``'s
+        ``ekf``: without them, adverse simulated trials succeed in 39 % (no gate) and 62 %
+        (plain initialisation) against 92 % (``experiments/ablations.py``).
       K: intrinsics (3, 3), px. width, height: image size, px (keypoints must lie inside).
       T_cdo: desired object pose in the desired camera frame (4, 4), m.
       gain: control gain lambda, 1/s.
@@ -135,6 +142,8 @@ class ServoConfig:
     object: str = "gear"
     mesh: str | UserPart | None = None
     method: str = "ekf"
+    gate: float | None = 0.99
+    init_robust: str = "cauchy"
     K: tuple = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
     width: int = 640
     height: int = 480
@@ -328,6 +337,8 @@ def parse_header(raw: bytes, max_bytes: int = 65536) -> dict:
 _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "object": lambda x, f: _choice(x, f, _object_names()),
     "method": lambda x, f: _choice(x, f, METHODS),
+    "gate": lambda x, f: _optional(x, _probability, f),
+    "init_robust": lambda x, f: _choice(x, f, ("none", "huber", "cauchy")),
     "K": _intrinsics,
     "width": lambda x, f: _integer(x, f, lo=1, hi=16384),
     "height": lambda x, f: _integer(x, f, lo=1, hi=16384),
@@ -348,6 +359,13 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "v_max": _vector6_positive,
     "a_max": _vector6_positive,
 }
+
+
+def _probability(x, field) -> float:
+    v = _number(x, field, lo=0, hi=1, lo_open=True)
+    if v >= 1:
+        raise ProtocolError(field, f"must be < 1, got {v}")
+    return v
 
 
 def _desired_pose(x, field) -> tuple:
@@ -602,7 +620,9 @@ _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 class _Compiled:
     """Jitted ``init`` and ``step`` for one object and method (fixed N), float32."""
 
-    def __init__(self, object_name: str, method: str, mesh=None):
+    def __init__(
+        self, object_name: str, method: str, mesh=None, gate=0.99, init_robust: str = "cauchy"
+    ):
         import jax
         import jax.numpy as jnp
 
@@ -621,6 +641,7 @@ class _Compiled:
                 kw["slowdown"] = servo.Slowdown(p["threshold"], p["slow_factor"])
             if method == "ekf":
                 kw.update(sigma_v=p["sigma_v"], sigma_w=p["sigma_w"])
+                kw.update(gate=gate, init_robust=init_robust)
             return servo.make_controller(method, X_o, p["K"], dt, **kw)
 
         def measurement(z, Q, mask):
@@ -632,7 +653,8 @@ class _Compiled:
             self.traces["init"] += 1  # runs only while tracing
             meas = measurement(z, Q, mask)
             cs = controller(p, dt).init(T_cdo, meas)
-            _, info = pnp.solve(z, Q, X_o, p["K"], mask=mask)
+            robust = init_robust if method == "ekf" else "none"
+            _, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
             good = info.ok & (info.n_valid >= p["min_keypoints"]) & (info.rmse_px <= p["max_rmse"])
             if method == "ekf":
                 g = dataclasses.replace(
@@ -802,7 +824,7 @@ def is_local_endpoint(endpoint: str) -> bool:
 
 
 # Compiled programs are pure functions of (object, method): servers in one process share them.
-_COMPILED: dict[tuple[str, str], _Compiled] = {}
+_COMPILED: dict[tuple, _Compiled] = {}
 
 
 class _Servo:
@@ -816,9 +838,9 @@ class _Servo:
 
     # -- configuration -------------------------------------------------------------------
     def apply_config(self, cfg: ServoConfig) -> None:
-        key = (cfg.object, _part(cfg.mesh), cfg.method)
+        key = (cfg.object, _part(cfg.mesh), cfg.method, cfg.gate, cfg.init_robust)
         if key not in _COMPILED:
-            c = _Compiled(cfg.object, cfg.method, cfg.mesh)
+            c = _Compiled(cfg.object, cfg.method, cfg.mesh, cfg.gate, cfg.init_robust)
             c.warm_up(cfg, c.put(_params(cfg)))
             _COMPILED[key] = c
         self.compiled[key] = _COMPILED[key]
@@ -1068,7 +1090,8 @@ class Server:
             tracking=s.cs is not None,
             image_frames=callable(s.image_detector),
             compiled=[
-                {"object": o, "method": m, **c.traces} for (o, _, m), c in s.compiled.items()
+                {"object": o, "method": m, "gate": g, "init_robust": r, **c.traces}
+                for (o, _, m, g, r), c in s.compiled.items()
             ],
         )
 

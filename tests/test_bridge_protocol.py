@@ -211,7 +211,10 @@ def test_every_command_respects_the_acceleration_limits(episode):
 
 def test_frames_do_not_recompile_the_controller(episode, client):
     compiled = client.ping().raw["compiled"]
-    assert compiled == [{"object": "gear", "method": "ekf", "init": 1, "step": 1}]
+    assert compiled == [
+        {"object": "gear", "method": "ekf", "gate": 0.99, "init_robust": "cauchy", "init": 1,
+         "step": 1}
+    ]  # fmt: skip
 
 
 def test_configure_with_the_same_object_does_not_recompile(fresh):
@@ -219,9 +222,27 @@ def test_configure_with_the_same_object_does_not_recompile(fresh):
     assert fresh.ping().raw["compiled"][0] == {
         "object": "gear",
         "method": "ekf",
+        "gate": 0.99,
+        "init_robust": "cauchy",
         "init": 1,
         "step": 1,
     }
+
+
+def test_the_server_filter_is_jaxvs_evaluates_ekf_by_default():
+    from jaxvs import evaluation
+
+    cfg = bridge.ServoConfig()
+    opts = evaluation.METHODS["ekf"][1]
+    assert (cfg.gate, cfg.init_robust) == (opts["gate"], opts["init_robust"])
+
+
+def test_configure_gate_and_init_robust_compile_a_second_filter(fresh):
+    assert fresh.configure(gate=None, init_robust="none").ok
+    assert Camera(fresh).send(fresh).ok
+    compiled = fresh.ping().raw["compiled"]
+    assert {(c["gate"], c["init_robust"]) for c in compiled} >= {(None, "none")}
+    assert fresh.configure(gate=0.99, init_robust="cauchy").ok
 
 
 def test_entropy_above_the_threshold_slows_the_robot(fresh):
@@ -491,6 +512,11 @@ MALFORMED = {
         "v_max[2]",
     ),
     "configure_unknown_field": (lambda c: [b'{"type": "configure", "speed": 3}'], "speed"),
+    "configure_gate_one": (lambda c: [b'{"type": "configure", "gate": 1}'], "gate"),
+    "configure_unknown_kernel": (
+        lambda c: [b'{"type": "configure", "init_robust": "tukey"}'],
+        "init_robust",
+    ),
     "reset_not_rigid": (
         lambda c: [json.dumps({"type": "reset", "T_co": (2 * np.eye(4)).tolist()}).encode()],
         "T_co",

@@ -292,7 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="batched Monte-Carlo evaluation (the paper's Table I)")
     e.add_argument("--objects", default="zigzag,pipe,gear,cat,connector")
-    e.add_argument("--methods", default="ibvs,pbvs,ekf")
+    e.add_argument(
+        "--methods",
+        default="ibvs,pbvs,ekf",
+        help="comma-separated names of jaxvs.evaluation.METHODS, e.g. ekf-plain-init, "
+        "pbvs-cauchy (an unknown name lists them all; default: Table I's three)",
+    )
     e.add_argument("--conditions", default="normal,adverse")
     e.add_argument("--trials", type=int, default=30, help="trials per object and condition")
     e.add_argument(

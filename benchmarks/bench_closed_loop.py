@@ -57,7 +57,7 @@ def bench(n, steps, workers, calls, weights=None):
 
     def runner(make_det):
         def one(key, bb, a):
-            ctrl = servo.make_controller("ekf", bb.X_o, Kj, cfg.dt)
+            ctrl = servo.make_controller("ekf", bb.X_o, Kj, cfg.dt, **evaluation.METHODS["ekf"][1])
             return servo.episode(key, bb.scenario, world, make_det(bb, Kj, a), ctrl, cfg).v
 
         return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))

@@ -8,11 +8,13 @@
     measures: the minimum clearance of the camera centre to the scene's occluder boxes, near
     misses (< 2 cm), and excursions of the part's keypoints out of the image.
 (d) The filter's initialisation: ``ekf`` (Cauchy-robust PnP on the first frame) against
-    ``ekf-plain-init`` (plain PnP): SR, and the estimate's translation error on the first frame.
+    ``ekf-plain-init`` (plain PnP): SR, the estimate's translation error at the first step, and
+    how long the trials that never converge go without using a keypoint.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import sys
@@ -35,6 +37,16 @@ def _summary(sc, sel):
     s["converged"] = float(np.mean(sc["converged"][sel]))
     s["mean_steps"] = float(np.mean(sc["steps"][sel]))
     return s
+
+
+def _longest_run(flags) -> np.ndarray:
+    """(B,) the longest run of consecutive True in each row of ``flags`` (B, T)."""
+    best = np.zeros(flags.shape[0], int)
+    cur = np.zeros(flags.shape[0], int)
+    for col in flags.T:
+        cur = np.where(col, cur + 1, 0)
+        best = np.maximum(best, cur)
+    return best
 
 
 def _by_condition(sc, adverse):
@@ -250,6 +262,11 @@ def main(argv=None) -> int:
     sub = jax.tree.map(lambda x: x[np.flatnonzero(adverse)], batch)
     slow = servo.Slowdown(threshold=threshold, slow_factor=SLOW_FACTOR)
     on_sc, on_eps = c.episodes("ekf", sub, key, sizes, options={"slowdown": slow})
+    # The slowed episodes take longer: the same run with twice the step cap separates "slower"
+    # from "fails" (the slow-down's cost in SR under a fixed time budget).
+    longer = copy.copy(sizes)
+    longer.cfg = dataclasses.replace(sizes.cfg, steps=2 * sizes.cfg.steps)
+    long_sc, _ = c.episodes("ekf", sub, key, longer, options={"slowdown": slow})
     off_sc = {k: v[adverse] for k, v in ekf_sc.items()}
     off_eps = jax.tree.map(lambda x: x[adverse], ekf_eps)
     all_sub = np.ones(int(adverse.sum()), bool)
@@ -267,6 +284,7 @@ def main(argv=None) -> int:
         near_miss_m=NEAR_MISS,
         off=entry(off_sc, off_eps),
         on=entry(on_sc, on_eps),
+        on_twice_the_steps=dict(steps=longer.cfg.steps, **_summary(long_sc, all_sub)),
         note="clearance: camera centre (metrics.camera_centre) to the scenario's occluder boxes "
         "(object frame), over the camera path; the free camera has no body, so this is a lower "
         "bound on risk; out of view: some keypoint of the part projects outside 640x480 at the "
@@ -276,19 +294,29 @@ def main(argv=None) -> int:
     # (d) initialisation
     d_res = {}
     for m in ("ekf-plain-init", "ekf"):
-        e0 = np.asarray(runs[m][1].est_te, float)[:, 0]
+        sc, eps = runs[m]
+        e0 = np.asarray(eps.est_te, float)[:, 0]
+        none_used = _longest_run(np.asarray(eps.n_used) == 0)
+        stuck = ~np.asarray(sc["converged"], bool)
         d_res[m] = {
             cond: dict(
-                _summary(runs[m][0], sel),
-                first_frame_est_te_mm=np.percentile(1e3 * e0[sel], [10, 50, 90]).round(1),
-                first_frame_est_te_over_30mm=float(np.mean(e0[sel] > 0.03)),
+                _summary(sc, sel),
+                first_step_est_te_mm=np.percentile(1e3 * e0[sel], [10, 50, 90]).round(1),
+                first_step_est_te_over_30mm=float(np.mean(e0[sel] > 0.03)),
+                not_converged=int(np.sum(sel & stuck)),
+                longest_run_no_keypoint_used_median_not_converged=(
+                    float(np.median(none_used[sel & stuck])) if (sel & stuck).any() else None
+                ),
             )
             for cond, sel in (("normal", normal), ("adverse", adverse))
         }
     d_res["note"] = (
-        "first_frame_est_te_mm: 10th/50th/90th percentiles of the filter's translation error "
-        "after the first frame's update; the adverse first frame often holds occluded keypoints "
-        "reported displaced with their nominal covariance (jaxvs.detector.Conditions)"
+        "first_step_est_te_mm: 10th/50th/90th percentiles of the filter's translation error at "
+        "the first recorded step (the PnP initialisation on the first frame, then one predict and "
+        "gated update); the adverse first frame often holds occluded keypoints reported "
+        "displaced with their nominal covariance (jaxvs.detector.Conditions); "
+        "longest_run_no_keypoint_used: the longest run of consecutive steps whose update used no "
+        "keypoint (all missing or gated out), median over the trials that never converged"
     )
     res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res, d_init=d_res)
     os.makedirs(args.out, exist_ok=True)
@@ -319,12 +347,14 @@ def main(argv=None) -> int:
             f"near misses {s['safety']['near_miss_episodes']}, out-of-view steps "
             f"{100 * s['safety']['out_of_view_step_fraction']:.2f} %"
         )
+    t = c_res["on_twice_the_steps"]
+    print(f"slow-down on, {t['steps']} steps: SR {100 * t['sr']:.1f}, steps {t['mean_steps']:.0f}")
     for m in ("ekf-plain-init", "ekf"):
         print(
             f"init {m:<15} "
             + "  ".join(
-                f"{cond} SR {100 * d_res[m][cond]['sr']:.1f} (first-frame error > 30 mm: "
-                f"{100 * d_res[m][cond]['first_frame_est_te_over_30mm']:.1f} %)"
+                f"{cond} SR {100 * d_res[m][cond]['sr']:.1f} (first-step error > 30 mm: "
+                f"{100 * d_res[m][cond]['first_step_est_te_over_30mm']:.1f} %)"
                 for cond in c.CONDITIONS
             )
         )

@@ -17,6 +17,7 @@ the shards are of one table and together ran every object once, and writes
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -95,6 +96,11 @@ _SAME = (
 )
 
 
+def _sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
 def _shard_scores(scores, batch, run_objects, objects) -> dict:
     """The run trials' scores, JSON-ready: their indices into the whole table's batch, their
     objects and conditions, and per method the ``SCORE_KEYS`` arrays at those indices."""
@@ -113,7 +119,12 @@ def _shard_scores(scores, batch, run_objects, objects) -> dict:
 
 def merge(paths) -> dict:
     """One summary from shards written with ``--run-objects``: they must be of one table (same
-    objects, conditions, trials, seed, sizes) and together run every object exactly once."""
+    objects, conditions, trials, seed, sizes, methods and their options) and together run
+    every object exactly once, each shard holding exactly its objects' trials.
+
+    Raises:
+      ValueError: naming the shard file and what does not fit.
+    """
     shards = []
     for path in paths:
         with open(path) as f:
@@ -131,32 +142,45 @@ def merge(paths) -> dict:
     ran = [o for sh in shards for o in sh["run_objects"]]
     if sorted(ran) != sorted(objects):
         raise ValueError(f"the shards must run every object of {objects} once, they ran {ran}")
+    # The whole table's layout (evaluation.make_batch: objects x conditions x trials).
     B = len(objects) * len(conditions) * trials
+    object_id = np.repeat(np.arange(len(objects)), len(conditions) * trials)
+    adverse = np.tile(np.repeat([cond == "adverse" for cond in conditions], trials), len(objects))
     methods = list(first["per_trial"]["scores"])
     dtypes = first["per_trial"]["dtypes"]  # the run's own: the summary is then the run's
     per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in SCORE_KEYS} for m in methods}
-    object_id, adverse, seen = np.zeros(B, int), np.zeros(B, bool), np.zeros(B, int)
-    for sh in shards:
+    for path, sh in zip(paths, shards, strict=True):
         pt = sh["per_trial"]
         idx = np.asarray(pt["trial_index"], int)
-        seen[idx] += 1
-        object_id[idx], adverse[idx] = pt["object_id"], pt["adverse"]
+        want = np.nonzero(np.isin(object_id, [objects.index(o) for o in sh["run_objects"]]))[0]
+        if not (
+            np.array_equal(idx, want)
+            and np.array_equal(pt["object_id"], object_id[want])
+            and np.array_equal(pt["adverse"], adverse[want])
+        ):
+            raise ValueError(
+                f"{path}: per_trial must hold the trials {want[0]}..{want[-1]} of "
+                f"{sh['run_objects']} in the table's order, it holds {len(idx)} others"
+            )
+        if sorted(pt["scores"]) != sorted(methods):
+            raise ValueError(f"{path}: methods {sorted(pt['scores'])} != {sorted(methods)}")
         for m in methods:
             for k in SCORE_KEYS:
                 per_trial[m][k][idx] = pt["scores"][m][k]
-    if not (seen == 1).all():
-        raise ValueError(f"the shards must hold each of the {B} trials once, got {seen.tolist()}")
+    n_run = {cond: len(objects) * trials for cond in conditions}
     summary = {k: first[k] for k in _SAME if k in first}
     summary.update(
         reachable={  # each shard's fraction is over its own objects' trials
-            cond: sum(sh["reachable"][cond] * len(sh["run_objects"]) for sh in shards)
-            / len(objects)
+            cond: sum(sh["reachable"][cond] * len(sh["run_objects"]) * trials for sh in shards)
+            / n_run[cond]
             for cond in conditions
         },
         results=evaluation.summarize_scores(per_trial, object_id, adverse, objects, conditions),
         detector="; ".join(sh["detector"] for sh in shards),
         seconds=round(sum(sh["seconds"] for sh in shards), 1),
-        shards=[{"run_objects": sh["run_objects"], "seconds": sh["seconds"]} for sh in shards],
+        shards=[
+            {k: sh.get(k) for k in ("run_objects", "seconds", "weights_sha256")} for sh in shards
+        ],
         note=first["note"],
     )
     return summary
@@ -186,14 +210,16 @@ def main(argv=None) -> int:
     )  # fmt: skip
     args = p.parse_args(argv)
     if args.merge:
+        if args.run_objects or args.detector != "synthetic" or args.quick:
+            p.error("--merge takes shard files only (no --run-objects, --detector, --quick)")
         _write(merge(args.merge), args.out, "table1_network.json", "jaxvs (network)")
         return 0
     sizes, timer = c.start(args)
     run = None if args.run_objects is None else list(args.run_objects)
     if run is not None and args.detector != "network":
         p.error("--run-objects is for --detector network")
-    if run is not None and any(o not in sizes.objects for o in run):
-        p.error(f"--run-objects must be among {list(sizes.objects)}, got {run}")
+    if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
+        p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:
         sizes.trials = args.trials
     if args.steps is not None:
@@ -235,6 +261,7 @@ def main(argv=None) -> int:
     name = "table1.json" if args.detector == "synthetic" else "table1_network.json"
     if run is not None:
         summary["run_objects"] = run  # also when it is every part (evaluate omits it then)
+        summary["weights_sha256"] = {o: _sha256(weights.WEIGHTS_DIR / f"{o}.npz") for o in run}
         summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects))
         name = f"table1_network_{'_'.join(run)}.json"
     _write(summary, args.out, name, f"jaxvs ({args.detector})")

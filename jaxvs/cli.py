@@ -119,7 +119,10 @@ def cmd_demo(args) -> int:
     key_trial, key_run = jax.random.split(jax.random.PRNGKey(args.seed))
     trial = trials.sample(key_trial, X_o, K)
     world = worlds.free_camera()
-    controller = servo.make_controller(args.method, X_o, K, cfg.dt, gain=args.gain)
+    from jaxvs import evaluation
+
+    family, options = evaluation.METHODS[args.method]  # the preset jaxvs evaluate runs
+    controller = servo.make_controller(family, X_o, K, cfg.dt, gain=args.gain, **options)
 
     def detect(k, T_co):
         return detector.synthetic(k, T_co, X_o, K, noise)

@@ -344,12 +344,13 @@ def evaluate(
         raise ValueError("give detectors (one per object) or detector (one for all), not both")
     run_objects = list(object_names) if run_objects is None else list(run_objects)
     unknown = [o for o in run_objects if o not in object_names]
-    if unknown or not run_objects:
+    if unknown or not run_objects or len(set(run_objects)) != len(run_objects):
         raise ValueError(
-            f"run_objects must be a non-empty subset of object_names {list(object_names)}, "
-            f"got {run_objects}"
+            f"run_objects must be a non-empty subset of object_names {list(object_names)} "
+            f"without repeats, got {run_objects}"
         )
-    if detectors is None and run_objects != list(object_names):
+    whole = set(run_objects) == set(object_names)
+    if detectors is None and not whole:
         raise ValueError(
             "run_objects needs detectors (one per object): each object's trials then run as "
             "their own batch, with the same noise as in the whole evaluation"
@@ -368,7 +369,7 @@ def evaluate(
         "conditions": list(conditions),
         "trials": trials,
     }
-    if run_objects != list(object_names):
+    if not whole:
         summary["run_objects"] = run_objects
     reach = reachable(batch, world, cfg.dt)
     summary["reachable"] = {
@@ -395,6 +396,8 @@ def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ra
         ``te``, ``re``, ``lr``, ``converged`` and ``pearson_unc`` (:func:`run_method`).
       object_id: (B,) int, each trial's index into ``object_names``.
       adverse: (B,) bool.
+      object_names: (n_objects,) names, for ``per_object``.
+      conditions: the conditions to summarise (``"normal"``, ``"adverse"``).
       ran: (B,) bool, the trials that were run (default: all).
 
     Returns ``{condition: {method: entry}}``, each entry :func:`jaxvs.metrics.summarize`'s dict

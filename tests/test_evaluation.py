@@ -244,3 +244,12 @@ def test_a_shard_needs_detectors_only_for_its_own_objects():
         detectors=_per_object_detectors(["pipe"]), run_objects=["pipe"],
     )[0]  # fmt: skip
     assert summary["results"]["normal"]["ekf"]["n_trials"] == 1
+
+
+def test_the_ekf_method_is_initialised_robustly_and_ekf_plain_init_is_the_old_filter():
+    family, opts = evaluation.METHODS["ekf"]
+    assert family == "ekf" and opts == {"gate": 0.99, "init_robust": "cauchy"}
+    assert evaluation.METHODS["ekf-plain-init"] == ("ekf", {"gate": 0.99})
+    # The ablation pairs differ from ekf in one option each.
+    assert evaluation.METHODS["ekf-nogate"][1] == {**opts, "gate": None}
+    assert evaluation.METHODS["ekf-paper"][1] == {**opts, "gate": None, "propagation": "paper"}

@@ -6,6 +6,7 @@ import math
 import pathlib
 import sys
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
@@ -35,9 +36,22 @@ def test_ablation_d_compares_plain_and_robust_initialisation_on_both_conditions(
         for cond in ("normal", "adverse"):
             e = d[m][cond]
             assert 0 <= e["sr"] <= 1 and e["n_trials"] == 5
-            lo, mid, hi = e["first_frame_est_te_mm"]
+            lo, mid, hi = e["first_step_est_te_mm"]
             assert 0 <= lo <= mid <= hi
-            assert 0 <= e["first_frame_est_te_over_30mm"] <= 1
+            assert 0 <= e["first_step_est_te_over_30mm"] <= 1
+            run = e["longest_run_no_keypoint_used_median_not_converged"]
+            assert (run is None) == (e["not_converged"] == 0)
+    # The same trials and noise: the robust start is off by 30 mm no more often.
+    for cond in ("normal", "adverse"):
+        assert (
+            d["ekf"][cond]["first_step_est_te_over_30mm"]
+            <= d["ekf-plain-init"][cond]["first_step_est_te_over_30mm"]
+        )
+
+
+def test_longest_run_counts_consecutive_flags():
+    flags = np.array([[1, 1, 0, 1, 1, 1, 0], [0, 0, 0, 0, 0, 0, 0]], bool)
+    np.testing.assert_array_equal(ablations._longest_run(flags), [3, 0])
 
 
 def test_ablation_a_nees_is_positive_and_finite_for_both_propagations(abl):
@@ -63,4 +77,6 @@ def test_ablation_c_safety_measures_are_sane(abl):
         assert 0 <= s["out_of_view_step_fraction"] <= 1
         assert 0 <= s["near_miss_episodes"] <= s["episodes"]
     assert c["off"]["safety"]["slowed_step_fraction_mean"] == 0
+    assert c["on_twice_the_steps"]["steps"] == 2 * abl[2]["sizes"]["steps"]
+    assert c["on_twice_the_steps"]["converged"] >= c["on"]["converged"]
     assert c["on"]["safety"]["slowed_step_fraction_mean"] > 0

@@ -67,7 +67,8 @@ def test_table1_with_the_network_detector_runs_the_rendered_loop(tmp_path):
 
 
 def _shard_files(tmp_path, split):
-    """Shard JSON files as ``main --run-objects`` writes them, of one two-part table run with
+    """Shard JSON files with the keys ``main --run-objects`` writes (built here, since main's
+    shards need the network detector: too slow for the suite), of one two-part table run with
     the synthetic detector per part (the network's path through ``evaluate``, but fast)."""
     import jax
 
@@ -78,7 +79,8 @@ def _shard_files(tmp_path, split):
         {o: (evaluation.scene_detector, None) for o in ["gear", "pipe"]},
     )
     common = dict(experiment="table1_synthetic", seed=0, sizes={"steps": 150}, world="free",
-                  paper=_common.PAPER_TABLE1, note="n", methods={"ekf": {"gate": 0.99}})  # fmt: skip
+                  paper=_common.PAPER_TABLE1, note="n",
+                  methods={"ekf": {"gate": 0.99}, "pbvs": {"robust": "none"}})  # fmt: skip
     args = (jax.random.PRNGKey(0), objects, ["ekf", "pbvs"], ["normal", "adverse"], 2)
     kw = dict(cfg=servo.EpisodeConfig(steps=150), chunk=4, detectors=dets)
     paths = []
@@ -99,6 +101,7 @@ def test_merged_shards_give_the_whole_tables_results(tmp_path):
     assert table1_synthetic.main(["--merge", *paths, "--out", str(out)]) == 0
     merged = json.loads((out / "table1_network.json").read_text())
     assert merged["results"] == json.loads(json.dumps(whole["results"]))
+    assert merged["reachable"] == pytest.approx(whole["reachable"])
     assert [s["run_objects"] for s in merged["shards"]] == [["pipe"], ["gear"]]
     assert merged["seconds"] == 3.0 and (out / "table1_network_sr.png").exists()
 
@@ -124,9 +127,28 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
         table1_synthetic.merge([str(whole)])
 
 
-def test_run_objects_is_only_for_the_network_detector(tmp_path):
+def test_merge_refuses_a_shard_whose_trials_are_not_its_objects(tmp_path):
+    paths, _ = _shard_files(tmp_path, [["gear"], ["pipe"]])
+    bad = json.loads(pathlib.Path(paths[0]).read_text())
+    bad["per_trial"]["trial_index"] = [i + 4 for i in bad["per_trial"]["trial_index"]]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="bad.json: per_trial must hold the trials 0..3"):
+        table1_synthetic.merge([str(tmp_path / "bad.json"), paths[1]])
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--quick", "--run-objects", "gear"], "--run-objects is for --detector network"),
+        (["--detector", "network", "--quick", "--run-objects", "cat"], "must be distinct parts"),
+        (["--detector", "network", "--quick", "--run-objects", "gear", "gear"], "distinct"),
+        (["--merge", "a.json", "--run-objects", "gear"], "--merge takes shard files only"),
+    ],
+)
+def test_shard_options_are_checked(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit):
-        table1_synthetic.main(["--quick", "--run-objects", "gear", "--out", str(tmp_path)])
+        table1_synthetic.main([*argv, "--out", str(tmp_path)])
+    assert message in capsys.readouterr().err
 
 
 # Helpers

@@ -332,6 +332,7 @@ def initialised_on_a_frame_with_displaced_keypoints():
 def test_ekf_robust_initialisation_is_not_pulled_by_confidently_wrong_keypoints():
     err = initialised_on_a_frame_with_displaced_keypoints()
     assert err["cauchy"] < 2e-3  # m: the six correct keypoints decide
+    assert err["huber"] < err["none"] / 10  # a bounded influence helps too (seen: 0.35 mm)
     assert err["none"] > 1e-2  # seen: 27 mm
 
 

@@ -117,7 +117,9 @@ class ServoConfig:
       gate: the EKF's per-keypoint Mahalanobis gate, a chi-square probability in (0, 1), or None
         (off, the paper's filter); changing it recompiles.
       init_robust: the robust kernel (``"none"``, ``"huber"``, ``"cauchy"``) of the PnP that
-        (re-)initialises the EKF, and of the PnP whose RMS error accepts the initialisation;
+        (re-)initialises the EKF; with a kernel, the initialisation is accepted on the fit's
+        inliers (robust weight >= 1/2): at least ``min_keypoints`` of them, with an RMS error of at
+        most ``max_reinit_rmse_px``, so one gross outlier does not hold the start back;
         changing it recompiles. The defaults (0.99 and ``"cauchy"``) are ``jaxvs evaluate``'s
         ``ekf``: without them, adverse simulated trials succeed in 39 % (no gate) and 62 %
         (plain initialisation) against 92 % (``experiments/ablations.py``).
@@ -626,7 +628,7 @@ class _Compiled:
         import jax
         import jax.numpy as jnp
 
-        from jaxvs import ekf, pnp, servo
+        from jaxvs import camera, ekf, pnp, servo
 
         self.object, self.method = object_name, method
         X_o = jnp.asarray(_model_keypoints(object_name, mesh))
@@ -654,8 +656,19 @@ class _Compiled:
             meas = measurement(z, Q, mask)
             cs = controller(p, dt).init(T_cdo, meas)
             robust = init_robust if method == "ekf" else "none"
-            _, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
-            good = info.ok & (info.n_valid >= p["min_keypoints"]) & (info.rmse_px <= p["max_rmse"])
+            T_pnp, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
+            if robust == "none":
+                n_fit, rmse = info.n_valid, info.rmse_px
+            else:  # over the robust fit's inliers (weight >= 1/2: within the kernel's scale)
+                p_c = X_o @ T_pnp[:3, :3].T + T_pnp[:3, 3]
+                uv = jax.vmap(lambda q: camera.project(p["K"], q))(p_c)
+                inlier = (info.weights >= 0.5) & mask
+                r2 = jnp.where(
+                    inlier, jnp.sum(jnp.square(uv - jnp.where(mask[:, None], z, 0)), -1), 0
+                )
+                n_fit = jnp.sum(inlier)
+                rmse = jnp.sqrt(jnp.sum(r2) / jnp.maximum(n_fit, 1))
+            good = info.ok & (n_fit >= p["min_keypoints"]) & (rmse <= p["max_rmse"])
             if method == "ekf":
                 g = dataclasses.replace(
                     cs, filter=ekf.init(guess, P_guess), initialised=jnp.array(True)
@@ -663,7 +676,7 @@ class _Compiled:
             else:
                 g = dataclasses.replace(cs, T_prev=guess)
             cs = jax.tree.map(lambda a, b: jnp.where(use_guess, a, b), g, cs)
-            return cs, good | use_guess, info.n_valid, info.rmse_px
+            return cs, good | use_guess, n_fit, rmse
 
         def step(cs, z, Q, mask, p, dt, v_last):
             self.traces["step"] += 1
@@ -898,7 +911,7 @@ class _Servo:
             )
             if not bool(accepted):
                 self.lost_reason = (
-                    f"no pose: PnP (re-)initialisation failed ({int(n_valid)} valid keypoints, "
+                    f"no pose: PnP (re-)initialisation failed ({int(n_valid)} keypoints fit, "
                     f"RMS error {float(rmse):.1f} px; needs >= {cfg.min_keypoints} and "
                     f"<= {cfg.max_reinit_rmse_px} px)"
                 )

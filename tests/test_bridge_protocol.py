@@ -342,6 +342,29 @@ def test_lost_filter_recovers_by_pnp_reinitialisation(fresh):
     assert r.ok and np.abs(r.velocity).max() > 0
 
 
+def _outlier_frame(cam):
+    uv = cam.keypoints()
+    uv[2] += [150.0, -120.0]  # one gross outlier among the keypoints, nominal covariance
+    return uv
+
+
+def test_a_robust_reinitialisation_accepts_a_frame_with_one_gross_outlier(fresh):
+    cam = Camera(fresh)
+    fresh.configure(lost_frames=1)
+    r = fresh.frame(_outlier_frame(cam), cam.covariances(), dt=DT)
+    assert r.ok and np.abs(r.velocity).max() > 0
+    assert np.allclose(r.pose[:3, 3], cam.T_co[:3, 3], atol=0.01)
+
+
+def test_a_plain_reinitialisation_waits_for_a_frame_without_outliers(fresh):
+    cam = Camera(fresh)
+    fresh.configure(lost_frames=1, init_robust="none")
+    r = fresh.frame(_outlier_frame(cam), cam.covariances(), dt=DT)
+    assert r.status == "lost" and "RMS error" in r.error
+    assert cam.send(fresh).ok
+    fresh.configure(init_robust="cauchy")
+
+
 def test_entropy_above_the_hard_limit_means_lost(fresh):
     fresh.configure(entropy_lost=-1000.0)
     r = Camera(fresh).send(fresh)

@@ -186,7 +186,8 @@ def _figure(res, path):
     ax[1].set_xticks(x, list(c.CONDITIONS))
     ax[1].set_ylabel("SR (%)")
     ax[1].set_title("(b) Mahalanobis gating")
-    ax[1].legend(fontsize=8)
+    ax[1].set_ylim(0, 105)
+    ax[1].legend(fontsize=8, loc="lower left")
     s = res["c_slowdown"]
     for k in ("off", "on"):
         v = np.asarray(
@@ -203,7 +204,8 @@ def _figure(res, path):
     ax[3].set_xticks(x, list(c.CONDITIONS))
     ax[3].set_ylabel("SR (%)")
     ax[3].set_title("(d) the filter's initialisation")
-    ax[3].legend(fontsize=8)
+    ax[3].set_ylim(0, 105)
+    ax[3].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

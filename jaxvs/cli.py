@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -212,7 +213,12 @@ def cmd_evaluate(args) -> int:
             )
             return 2
     world = args.world or evaluation.default_world()
+    if args.v_tol_lin is not None and not args.v_tol_lin > 0:
+        print(f"error: --v-tol-lin must be > 0 m/s, got {args.v_tol_lin}", file=sys.stderr)
+        return 2
     cfg = servo.EpisodeConfig(steps=args.steps)
+    if args.v_tol_lin is not None:
+        cfg = dataclasses.replace(cfg, v_tol_lin=float(args.v_tol_lin))
     K, detectors, detector = evaluation.D435_K, None, None
     if not 0.0 <= args.persistent <= 1.0:
         print(f"error: --persistent must be in [0, 1], got {args.persistent}", file=sys.stderr)
@@ -266,6 +272,7 @@ def cmd_evaluate(args) -> int:
         detector=args.detector,
         persistent=args.persistent,
         steps=args.steps,
+        v_tol_lin=cfg.v_tol_lin,
         gain=args.gain,
         seconds=round(elapsed, 1),
     )
@@ -331,6 +338,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="render processes for --detector network (1: a thread of this process)",
     )
     e.add_argument("--steps", type=int, default=300)
+    e.add_argument(
+        "--v-tol-lin",
+        type=float,
+        default=None,
+        help="stop tolerance on the twist's linear part averaged over the last frames, m/s "
+        "(default: jaxvs.metrics.V_TOL_LIN, 5 mm/s; the stop leaves up to about tol / gain, m)",
+    )
     e.add_argument("--gain", type=float, default=1.0)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--chunk", type=int, default=1024, help="trials per jitted call")

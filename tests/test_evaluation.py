@@ -63,6 +63,7 @@ def test_cli_evaluate_exits_zero_and_writes_the_summary(cli_run):
             assert lo <= entry["sr"] <= hi
             assert set(entry["per_object"]) == {"gear", "zigzag"}
     assert summary["results"]["normal"]["ekf"]["sr"] > 0.0
+    assert summary["v_tol_lin"] == 5e-3  # the stop tolerance it ran with (the default)
 
 
 def test_cli_evaluate_writes_the_figures(cli_run):
@@ -87,6 +88,12 @@ def test_cli_rejects_unknown_method_and_object(capsys):
 def test_cli_rejects_a_persistent_fraction_outside_its_range_or_detector(argv, message, capsys):
     assert cli.main(["evaluate", *argv, "--quiet"]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", ["0", "-0.001", "nan"])
+def test_cli_rejects_a_stop_tolerance_that_is_not_positive(bad, capsys):
+    assert cli.main(["evaluate", "--v-tol-lin", bad, "--quiet"]) == 2
+    assert "--v-tol-lin must be > 0" in capsys.readouterr().err
 
 
 def test_persistent_noise_changes_the_episodes_and_the_default_is_white_noise():

@@ -166,6 +166,19 @@ def _safety(eps, batch, sel):
     )
 
 
+def _sr_bars(ax, part, names, title) -> None:
+    """SR (%) per condition, one bar per ``(method, label)`` of ``names``, from ``part[m][cond]``."""
+    x = np.arange(len(c.CONDITIONS))
+    for j, (m, lab) in enumerate(names):
+        sr = [100 * part[m][cond]["sr"] for cond in c.CONDITIONS]
+        ax.bar(x + 0.4 * j - 0.2, sr, 0.4, label=lab)
+    ax.set_xticks(x, list(c.CONDITIONS))
+    ax.set_ylabel("SR (%)")
+    ax.set_title(title)
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8, loc="lower left")
+
+
 def _figure(res, path):
     plt = c.plt()
     fig, ax = plt.subplots(1, 4, figsize=(18, 3.8))
@@ -178,16 +191,8 @@ def _figure(res, path):
     ax[0].set_xlabel("NEES (normal conditions), 6 dof")
     ax[0].set_title("(a) filter consistency")
     ax[0].legend(fontsize=8)
-    names = [("ekf-nogate", "no gate"), ("ekf", "99 % gate")]
-    x = np.arange(2)
-    for j, (m, lab) in enumerate(names):
-        sr = [100 * res["b_gating"][m][cond]["sr"] for cond in c.CONDITIONS]
-        ax[1].bar(x + 0.4 * j - 0.2, sr, 0.4, label=lab)
-    ax[1].set_xticks(x, list(c.CONDITIONS))
-    ax[1].set_ylabel("SR (%)")
-    ax[1].set_title("(b) Mahalanobis gating")
-    ax[1].set_ylim(0, 105)
-    ax[1].legend(fontsize=8, loc="lower left")
+    _sr_bars(ax[1], res["b_gating"], (("ekf-nogate", "no gate"), ("ekf", "99 % gate")),
+             "(b) Mahalanobis gating")  # fmt: skip
     s = res["c_slowdown"]
     for k in ("off", "on"):
         v = np.asarray(
@@ -198,14 +203,8 @@ def _figure(res, path):
     ax[2].set_xlabel("minimum clearance to occluders (mm)")
     ax[2].set_title("(c) slow-down, adverse")
     ax[2].legend(fontsize=8)
-    for j, (m, lab) in enumerate((("ekf-plain-init", "plain PnP"), ("ekf", "Cauchy PnP"))):
-        sr = [100 * res["d_init"][m][cond]["sr"] for cond in c.CONDITIONS]
-        ax[3].bar(x + 0.4 * j - 0.2, sr, 0.4, label=lab)
-    ax[3].set_xticks(x, list(c.CONDITIONS))
-    ax[3].set_ylabel("SR (%)")
-    ax[3].set_title("(d) the filter's initialisation")
-    ax[3].set_ylim(0, 105)
-    ax[3].legend(fontsize=8, loc="lower left")
+    _sr_bars(ax[3], res["d_init"], (("ekf-plain-init", "plain PnP"), ("ekf", "Cauchy PnP")),
+             "(d) the filter's initialisation")  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

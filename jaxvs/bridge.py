@@ -340,7 +340,7 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "object": lambda x, f: _choice(x, f, _object_names()),
     "method": lambda x, f: _choice(x, f, METHODS),
     "gate": lambda x, f: _optional(x, _probability, f),
-    "init_robust": lambda x, f: _choice(x, f, ("none", "huber", "cauchy")),
+    "init_robust": lambda x, f: _choice(x, f, _robust_kernels()),
     "K": _intrinsics,
     "width": lambda x, f: _integer(x, f, lo=1, hi=16384),
     "height": lambda x, f: _integer(x, f, lo=1, hi=16384),
@@ -381,6 +381,12 @@ def _choice(x, field, options):
     if not isinstance(x, str) or x not in options:
         raise ProtocolError(field, f"must be one of {list(options)}, got {x!r}")
     return x
+
+
+def _robust_kernels():
+    from jaxvs import pnp
+
+    return pnp.ROBUST_KERNELS
 
 
 def _object_names():
@@ -622,13 +628,11 @@ _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 class _Compiled:
     """Jitted ``init`` and ``step`` for one object and method (fixed N), float32."""
 
-    def __init__(
-        self, object_name: str, method: str, mesh=None, gate=0.99, init_robust: str = "cauchy"
-    ):
+    def __init__(self, object_name: str, method: str, mesh, gate, init_robust: str):
         import jax
         import jax.numpy as jnp
 
-        from jaxvs import camera, ekf, pnp, servo
+        from jaxvs import ekf, pnp, servo
 
         self.object, self.method = object_name, method
         X_o = jnp.asarray(_model_keypoints(object_name, mesh))
@@ -656,18 +660,10 @@ class _Compiled:
             meas = measurement(z, Q, mask)
             cs = controller(p, dt).init(T_cdo, meas)
             robust = init_robust if method == "ekf" else "none"
-            T_pnp, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
-            if robust == "none":
-                n_fit, rmse = info.n_valid, info.rmse_px
-            else:  # over the robust fit's inliers (weight >= 1/2: within the kernel's scale)
-                p_c = X_o @ T_pnp[:3, :3].T + T_pnp[:3, 3]
-                uv = jax.vmap(lambda q: camera.project(p["K"], q))(p_c)
-                inlier = (info.weights >= 0.5) & mask
-                r2 = jnp.where(
-                    inlier, jnp.sum(jnp.square(uv - jnp.where(mask[:, None], z, 0)), -1), 0
-                )
-                n_fit = jnp.sum(inlier)
-                rmse = jnp.sqrt(jnp.sum(r2) / jnp.maximum(n_fit, 1))
+            _, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
+            # Over the fit's inliers (all valid keypoints for "none"): one gross outlier does
+            # not hold a robust start back.
+            n_fit, rmse = info.n_inliers, info.rmse_inliers_px
             good = info.ok & (n_fit >= p["min_keypoints"]) & (rmse <= p["max_rmse"])
             if method == "ekf":
                 g = dataclasses.replace(

@@ -28,9 +28,11 @@ from jaxvs import _linalg as la
 from jaxvs import camera, ekf, se3, so3
 from jaxvs._checks import as_float, choice, same_dim
 
-__all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost"]
+__all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost", "ROBUST_KERNELS"]
 
 Robust = Literal["none", "huber", "cauchy"]
+ROBUST_KERNELS = ("none", "huber", "cauchy")
+"""The values of ``robust`` (:data:`Robust`)."""
 
 
 @jax.tree_util.register_dataclass
@@ -45,6 +47,9 @@ class PnPInfo:
       rmse_px: root-mean-square reprojection error over the valid keypoints, pixels.
       cov: (6, 6) pose covariance over ``[dt, dphi]`` (inverse Gauss-Newton Hessian).
       weights: (N,) final robust weights (0 for invalid keypoints).
+      n_inliers: valid keypoints with a final robust weight >= 1/2 (within about the kernel's
+        scale; every valid keypoint for ``robust="none"``).
+      rmse_inliers_px: ``rmse_px`` over those inliers only, pixels (``inf`` with none).
     """
 
     ok: jax.Array
@@ -53,6 +58,8 @@ class PnPInfo:
     rmse_px: jax.Array
     cov: jax.Array
     weights: jax.Array
+    n_inliers: jax.Array
+    rmse_inliers_px: jax.Array
 
 
 def _robust_weight(d2, robust: str, scale):
@@ -274,7 +281,7 @@ def solve(
     n = z.shape[0]
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
-    choice(robust, "robust", ("none", "huber", "cauchy"))
+    choice(robust, "robust", ROBUST_KERNELS)
     mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask).astype(bool)
     if mask.shape != (n,):
         raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
@@ -315,6 +322,9 @@ def solve(
     n_valid = jnp.sum(valid)
     _, e, _, w = reprojection_cost(t, C, z, W, X_o, K, valid, robust, robust_scale, min_depth)
     rmse = jnp.sqrt(jnp.sum(e * e) / jnp.maximum(n_valid, 1))
+    inlier = valid & (w >= 0.5)
+    n_inliers = jnp.sum(inlier)
+    rmse_in = jnp.sqrt(jnp.sum(jnp.where(inlier[:, None], e * e, 0.0)) / jnp.maximum(n_inliers, 1))
     ok = (
         (n_valid >= 4)
         & jnp.isfinite(cost)
@@ -331,5 +341,7 @@ def solve(
         rmse_px=jnp.where(ok, rmse, jnp.inf),
         cov=jnp.where(ok, cov, jnp.eye(6, dtype=dtype)),
         weights=w,
+        n_inliers=n_inliers,
+        rmse_inliers_px=jnp.where(ok & (n_inliers > 0), rmse_in, jnp.inf),
     )
     return T, info

@@ -161,8 +161,8 @@ def ekf_controller(
     q_inflation = float(q_inflation)
     if not q_inflation >= 1.0:
         raise ValueError(f"q_inflation must be >= 1, got {q_inflation!r}")
-    if init_robust not in ("none", "huber", "cauchy"):
-        raise ValueError(f"init_robust must be 'none', 'huber' or 'cauchy', got {init_robust!r}")
+    if init_robust not in pnp.ROBUST_KERNELS:
+        raise ValueError(f"init_robust must be one of {pnp.ROBUST_KERNELS}, got {init_robust!r}")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))

@@ -270,6 +270,24 @@ def test_robust_kernels_reject_gross_outliers(robust, seed):
     assert np.all(np.delete(w, bad) > 0.5)
 
 
+@pytest.mark.parametrize("robust", ["huber", "cauchy"])
+def test_inlier_statistics_leave_the_gross_outliers_out(robust):
+    rng = np.random.default_rng(7)
+    z = project(K, T_CO, X_O) + 0.5 * rng.normal(size=(N, 2))
+    z[[1, 5]] += [[80.0, -80.0], [-80.0, 80.0]]
+    _, info = _solve(z, I2, X_O, K, robust=robust)
+    assert int(info.n_inliers) == N - 2 and int(info.n_valid) == N
+    assert float(info.rmse_inliers_px) < 1.5 < 20.0 < float(info.rmse_px)
+
+
+def test_without_a_kernel_every_valid_keypoint_is_an_inlier():
+    mask = np.ones(N, bool)
+    mask[0] = False
+    _, info = _solve(project(K, T_CO, X_O) + 0.3, I2, X_O, K, mask=mask)
+    assert int(info.n_inliers) == int(info.n_valid) == N - 1
+    np.testing.assert_allclose(info.rmse_inliers_px, info.rmse_px, rtol=1e-6)
+
+
 # --------------------------------------------------------------------------------------------
 # Uncertainty
 # --------------------------------------------------------------------------------------------

@@ -121,10 +121,20 @@ class Detector(NamedTuple):
     """A keypoint detector as a pair of pure functions (state for temporally correlated failures).
 
     ``init(key, scenario) -> state``; ``measure(state, key, T_co) -> (state, Measurement)``.
+
+    ``measure_active`` (optional): ``measure_active(state, key, T_co, active) -> (state,
+    Measurement)``, the same as ``measure`` where ``active`` (a bool scalar; under ``vmap``, one
+    per trial) is True. The episode engine (:func:`jaxvs.servo.episode`) calls it instead of
+    ``measure`` and passes False once the episode has stopped: from then on the measurement
+    and the new state are discarded, so a costly detector (one that renders an image on the
+    host) may skip the work and return anything of the right shapes.
     """
 
     init: Callable[[jax.Array, Any], Any]
     measure: Callable[[Any, jax.Array, jax.Array], tuple[Any, Measurement]]
+    measure_active: (
+        Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, Measurement]] | None
+    ) = None
 
 
 def stateless(fn: Callable[[jax.Array, jax.Array], Measurement]) -> Detector:

@@ -435,7 +435,10 @@ def episode(
     def body(carry, k):
         w, ds, cs, count, done, buf = carry
         T_true = world.T_co(w)
-        ds_n, meas = det.measure(ds, k, T_true)
+        if det.measure_active is None:
+            ds_n, meas = det.measure(ds, k, T_true)
+        else:  # told that a stopped episode's measurement is discarded (carry_n below)
+            ds_n, meas = det.measure_active(ds, k, T_true, ~done)
         cs_n, v, ex = controller.step(cs, meas)
         buf_n = jnp.concatenate([buf[1:], v[None]], 0)
         v_mean = buf_n.mean(0)

@@ -6,7 +6,9 @@ every frame of every trial it
 
 1. renders the eye-in-hand image of the trial's scene at the true camera pose
    (:class:`keypoint_net.scene.ServoScene`, MuJoCo, on the host through ``jax.pure_callback``;
-   with ``vmap`` the callback receives the whole batch and spreads it over a process pool);
+   with ``vmap`` the callback receives the whole batch and spreads it over a process pool;
+   trials whose episode has stopped are not rendered, since the engine discards their
+   measurement: :attr:`jaxvs.detector.Detector.measure_active`);
 2. runs the network and RANSAC voting (:func:`keypoint_net.voting.detect`) on the accelerator,
    batched over trials;
 3. maps the keypoints and covariances from the render's pixels to the controller's camera and
@@ -132,20 +134,29 @@ def render_batch(name, cfg: render.RenderConfig, T_co, frame, params, workers: i
     return np.concatenate([f.result() for f in futs])
 
 
-def _host_render(name, cfg, workers, T_co, frame, seed, centre, half, C, valid, distractor, adv):
+def _host_render(
+    name, cfg, workers, T_co, frame, seed, centre, half, C, valid, distractor, adv, active
+):
+    """Images of the ``active`` trials; the others (stopped episodes, whose measurement the
+    engine discards) are left black and not rendered."""
     T_co = np.asarray(T_co, np.float64)
     single = T_co.ndim == 2
-    arrs = [np.asarray(a) for a in (T_co, frame, seed, centre, half, C, valid, distractor, adv)]
+    arrs = [
+        np.asarray(a) for a in (T_co, frame, seed, centre, half, C, valid, distractor, adv, active)
+    ]
     if single:
         arrs = [a[None] for a in arrs]
-    T_co, frame, seed, centre, half, C, valid, distractor, adv = arrs
-    params = [
-        scene.SceneParams(
-            centre[i], half[i], C[i], valid[i], distractor[i], bool(adv[i]), int(seed[i])
-        )  # fmt: skip
-        for i in range(len(T_co))
-    ]
-    img = render_batch(name, cfg, T_co, frame.astype(int), params, workers)
+    T_co, frame, seed, centre, half, C, valid, distractor, adv, active = arrs
+    run = np.flatnonzero(np.broadcast_to(active, (len(T_co),)))
+    img = np.zeros((len(T_co), cfg.height, cfg.width, 3), np.uint8)
+    if len(run):
+        params = [
+            scene.SceneParams(
+                centre[i], half[i], C[i], valid[i], distractor[i], bool(adv[i]), int(seed[i])
+            )  # fmt: skip
+            for i in run
+        ]
+        img[run] = render_batch(name, cfg, T_co[run], frame[run].astype(int), params, workers)
     return img[0] if single else img
 
 
@@ -244,11 +255,11 @@ def network_detector(
             adverse=jnp.asarray(scenario.adverse, bool),
         )
 
-    def measure(st: NetworkDetectorState, key, T_co):
+    def measure_active(st: NetworkDetectorState, key, T_co, active):
         o = st.occluders
         image = jax.pure_callback(
             host, out_type, T_co, st.frame, st.seed, o.centre, o.half, o.C, o.valid,
-            st.distractor, st.adverse, vmap_method="broadcast_all",
+            st.distractor, st.adverse, jnp.asarray(active, bool), vmap_method="broadcast_all",
         )  # fmt: skip
         kp = voting.detect(params, image, key, model_cfg, vote_cfg, cov_scale)
         dtype = T_co.dtype
@@ -260,7 +271,10 @@ def network_detector(
         meas = detector.Measurement(z=z, Q=Q, mask=ok, frame_ok=jnp.any(ok))
         return dataclasses.replace(st, frame=st.frame + 1), meas
 
-    return detector.Detector(init=init, measure=measure)
+    def measure(st: NetworkDetectorState, key, T_co):
+        return measure_active(st, key, T_co, True)
+
+    return detector.Detector(init=init, measure=measure, measure_active=measure_active)
 
 
 def detectors(

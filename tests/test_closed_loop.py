@@ -209,6 +209,30 @@ def test_a_process_pool_renders_the_same_images_as_this_process():
     np.testing.assert_array_equal(here, pool)
 
 
+def test_stopped_trials_are_not_rendered():
+    """The detector's host render leaves the images of inactive trials (stopped episodes, whose
+    measurement the engine discards) black and renders the others as render_batch does."""
+    sc = [_scenario(False), _scenario(True, 4), _scenario(False, 5)]
+    T = np.stack([np.asarray(s.T_co, np.float64) for s in sc])
+    frames, seeds = np.array([0, 7, 3]), np.array([0, 1, 2])
+    o = [s.occluders for s in sc]
+    stack = lambda f: np.stack([np.asarray(f(i)) for i in range(3)])  # noqa: E731
+    args = (T, frames, seeds, stack(lambda i: o[i].centre), stack(lambda i: o[i].half),
+            stack(lambda i: o[i].C), stack(lambda i: o[i].valid),
+            stack(lambda i: sc[i].distractor), np.array([s.adverse for s in sc]))  # fmt: skip
+    try:
+        img = closed_loop._host_render("gear", CFG, 1, *args, np.array([True, False, True]))
+        want = closed_loop.render_batch(
+            "gear", CFG, T[[0, 2]], frames[[0, 2]],
+            [_params(sc[i], seed=int(seeds[i])) for i in (0, 2)],
+        )  # fmt: skip
+    finally:
+        closed_loop.close_pools()
+    assert img.shape == (3, 64, 80, 3)
+    np.testing.assert_array_equal(img[1], 0)
+    np.testing.assert_array_equal(img[[0, 2]], want)
+
+
 def test_network_detector_refuses_a_camera_its_keypoints_are_not_in(gear_detector):
     (factory, args), K = gear_detector
     with pytest.raises(ValueError, match="K must be the controller camera"):

@@ -196,6 +196,31 @@ def test_after_convergence_velocity_is_zero_and_world_frozen(method):
         np.testing.assert_array_equal(ep.T_co_final, T[n - 1])
 
 
+def test_engine_tells_a_detector_which_steps_it_discards():
+    """``Detector.measure_active`` is told ``active`` False exactly after the stop, and what it
+    returns then (here keypoints 50 px off, with their nominal covariance) never reaches the
+    episode."""
+    seen = []
+
+    def measure_active(state, key, T_co, active):
+        jax.debug.callback(lambda a: seen.append(bool(a)), active)
+        m = detect(key, T_co)
+        z = jnp.where(active, m.z, m.z + 50.0)
+        return state, detector.Measurement(z=z, Q=m.Q, mask=m.mask, frame_ok=m.frame_ok)
+
+    plain = detector.stateless(detect)
+    told = plain._replace(measure_active=measure_active)
+    tr, ctrl = trial_at(MODERATE), controller("ekf")
+    run = lambda det: jax.device_get(  # noqa: E731
+        jax.jit(lambda k: servo.episode(k, tr, WORLD, det, ctrl, CFG))(KEY)
+    )
+    ep_plain, ep_told = run(plain), run(told)
+    assert bool(ep_plain.converged) and int(ep_plain.steps_run) < CFG.steps
+    np.testing.assert_array_equal(seen, np.asarray(ep_plain.active))
+    for name in ("T_co", "v", "active", "T_co_final", "v_final", "converged", "steps_run"):
+        np.testing.assert_array_equal(getattr(ep_told, name), getattr(ep_plain, name), name)
+
+
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_episode_that_never_sees_the_object_does_not_converge(method):
     ep = ep_at(batch_episodes(method), BEHIND)

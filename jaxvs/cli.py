@@ -216,7 +216,7 @@ def cmd_evaluate(args) -> int:
     if args.v_tol_lin is not None and not args.v_tol_lin > 0:
         print(f"error: --v-tol-lin must be > 0 m/s, got {args.v_tol_lin}", file=sys.stderr)
         return 2
-    cfg = servo.EpisodeConfig(steps=args.steps)
+    cfg = servo.EpisodeConfig(steps=args.steps, desired=args.desired)
     if args.v_tol_lin is not None:
         cfg = dataclasses.replace(cfg, v_tol_lin=float(args.v_tol_lin))
     K, detectors, detector = evaluation.D435_K, None, None
@@ -273,6 +273,7 @@ def cmd_evaluate(args) -> int:
         persistent=args.persistent,
         steps=args.steps,
         v_tol_lin=cfg.v_tol_lin,
+        desired=cfg.desired,
         gain=args.gain,
         seconds=round(elapsed, 1),
     )
@@ -344,6 +345,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="stop tolerance on the twist's linear part averaged over the last frames, m/s "
         "(default: jaxvs.metrics.V_TOL_LIN, 5 mm/s; the stop leaves up to about tol / gain, m)",
+    )
+    e.add_argument(
+        "--desired",
+        choices=("given", "taught"),  # servo.DESIRED (not imported for a fast --help)
+        default="given",
+        help="the controllers' target: the trial's desired pose (given, the paper's protocol) "
+        "or teach-by-showing (taught: what each controller's own PnP makes of one image taken "
+        "at the desired pose, which cancels a detector's error that repeats at the same view); "
+        "success is judged against the given pose either way",
     )
     e.add_argument("--gain", type=float, default=1.0)
     e.add_argument("--seed", type=int, default=0)

@@ -15,7 +15,10 @@ probabilistic PBVS, entropy-based slow-down).
 An episode (:func:`episode`) is a ``lax.scan`` over time of: measurement -> controller step ->
 world step, with a real servo's stop logic (converged when the twist stays below tolerance for a
 window of steps, a step cap, everything frozen after convergence). :func:`run` vmaps it over
-trials: a batch of episodes is one jitted call.
+trials: a batch of episodes is one jitted call. The target is the trial's desired pose (the
+paper's protocol) or, with ``EpisodeConfig(desired="taught")``, teach-by-showing: what the
+controller's own perception (``Controller.teach``) makes of images taken at the desired pose,
+which cancels a detector's error that repeats at the same view.
 """
 
 from __future__ import annotations
@@ -45,17 +48,27 @@ __all__ = [
     "run",
     "score",
     "METHODS",
+    "DESIRED",
+    "pnp_teacher",
 ]
 
 METHODS = ("ibvs", "pbvs", "ekf")
+DESIRED = ("given", "taught")
 
 
 class Controller(NamedTuple):
     """A servo strategy: ``init(T_cdo, measurement) -> state`` and
-    ``step(state, measurement) -> (state, v_c, extras)``."""
+    ``step(state, measurement) -> (state, v_c, extras)``.
+
+    ``teach`` (optional): ``teach(measurements) -> T_cdo`` (4, 4), the desired pose as this
+    strategy's own perception sees it in ``F`` images taken at the desired pose (a
+    :class:`jaxvs.detector.Measurement` with a leading frame axis: ``z`` (F, N, 2));
+    teach-by-showing, used by :func:`episode` with ``EpisodeConfig(desired="taught")``.
+    """
 
     init: Callable[[jax.Array, Measurement], Any]
     step: Callable[[Any, Measurement], tuple[Any, jax.Array, Extras]]
+    teach: Callable[[Measurement], jax.Array] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -200,7 +213,30 @@ def ekf_controller(
         )
         return new, v, extras
 
-    return Controller(init=init, step=step)
+    def teach(meas: Measurement) -> jax.Array:
+        """The filter's own estimate at the desired pose from ``F`` frames (F, N, 2): started
+        at a Cauchy-robust PnP of all of them (covariance that of one frame, ``F`` times the
+        joint one), then updated with each frame in turn, the camera still (zero-twist
+        prediction), gate and all: where this filter settles when it sees that view."""
+        z, Q, X, mask = _stacked(meas, X_o)
+        F = meas.z.shape[0]
+        T1, info = pnp.solve(z, Q, X, K, mask=mask, robust="cauchy")
+        fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
+        P0 = jnp.where(info.ok, F * info.cov + jnp.diag(floor), fallback_P)
+        zero6 = jnp.zeros((6,), X_o.dtype)
+
+        def look(f, m):
+            pred = ekf.predict(f, zero6, dt, sigma_v, sigma_w, propagation)
+            Qm = m.Q if q_inflation == 1.0 else q_inflation * m.Q
+            post, _ = ekf.update(
+                pred, m.z, Qm, X_o, K, mask=m.mask & m.frame_ok, gate=gate, iterations=iterations
+            )
+            return post, None
+
+        f, _ = jax.lax.scan(look, ekf.init(T1, P0), meas)
+        return ekf.pose(f)
+
+    return Controller(init=init, step=step, teach=teach)
 
 
 # --------------------------------------------------------------------------------------------
@@ -238,6 +274,59 @@ def _pnp_track(X_o, K, robust, warm_start):
         )
 
     return track
+
+
+def _stacked(meas: Measurement, X_o):
+    """The keypoints of ``F`` frames as one set: ``z`` (F N, 2), ``Q`` (F N, 2, 2), the model
+    keypoints repeated (F N, 3) and the mask (F N,) (dropped frames masked)."""
+    F, N = meas.z.shape[:2]
+    mask = meas.mask & meas.frame_ok[:, None]
+    return (
+        meas.z.reshape(F * N, 2),
+        meas.Q.reshape(F * N, 2, 2),
+        jnp.tile(X_o, (F, 1)),
+        mask.reshape(F * N),
+    )
+
+
+def pnp_teacher(X_o, K, robust: pnp.Robust = "none") -> Callable[[Measurement], jax.Array]:
+    """``teach(measurements) -> T_cdo`` (4, 4) of a per-frame PnP controller (PBVS, IBVS) from
+    ``F`` frames seen from the desired pose, ``z`` (F, N, 2) (:attr:`Controller.teach`).
+
+    Each frame's pose is the controller's own estimator, a PnP with its kernel ``robust``,
+    started from a Cauchy-robust PnP of all frames' keypoints together; the taught pose is the
+    per-component median of the frames' poses about that start (in the tangent space,
+    :func:`jaxvs.se3.log`), so that a frame spoilt by an outlier does not move it. Servoing to
+    it instead of the given ``T_cdo`` cancels a detector's error that repeats at the same view
+    (a network's bias): at convergence the current image is the desired one, and the same
+    estimator of the same biased keypoints gives the same pose. That needs the controller's
+    own estimator, hence one teacher per controller.
+
+    IBVS servos on ``s*``, the reprojection of this pose: its stationary point is where the
+    fit's residual is orthogonal to the interaction matrix's columns, which least squares
+    gives exactly for equal isotropic keypoint covariances and nearly otherwise. ViSP's
+    teach-by-showing takes ``s*`` from an image at the desired pose the same way.
+    """
+    if robust not in pnp.ROBUST_KERNELS:
+        raise ValueError(f"robust must be one of {pnp.ROBUST_KERNELS}, got {robust!r}")
+    X_o = jnp.asarray(X_o)
+    K = jnp.asarray(K, X_o.dtype)
+
+    def teach(meas: Measurement) -> jax.Array:
+        z, Q, X, mask = _stacked(meas, X_o)
+        T1, _ = pnp.solve(z, Q, X, K, mask=mask, robust="cauchy")
+
+        def frame(m: Measurement):
+            T, info = pnp.solve(m.z, m.Q, X_o, K, init=T1, mask=m.mask, robust=robust,
+                                canonical_starts=False)  # fmt: skip
+            return se3.log(T @ se3.inverse(T1)), info.ok & m.frame_ok
+
+        xi, ok = jax.vmap(frame)(meas)
+        med = jnp.nanmedian(jnp.where(ok[:, None], xi, jnp.nan), axis=0)
+        med = jnp.where(jnp.any(ok), med, 0.0)
+        return se3.exp(med) @ T1
+
+    return teach
 
 
 def pbvs_controller(
@@ -279,7 +368,7 @@ def pbvs_controller(
         )
         return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=()), v, extras
 
-    return Controller(init=init, step=step)
+    return Controller(init=init, step=step, teach=pnp_teacher(X_o, K, robust))
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,7 +424,7 @@ def ibvs_controller(
         )
         return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=cs.aux), v, extras
 
-    return Controller(init=init, step=step)
+    return Controller(init=init, step=step, teach=pnp_teacher(X_o, K, robust))
 
 
 def make_controller(method: str, X_o, K, dt: float, **kwargs) -> Controller:
@@ -366,6 +455,13 @@ class EpisodeConfig:
         ``window`` consecutive frames with a data-driven velocity (no dropped frames counted as
         "stopped"). Averaging is what a robot's own velocity estimate does: zero-mean jitter from
         per-frame noise is not motion, a drift is.
+      desired: ``"given"`` (the paper's protocol): the controller servos to the trial's
+        ``T_cdo``. ``"taught"``: teach-by-showing; the detector first takes ``teach_frames``
+        images at the desired pose, and the controller servos to what its own perception makes
+        of them (:attr:`Controller.teach`). Success is judged against the trial's ``T_cdo``
+        either way.
+      teach_frames: images at the desired pose for ``desired="taught"`` (a robot held still
+        there for a third of a second at 30 Hz by default).
     """
 
     steps: int = 300
@@ -373,6 +469,14 @@ class EpisodeConfig:
     v_tol_lin: float = metrics.V_TOL_LIN
     v_tol_ang: float = metrics.V_TOL_ANG
     window: int = 10
+    desired: str = "given"
+    teach_frames: int = 10
+
+    def __post_init__(self):
+        if self.desired not in DESIRED:
+            raise ValueError(f"desired must be one of {DESIRED}, got {self.desired!r}")
+        if not (isinstance(self.teach_frames, int) and self.teach_frames >= 1):
+            raise ValueError(f"teach_frames must be an int >= 1, got {self.teach_frames!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -427,8 +531,20 @@ def episode(
     det = detect if isinstance(detect, Detector) else stateless(detect)
     k0, k_run, k_det = jax.random.split(key, 3)
     w0 = world.reset(trial)
+    T_cdo = trial.T_cdo
+    if cfg.desired == "taught":
+        if controller.teach is None:
+            raise ValueError('EpisodeConfig(desired="taught") needs a controller with teach')
+
+        # Images at the desired pose before the run; this detector state is then dropped.
+        def look(ds, k):
+            return det.measure(ds, k, trial.T_cdo)
+
+        k_teach = jax.random.split(jax.random.fold_in(k0, 1), cfg.teach_frames)
+        _, meas_d = jax.lax.scan(look, det.init(k_det, trial), k_teach)
+        T_cdo = controller.teach(meas_d).astype(trial.T_cdo.dtype)
     ds0, meas0 = det.measure(det.init(k_det, trial), k0, world.T_co(w0))
-    cs0 = controller.init(trial.T_cdo, meas0)
+    cs0 = controller.init(T_cdo, meas0)
     dtype = trial.T_co.dtype
     zero6 = jnp.zeros((6,), dtype)
 

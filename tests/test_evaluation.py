@@ -96,6 +96,12 @@ def test_cli_rejects_a_stop_tolerance_that_is_not_positive(bad, capsys):
     assert "--v-tol-lin must be > 0" in capsys.readouterr().err
 
 
+def test_cli_desired_choices_are_the_engines():
+    e = cli.build_parser()._subparsers._group_actions[0].choices["evaluate"]
+    (action,) = [a for a in e._actions if a.dest == "desired"]
+    assert tuple(action.choices) == servo.DESIRED and action.default == "given"
+
+
 def test_persistent_noise_changes_the_episodes_and_the_default_is_white_noise():
     key = jax.random.PRNGKey(5)
     white = evaluation.evaluate(key, methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]

@@ -8,6 +8,7 @@ batch holds a moderate hand-built trial, a trial whose object is behind the came
 converge) and six trials from the paper's sampler.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -587,3 +588,64 @@ def test_episodes_split_over_two_cpu_devices_finish_and_match_one_device():
         pytest.fail("episodes on two CPU devices hung (batched LAPACK calls on both devices)")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "ekf ok" in r.stdout and "ibvs ok" in r.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# Teach-by-showing (EpisodeConfig(desired="taught"))
+# --------------------------------------------------------------------------------------------
+
+
+def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
+    T_co, T_cdo = (jnp.asarray(T, jnp.float64) for T in _moderate_trial())
+    X = jnp.asarray(X_O, jnp.float64)
+    Kd = jnp.asarray(K, jnp.float64)
+    z = camera.project(Kd, X @ T_cdo[:3, :3].T + T_cdo[:3, 3])
+    F, N = 3, X.shape[0]
+    meas = detector.Measurement(
+        z=jnp.broadcast_to(z, (F, N, 2)),
+        Q=jnp.broadcast_to(jnp.eye(2, dtype=jnp.float64), (F, N, 2, 2)),
+        mask=jnp.ones((F, N), bool).at[0, :4].set(False),
+        frame_ok=jnp.array([True, False, True]),
+    )
+    T = servo.pnp_teacher(X, Kd)(meas)
+    np.testing.assert_allclose(np.asarray(T), np.asarray(T_cdo), atol=1e-8)
+
+
+def _biased_detect(k, T_co):
+    """The synthetic detector plus a fixed pixel offset per keypoint, the same at every view
+    (a bias that repeats from frame to frame, as a network's does at one view)."""
+    m = detect(k, T_co)
+    bias = jnp.asarray(np.random.default_rng(3).normal(0.0, 4.0, (X32.shape[0], 2)), F32)
+    return detector.Measurement(z=m.z + bias, Q=m.Q, mask=m.mask, frame_ok=m.frame_ok)
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_teaching_cancels_a_detector_bias_that_repeats_at_the_same_view(method):
+    tr, ctrl = trial_at(MODERATE), controller(method)
+    # A tight stop, so that what is left is the target's error, not the stop's.
+    cfg_given = servo.EpisodeConfig(steps=400, v_tol_lin=0.0005, v_tol_ang=0.002)
+    cfg_taught = dataclasses.replace(cfg_given, desired="taught")
+    run = lambda cfg: jax.device_get(  # noqa: E731
+        jax.jit(lambda k: servo.episode(k, tr, WORLD, _biased_detect, ctrl, cfg))(KEY)
+    )
+    te_given = _score(run(cfg_given), tr)["te"]
+    sc_taught = _score(run(cfg_taught), tr)
+    assert bool(sc_taught["converged"])
+    assert sc_taught["te"] < 0.002
+    assert te_given > 4 * sc_taught["te"]
+
+
+def test_taught_desired_needs_a_controller_that_can_teach():
+    ctrl = controller("ekf")._replace(teach=None)
+    cfg = servo.EpisodeConfig(steps=5, desired="taught")
+    with pytest.raises(ValueError, match="teach"):
+        servo.episode(KEY, trial_at(MODERATE), WORLD, detect, ctrl, cfg)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [({"desired": "shown"}, "desired"), ({"teach_frames": 0}, "teach_frames")],
+)
+def test_episode_config_refuses_unknown_desired_and_teach_frames(kw, match):
+    with pytest.raises(ValueError, match=match):
+        servo.EpisodeConfig(**kw)

@@ -1,0 +1,44 @@
+"""experiments/teach_by_showing.py: ``main(["--quick", "--out", tmp])`` runs the given and the
+taught desired pose on Table I's trials and writes its JSON and figure."""
+
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from helpers import run_experiment  # noqa: E402
+
+from experiments import teach_by_showing as tbs  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    return run_experiment(tbs, tmp_path_factory, "teach_by_showing", "teach_by_showing.json")
+
+
+def test_the_quick_run_covers_both_targets_for_its_methods_and_conditions(run):
+    rc, out, d = run
+    assert rc == 0
+    assert d["methods"] == list(tbs.QUICK["methods"])
+    assert list(d["results"]) == list(tbs.QUICK["stops"])
+    for stop in d["results"].values():
+        assert list(stop) == list(tbs.QUICK["detectors"])
+        for det in stop.values():
+            assert set(det) == set(tbs.DESIRED)
+            for desired in det.values():
+                for cond in ("normal", "adverse"):
+                    for m in tbs.QUICK["methods"]:
+                        e = desired[cond][m]
+                        assert 0.0 <= e["sr"] <= 1.0 and e["n_trials"] == 5
+                        assert e["whole_view"]["n_trials"] == d["whole_desired_view"][cond]
+    assert d["stops"]["tight"]["steps"] == 2 * d["sizes"]["steps"]
+    assert (out / "teach_by_showing.png").stat().st_size > 1000
+
+
+def test_teaching_shrinks_the_final_error_under_a_persistent_bias(run):
+    r = run[2]["results"]["tight"]["persistent_8px"]
+    for m in tbs.QUICK["methods"]:
+        given, taught = r["given"]["normal"][m], r["taught"]["normal"][m]
+        assert taught["te_median_all"] < 0.5 * given["te_median_all"], m

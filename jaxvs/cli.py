@@ -351,9 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("given", "taught"),  # servo.DESIRED (not imported for a fast --help)
         default="given",
         help="the controllers' target: the trial's desired pose (given, the paper's protocol) "
-        "or teach-by-showing (taught: what each controller's own PnP makes of one image taken "
-        "at the desired pose, which cancels a detector's error that repeats at the same view); "
-        "success is judged against the given pose either way",
+        "or teach-by-showing (taught: each controller's own estimate from 10 images taken at "
+        "the desired pose, servo.EpisodeConfig.teach_frames; it cancels a detector's error that "
+        "repeats at the same view); success is judged against the given pose either way",
     )
     e.add_argument("--gain", type=float, default=1.0)
     e.add_argument("--seed", type=int, default=0)

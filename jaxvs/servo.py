@@ -179,12 +179,18 @@ def ekf_controller(
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
+    fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
+
+    def initial_P(info: pnp.PnPInfo, frames=1):
+        """The filter's prior from a PnP of ``frames`` frames' keypoints: one frame's
+        covariance (``frames`` times the fit's) plus the floor; a failed fit's is wide."""
+        return jnp.where(info.ok, frames * info.cov + jnp.diag(floor), fallback_P)
+
     scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
 
     def init(T_cdo, meas: Measurement):
         T, info = pnp.solve(meas.z, meas.Q, X_o, K, mask=meas.mask, robust=init_robust)
-        fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
-        P0 = jnp.where(info.ok, info.cov + jnp.diag(floor), fallback_P)
+        P0 = initial_P(info)
         return EKFControllerState(
             filter=ekf.init(T, P0),
             v_prev=jnp.zeros((6,), X_o.dtype),
@@ -215,14 +221,13 @@ def ekf_controller(
 
     def teach(meas: Measurement) -> jax.Array:
         """The filter's own estimate at the desired pose from ``F`` frames (F, N, 2): started
-        at a Cauchy-robust PnP of all of them (covariance that of one frame, ``F`` times the
-        joint one), then updated with each frame in turn, the camera still (zero-twist
+        at a Cauchy-robust PnP of all of them (``initial_P``: one frame's covariance),
+        then updated with each frame in turn, the camera still (zero-twist
         prediction), gate and all: where this filter settles when it sees that view."""
         z, Q, X, mask = _stacked(meas, X_o)
         F = meas.z.shape[0]
         T1, info = pnp.solve(z, Q, X, K, mask=mask, robust="cauchy")
-        fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
-        P0 = jnp.where(info.ok, F * info.cov + jnp.diag(floor), fallback_P)
+        P0 = initial_P(info, F)
         zero6 = jnp.zeros((6,), X_o.dtype)
 
         def look(f, m):

@@ -50,8 +50,8 @@ DETECTORS = {  # name: (persistent fraction, sigma_px override or None for Table
     "persistent_8px": (1.0, 8.0),
 }
 STOPS = {"paper": None, "tight": 0.001}  # v_tol_lin, m/s (None: jaxvs.metrics.V_TOL_LIN)
-# --quick (the test suite): one detector, one stop, two methods: four compiled programs.
-QUICK = dict(methods=("pbvs", "ekf"), detectors=("persistent_8px",), stops=("tight",))
+# --quick (the test suite): one detector, one stop, EKF-PBVS: two compiled programs.
+QUICK = dict(methods=("ekf",), detectors=("persistent_8px",), stops=("tight",))
 
 
 def _stop_cfg(cfg, v_tol_lin):

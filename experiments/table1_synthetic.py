@@ -12,6 +12,11 @@ table: every object's trials are made, the others are not run) and writes
 ``table1_network_gear_zigzag.json`` with the per-trial scores; ``--merge SHARD...`` checks that
 the shards are of one table and together ran every object once, and writes
 ``table1_network.json`` as one run would.
+
+``--desired taught`` runs the same table with teach-by-showing (``jaxvs.servo.EpisodeConfig``:
+each controller servos to its own estimate of the desired pose from 10 images taken there)
+instead of the paper's given ``T_cdo``; its files are named ``..._taught`` and shards of the
+two protocols do not merge.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import jax
 import numpy as np
 
 from experiments import _common as c
-from jaxvs import evaluation
+from jaxvs import evaluation, servo
 
 NAME = "table1_synthetic"
 METHODS = ("ibvs", "pbvs", "ekf")
@@ -81,9 +86,11 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
     plt.close(fig)
 
 
-SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc")
-"""The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads)."""
+SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc", "teach_ok")
+"""The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads);
+shards written before ``teach_ok`` existed lack it."""
 _SAME = (
+    "desired",
     "experiment",
     "objects",
     "conditions",
@@ -106,14 +113,16 @@ def _shard_scores(scores, batch, run_objects, objects) -> dict:
     objects and conditions, and per method the ``SCORE_KEYS`` arrays at those indices."""
     obj_id = np.asarray(batch.object_id)
     idx = np.nonzero(np.isin(obj_id, [objects.index(o) for o in run_objects]))[0]
+    first = next(iter(scores.values()))
+    keys = [k for k in SCORE_KEYS if k in first]
     return {
         "trial_index": idx.tolist(),
         "object_id": obj_id[idx].tolist(),
         "adverse": np.asarray(batch.adverse)[idx].tolist(),
         "scores": {
-            m: {k: np.asarray(sc[k])[idx].tolist() for k in SCORE_KEYS} for m, sc in scores.items()
+            m: {k: np.asarray(sc[k])[idx].tolist() for k in keys} for m, sc in scores.items()
         },
-        "dtypes": {k: str(np.asarray(next(iter(scores.values()))[k]).dtype) for k in SCORE_KEYS},
+        "dtypes": {k: str(np.asarray(first[k]).dtype) for k in keys},
     }
 
 
@@ -148,7 +157,8 @@ def merge(paths) -> dict:
     adverse = np.tile(np.repeat([cond == "adverse" for cond in conditions], trials), len(objects))
     methods = list(first["per_trial"]["scores"])
     dtypes = first["per_trial"]["dtypes"]  # the run's own: the summary is then the run's
-    per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in SCORE_KEYS} for m in methods}
+    keys = list(dtypes)
+    per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in keys} for m in methods}
     for path, sh in zip(paths, shards, strict=True):
         pt = sh["per_trial"]
         idx = np.asarray(pt["trial_index"], int)
@@ -164,8 +174,10 @@ def merge(paths) -> dict:
             )
         if sorted(pt["scores"]) != sorted(methods):
             raise ValueError(f"{path}: methods {sorted(pt['scores'])} != {sorted(methods)}")
+        if list(pt["dtypes"]) != keys:
+            raise ValueError(f"{path}: scores {list(pt['dtypes'])} != {keys}")
         for m in methods:
-            for k in SCORE_KEYS:
+            for k in keys:
                 per_trial[m][k][idx] = pt["scores"][m][k]
     n_run = {cond: len(objects) * trials for cond in conditions}
     summary = {k: first[k] for k in _SAME if k in first}
@@ -208,11 +220,17 @@ def main(argv=None) -> int:
         "--merge", nargs="+", default=None, metavar="SHARD",
         help="write table1_network.json from shards (no episodes run)",
     )  # fmt: skip
+    p.add_argument(
+        "--desired", choices=servo.DESIRED, default="given",
+        help="the trial's desired pose (given, the paper's) or teach-by-showing (taught)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.merge:
         if args.run_objects or args.detector != "synthetic" or args.quick:
             p.error("--merge takes shard files only (no --run-objects, --detector, --quick)")
-        _write(merge(args.merge), args.out, "table1_network.json", "jaxvs (network)")
+        summary = merge(args.merge)
+        name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
+        _write(summary, args.out, f"{name}.json", "jaxvs (network)")
         return 0
     sizes, timer = c.start(args)
     run = None if args.run_objects is None else list(args.run_objects)
@@ -224,6 +242,7 @@ def main(argv=None) -> int:
         sizes.trials = args.trials
     if args.steps is not None:
         sizes.cfg = dataclasses.replace(sizes.cfg, steps=args.steps)
+    sizes.cfg = dataclasses.replace(sizes.cfg, desired=args.desired)
     kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights
@@ -248,6 +267,7 @@ def main(argv=None) -> int:
         closed_loop.close_pools()
     summary.update(
         experiment=NAME,
+        desired=args.desired,
         detector=detector,
         world="free",
         methods={m: evaluation.METHODS[m][1] for m in METHODS},  # the options each ran with
@@ -258,12 +278,15 @@ def main(argv=None) -> int:
         note="SR with its Wilson 95 % interval; TE (m), RE (rad), LR mean and std over the "
         "successful trials only. The paper's numbers are real-robot runs with PVNet keypoints.",
     )
-    name = "table1.json" if args.detector == "synthetic" else "table1_network.json"
+    taught = "_taught" if args.desired == "taught" else ""
+    name = (
+        f"table1{taught}.json" if args.detector == "synthetic" else f"table1_network{taught}.json"
+    )
     if run is not None:
         summary["run_objects"] = run  # also when it is every part (evaluate omits it then)
         summary["weights_sha256"] = {o: _sha256(weights.WEIGHTS_DIR / f"{o}.npz") for o in run}
         summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects))
-        name = f"table1_network_{'_'.join(run)}.json"
+        name = f"table1_network{taught}_{'_'.join(run)}.json"
     _write(summary, args.out, name, f"jaxvs ({args.detector})")
     return 0
 

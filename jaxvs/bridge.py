@@ -9,7 +9,10 @@ the full protocol and an example session):
 - ``configure``: intrinsics, image size, desired pose ``T_cdo``, gain, noise, entropy limits,
   velocity and acceleration limits, staleness and loss rules (object and method recompile);
 - ``reset``: forget the pose (optionally start from a guess ``T_co``);
-- ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net``.
+- ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net``;
+- ``teach``: teach-by-showing, one frame per request taken with the robot held at the desired
+  pose; after ``teach_frames`` of them the controller's own estimate of that pose
+  (:attr:`jaxvs.servo.Controller.teach`) becomes ``T_cdo``.
 
 A robot moves on what this server says, so every frame reply is one of ``ok`` (a velocity from
 data, after the limits), ``stale`` (out of order, after a gap, too old: zero velocity), ``lost``
@@ -70,7 +73,8 @@ log = logging.getLogger("jaxvs.bridge")
 PROTOCOL_VERSION = 1
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
 STATUSES = ("ok", "stale", "lost", "error")
-REQUEST_TYPES = ("ping", "configure", "reset", "frame")
+REQUEST_TYPES = ("ping", "configure", "reset", "frame", "teach")
+TEACH_STATUSES = ("collecting", "ok", "lost", "error")
 METHODS = ("ekf", "pbvs", "ibvs")
 MAX_PARTS = 4  # header + at most one image payload, with room for a routing envelope
 _DTYPE = np.float32  # the servo runs in float32 (the filter is SPD-stable there; see test_ekf)
@@ -139,6 +143,7 @@ class ServoConfig:
       max_gap: frames that may be missing between two frames before the later one is stale.
       v_max: per-axis velocity limits ``(vx, vy, vz, wx, wy, wz)``, m/s and rad/s.
       a_max: per-axis acceleration limits, m/s^2 and rad/s^2.
+      teach_frames: frames a teach-by-showing collects before it sets ``T_cdo``.
     """
 
     object: str = "gear"
@@ -165,6 +170,7 @@ class ServoConfig:
     max_gap: int = 0
     v_max: tuple = (0.1, 0.1, 0.1, 0.5, 0.5, 0.5)
     a_max: tuple = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0)
+    teach_frames: int = 10
 
     def to_json(self) -> dict:
         """The configuration as ``configure`` fields (``mesh``, server side, is not one)."""
@@ -360,6 +366,7 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "max_gap": lambda x, f: _integer(x, f, lo=0, hi=1000000),
     "v_max": _vector6_positive,
     "a_max": _vector6_positive,
+    "teach_frames": lambda x, f: _integer(x, f, lo=1, hi=300),
 }
 
 
@@ -438,19 +445,44 @@ def parse_frame(
     seq = _integer(h["seq"], "seq", lo=0, hi=2**53)
     stamp = _number(h["stamp"], "stamp", lo=0)
     dt = _optional(h.get("dt"), _number, "dt", lo=0, hi=1.0, lo_open=True)
+    return _Frame(seq, stamp, dt, *_frame_data(h, payloads, cfg, n, fast))
+
+
+def _frame_data(h: dict, payloads: Sequence[bytes], cfg: ServoConfig, n: int, fast=False):
+    """``(z, Q, mask, image)`` of a frame or teach header: keypoints (+ covariances) with no
+    payload, or an image with its payload (the others None)."""
     has_kp, has_img = "keypoints" in h, "image" in h
     if has_kp == has_img:
         raise ProtocolError("keypoints", "a frame carries either keypoints or an image, not both")
     if has_img:
         if "covariances" in h:
             raise ProtocolError("covariances", "not allowed with an image (the network gives them)")
-        image = _parse_image(h["image"], payloads, cfg)
-        return _Frame(seq, stamp, dt, None, None, None, image)
+        return None, None, None, _parse_image(h["image"], payloads, cfg)
     if payloads:
         raise ProtocolError("payload", f"a keypoint frame takes no payload, got {len(payloads)}")
     z, mask = _parse_keypoints(h["keypoints"], n, cfg, fast)
     Q = _parse_covariances(h.get("covariances"), mask, n, cfg, fast)
-    return _Frame(seq, stamp, dt, z, Q, mask, None)
+    return z, Q, mask, None
+
+
+@dataclasses.dataclass(frozen=True)
+class _TeachFrame:
+    z: np.ndarray | None  # (N, 2)
+    Q: np.ndarray | None  # (N, 2, 2)
+    mask: np.ndarray | None  # (N,)
+    image: np.ndarray | None  # (H, W, 3) uint8
+    restart: bool
+
+
+def parse_teach(h: dict, payloads: Sequence[bytes], cfg: ServoConfig, n: int) -> _TeachFrame:
+    """Validate a teach header: a frame's ``keypoints`` (+ ``covariances``) or ``image``, no
+    ``seq``/``stamp`` (the robot is held still), and ``restart`` (optional boolean: drop the
+    frames collected so far first)."""
+    _check_fields(h, "teach", (), ("keypoints", "covariances", "image", "restart"))
+    restart = h.get("restart", False)
+    if not isinstance(restart, bool):
+        raise ProtocolError("restart", f"must be true or false, got {_kind(restart)}")
+    return _TeachFrame(*_frame_data(h, payloads, cfg, n), restart)
 
 
 def _parse_keypoints(x, n: int, cfg: ServoConfig, fast: bool = False):
@@ -632,13 +664,13 @@ class _Compiled:
         import jax
         import jax.numpy as jnp
 
-        from jaxvs import ekf, pnp, servo
+        from jaxvs import camera, ekf, pnp, servo
 
         self.object, self.method = object_name, method
         X_o = jnp.asarray(_model_keypoints(object_name, mesh))
         self.X_o = X_o
         self.n = int(X_o.shape[0])
-        self.traces = {"init": 0, "step": 0}
+        self.traces = {"init": 0, "step": 0, "teach": 0}
         P_guess = jnp.diag(jnp.square(jnp.asarray(_GUESS_SIGMA, jnp.float32)))
 
         def controller(p, dt):
@@ -698,7 +730,23 @@ class _Compiled:
             )
             return cs, out
 
+        def teach(z, Q, mask, p, dt):
+            """The taught ``T_cdo`` from F frames (F, N, 2) and its reprojection error: the
+            median over the frames' keypoints (a few outliers do not refuse a good pose)."""
+            self.traces["teach"] += 1
+            from jaxvs.detector import Measurement
+
+            meas = Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask, -1))
+            T, ok = controller(p, dt).teach(meas)
+            p_c = X_o @ T[:3, :3].T + T[:3, 3]
+            r = jnp.linalg.norm(camera.project(p["K"], p_c)[None] - z, axis=-1)  # (F, N)
+            med = jnp.nanmedian(jnp.where(mask, r, jnp.nan))
+            ok = ok & jnp.all(p_c[:, 2] > 0) & jnp.isfinite(med)
+            n_fit = jnp.sum(mask)
+            return jnp.concatenate([T.reshape(-1), jnp.stack([ok, med, n_fit]).astype(T.dtype)])
+
         self._init = jax.jit(init, compiler_options=xla_options.compiler_options())
+        self._teach = jax.jit(teach, compiler_options=xla_options.compiler_options())
         self._device_put = jax.device_put
         self._step = jax.jit(step, compiler_options=xla_options.compiler_options())
         self._zero6 = jnp.zeros((6,), jnp.float32)
@@ -752,19 +800,47 @@ class _Compiled:
             np.asarray(v_last, _DTYPE),
         )
 
-    def warm_up(self, cfg: ServoConfig, params: dict) -> None:
-        """Compile both programs now (configure time), on the desired pose's projections."""
+    def teach(self, z, Q, mask, params, dt) -> dict:
+        """The taught pose from F frames: ``z`` (F, N, 2), ``Q`` (F, N, 2, 2), ``mask`` (F, N)."""
+        o = np.asarray(
+            self._teach(
+                np.asarray(z, _DTYPE),
+                np.asarray(Q, _DTYPE),
+                np.asarray(mask, bool),
+                params,
+                np.asarray(dt, _DTYPE),
+            )
+        )
+        return dict(T_cdo=o[:16].reshape(4, 4), ok=bool(o[16]), median_px=float(o[17]),
+                    n_keypoints=int(o[18]))  # fmt: skip
+
+    def _desired_view(self, cfg: ServoConfig):
         from jaxvs import camera
 
         T = np.asarray(cfg.T_cdo, np.float64)
         X = np.asarray(self.X_o, np.float64)
         p_c = X @ T[:3, :3].T + T[:3, 3]
         z = np.asarray(camera.project(np.asarray(cfg.K), p_c))
-        Q = np.broadcast_to(np.eye(2), (self.n, 2, 2))
-        mask = np.ones((self.n,), bool)
+        return z, np.broadcast_to(np.eye(2), (self.n, 2, 2)), np.ones((self.n,), bool)
+
+    def warm_up(self, cfg: ServoConfig, params: dict) -> None:
+        """Compile both programs now (configure time), on the desired pose's projections."""
+        z, Q, mask = self._desired_view(cfg)
         cs, *_ = self.init(cfg.T_cdo, z, Q, mask, params, cfg.dt)
         _, out = self.step(cs, z, Q, mask, params, cfg.dt, np.zeros(6))
         self.unpack(out)
+
+    def warm_up_teach(self, cfg: ServoConfig, params: dict) -> None:
+        """Compile the teach program for ``cfg.teach_frames`` frames (a no-op once compiled)."""
+        F = cfg.teach_frames
+        z, Q, mask = self._desired_view(cfg)
+        self.teach(
+            np.broadcast_to(z, (F,) + z.shape),
+            np.broadcast_to(Q, (F,) + Q.shape),
+            np.broadcast_to(mask, (F,) + mask.shape),
+            params,
+            cfg.dt,
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -854,7 +930,9 @@ class _Servo:
             _COMPILED[key] = c
         self.compiled[key] = _COMPILED[key]
         params = self.compiled[key].put(_params(cfg))
+        self.compiled[key].warm_up_teach(cfg, params)
         self.cfg, self.params, self.c = cfg, params, self.compiled[key]
+        self.teach_frames: list[tuple] = []  # (z, Q, mask) of a teach in progress
         self.reset(None)
 
     def reset(self, guess) -> None:
@@ -948,6 +1026,45 @@ class _Servo:
             pose=out["pose"],
             n_used=out["n_used"],
         )
+
+    # -- teach-by-showing ------------------------------------------------------------------
+    def teach(self, f: _TeachFrame) -> dict:
+        """Collect one frame taken at the desired pose; after ``teach_frames`` of them, set
+        ``T_cdo`` to the controller's estimate (the servo resets) or, when none is found,
+        keep it and say why. The robot is told zero velocity throughout."""
+        cfg = self.cfg
+        self.robot_told_to_stop()
+        z, Q, mask = (f.z, f.Q, f.mask) if f.image is None else self._detect(f.image)
+        if f.restart:
+            self.teach_frames = []
+        self.teach_frames.append((z, Q, mask))
+        F = cfg.teach_frames
+        counts = dict(frames=len(self.teach_frames), needed=F, n_keypoints=int(np.sum(mask)))
+        if len(self.teach_frames) < F:
+            return _reply("teach", "collecting", **counts)
+        zs, Qs, masks = (np.stack(a) for a in zip(*self.teach_frames, strict=True))
+        self.teach_frames = []
+        out = self.c.teach(zs, Qs, masks, self.params, cfg.dt)
+        counts["n_keypoints"] = out["n_keypoints"]
+        med = out["median_px"]
+        if not out["ok"] or med > cfg.max_reinit_rmse_px:
+            why = (
+                "no pose in front of the camera"
+                if not out["ok"]
+                else f"median reprojection error {med:.1f} px > max_reinit_rmse_px "
+                f"{cfg.max_reinit_rmse_px}"
+            )
+            return _reply(
+                "teach",
+                "lost",
+                error=f"teach-by-showing failed ({why}, from {F} frames); T_cdo unchanged",
+                median_px=None if not math.isfinite(med) else med,
+                **counts,
+            )
+        T = out["T_cdo"].astype(np.float64)
+        T[3] = (0.0, 0.0, 0.0, 1.0)
+        self.apply_config(dataclasses.replace(cfg, T_cdo=tuple(map(tuple, T.tolist()))))
+        return _reply("teach", "ok", T_cdo=T.tolist(), median_px=med, **counts)
 
     def _advance(self, f: _Frame) -> None:
         self.last_seq, self.last_stamp = f.seq, f.stamp
@@ -1097,6 +1214,7 @@ class Server:
             config=s.cfg.to_json(),
             keypoints=np.asarray(s.c.X_o, np.float64).tolist(),
             tracking=s.cs is not None,
+            teaching=len(s.teach_frames),
             image_frames=callable(s.image_detector),
             compiled=[
                 {"object": o, "method": m, "gate": g, "init_robust": r, **c.traces}
@@ -1124,6 +1242,14 @@ class Server:
             raise ProtocolError("T_co", "the object must be in front of the camera (t_z > 0)")
         self.servo.reset(guess)
         return _reply("reset", "ok")
+
+    def _on_teach(self, h, payloads):
+        f = parse_teach(h, payloads, self.servo.cfg, self.servo.c.n)
+        if f.image is not None and not callable(self.servo.image_detector):
+            raise ProtocolError(
+                "image", f"image frames are unavailable: {self.servo.image_detector}"
+            )
+        return self.servo.teach(f)
 
     def _on_frame(self, h, payloads, fast=False):
         f = parse_frame(h, payloads, self.servo.cfg, self.servo.c.n, fast)
@@ -1358,16 +1484,23 @@ class Client:
         """One keypoint frame: ``keypoints`` (N, 2) px, ``covariances`` (N, 2, 2) px^2 or None,
         ``mask`` (N,) False for undetected keypoints; ``seq`` defaults to the next number and
         ``stamp`` to now (``time.time()``)."""
-        kp = np.asarray(keypoints, np.float64)
-        present = np.ones(len(kp), bool) if mask is None else np.asarray(mask, bool)
         h = self._frame_header(seq, stamp, dt)
-        h["keypoints"] = [p.tolist() if m else None for p, m in zip(kp, present, strict=True)]
-        if covariances is not None:
-            cov = np.asarray(covariances, np.float64)
-            h["covariances"] = [
-                c.tolist() if m else None for c, m in zip(cov, present, strict=True)
-            ]
-        return self.request(h)
+        return self.request({**h, **_keypoint_fields(keypoints, covariances, mask)})
+
+    def teach(self, keypoints, covariances=None, *, mask=None, restart=False) -> Reply:
+        """One teach-by-showing frame (the robot held at the desired pose): ``keypoints``
+        (N, 2) px, ``covariances`` (N, 2, 2) px^2 or None, ``mask`` (N,). ``status`` is
+        ``collecting`` until the ``teach_frames``-th, then ``ok`` (``raw["T_cdo"]``, now the
+        servo's desired pose) or ``lost``; ``restart`` drops the frames collected so far."""
+        h = {"type": "teach", "restart": bool(restart)}
+        return self.request({**h, **_keypoint_fields(keypoints, covariances, mask)})
+
+    def teach_image(self, image, *, restart=False) -> Reply:
+        """One teach-by-showing image frame (H, W, 3) uint8 (see :meth:`teach`)."""
+        img = np.ascontiguousarray(image)
+        h = {"type": "teach", "restart": bool(restart)}
+        h["image"] = {"shape": list(img.shape), "dtype": str(img.dtype)}
+        return self.request(h, img.tobytes())
 
     def frame_image(self, image, *, seq=None, stamp=None, dt=None) -> Reply:
         """One image frame (H, W, 3) uint8; the server runs keypoint_net on it."""
@@ -1392,6 +1525,17 @@ class Client:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _keypoint_fields(keypoints, covariances, mask) -> dict:
+    """``keypoints`` (and ``covariances``) header fields, ``null`` where ``mask`` is False."""
+    kp = np.asarray(keypoints, np.float64)
+    present = np.ones(len(kp), bool) if mask is None else np.asarray(mask, bool)
+    h = {"keypoints": [p.tolist() if m else None for p, m in zip(kp, present, strict=True)]}
+    if covariances is not None:
+        cov = np.asarray(covariances, np.float64)
+        h["covariances"] = [c.tolist() if m else None for c, m in zip(cov, present, strict=True)]
+    return h
 
 
 def _jsonable(d: dict) -> dict:

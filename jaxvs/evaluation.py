@@ -401,7 +401,9 @@ def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ra
       ran: (B,) bool, the trials that were run (default: all).
 
     Returns ``{condition: {method: entry}}``, each entry :func:`jaxvs.metrics.summarize`'s dict
-    plus ``converged``, ``pearson_unc_mean`` and ``per_object`` (the same per object name).
+    plus ``converged``, ``pearson_unc_mean``, ``teach_failed`` (trials whose teach-by-showing
+    found no pose, aborted; absent for scores without ``teach_ok``) and ``per_object`` (the
+    same per object name).
     """
     object_id, adverse = np.asarray(object_id), np.asarray(adverse).astype(bool)
     ran = np.ones(object_id.shape, bool) if ran is None else np.asarray(ran, bool)
@@ -447,6 +449,8 @@ def _summarize(sc, sel):
     s["converged"] = float(np.mean(sc["converged"][sel])) if sel.any() else None
     r = sc["pearson_unc"][sel]
     s["pearson_unc_mean"] = float(np.mean(r)) if sel.any() else None
+    if "teach_ok" in sc:  # shards written before the flag existed have none
+        s["teach_failed"] = int(np.sum(~sc["teach_ok"][sel].astype(bool)))
     return s
 
 
@@ -484,6 +488,12 @@ def format_table(summary) -> str:
                 for o in s["per_object"].values()
             ]
             lines.append(f"    {m:<12} " + " ".join(f"{c:>6}" for c in cells))
+        failed = {m: s["teach_failed"] for m, s in res.items() if s.get("teach_failed")}
+        if failed:
+            lines.append(
+                "  teach-by-showing found no pose (episode aborted, counted as failure): "
+                + ", ".join(f"{m} {n} trial{'s' * (n != 1)}" for m, n in failed.items())
+            )
     return "\n".join(lines)
 
 

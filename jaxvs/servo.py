@@ -60,15 +60,16 @@ class Controller(NamedTuple):
     """A servo strategy: ``init(T_cdo, measurement) -> state`` and
     ``step(state, measurement) -> (state, v_c, extras)``.
 
-    ``teach`` (optional): ``teach(measurements) -> T_cdo`` (4, 4), the desired pose as this
-    strategy's own perception sees it in ``F`` images taken at the desired pose (a
-    :class:`jaxvs.detector.Measurement` with a leading frame axis: ``z`` (F, N, 2));
+    ``teach`` (optional): ``teach(measurements) -> (T_cdo, ok)``, the desired pose (4, 4) as
+    this strategy's own perception sees it in ``F`` images taken at the desired pose (a
+    :class:`jaxvs.detector.Measurement` with a leading frame axis: ``z`` (F, N, 2)) and
+    whether that estimate exists (``ok`` () bool: False when no frame gave a pose);
     teach-by-showing, used by :func:`episode` with ``EpisodeConfig(desired="taught")``.
     """
 
     init: Callable[[jax.Array, Measurement], Any]
     step: Callable[[Any, Measurement], tuple[Any, jax.Array, Extras]]
-    teach: Callable[[Measurement], jax.Array] | None = None
+    teach: Callable[[Measurement], tuple[jax.Array, jax.Array]] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -219,11 +220,12 @@ def ekf_controller(
         )
         return new, v, extras
 
-    def teach(meas: Measurement) -> jax.Array:
+    def teach(meas: Measurement):
         """The filter's own estimate at the desired pose from ``F`` frames (F, N, 2): started
         at a Cauchy-robust PnP of all of them (``initial_P``: one frame's covariance),
         then updated with each frame in turn, the camera still (zero-twist
-        prediction), gate and all: where this filter settles when it sees that view."""
+        prediction), gate and all: where this filter settles when it sees that view.
+        ``ok``: that PnP succeeded and the pose is finite."""
         z, Q, X, mask = _stacked(meas, X_o)
         F = meas.z.shape[0]
         T1, info = pnp.solve(z, Q, X, K, mask=mask, robust="cauchy")
@@ -239,7 +241,8 @@ def ekf_controller(
             return post, None
 
         f, _ = jax.lax.scan(look, ekf.init(T1, P0), meas)
-        return ekf.pose(f)
+        T = ekf.pose(f)
+        return T, info.ok & jnp.all(jnp.isfinite(T))
 
     return Controller(init=init, step=step, teach=teach)
 
@@ -294,9 +297,12 @@ def _stacked(meas: Measurement, X_o):
     )
 
 
-def pnp_teacher(X_o, K, robust: pnp.Robust = "none") -> Callable[[Measurement], jax.Array]:
-    """``teach(measurements) -> T_cdo`` (4, 4) of a per-frame PnP controller (PBVS, IBVS) from
-    ``F`` frames seen from the desired pose, ``z`` (F, N, 2) (:attr:`Controller.teach`).
+def pnp_teacher(
+    X_o, K, robust: pnp.Robust = "none"
+) -> Callable[[Measurement], tuple[jax.Array, jax.Array]]:
+    """``teach(measurements) -> (T_cdo, ok)`` of a per-frame PnP controller (PBVS, IBVS): the
+    desired pose (4, 4) from ``F`` frames seen from it, ``z`` (F, N, 2), and ``ok`` () bool,
+    False when no frame gave a pose (:attr:`Controller.teach`).
 
     Each frame's pose is the controller's own estimator, a PnP with its kernel ``robust``,
     started from a Cauchy-robust PnP of all frames' keypoints together; the taught pose is the
@@ -317,7 +323,7 @@ def pnp_teacher(X_o, K, robust: pnp.Robust = "none") -> Callable[[Measurement], 
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
 
-    def teach(meas: Measurement) -> jax.Array:
+    def teach(meas: Measurement):
         z, Q, X, mask = _stacked(meas, X_o)
         T1, _ = pnp.solve(z, Q, X, K, mask=mask, robust="cauchy")
 
@@ -329,7 +335,8 @@ def pnp_teacher(X_o, K, robust: pnp.Robust = "none") -> Callable[[Measurement], 
         xi, ok = jax.vmap(frame)(meas)
         med = jnp.nanmedian(jnp.where(ok[:, None], xi, jnp.nan), axis=0)
         med = jnp.where(jnp.any(ok), med, 0.0)
-        return se3.exp(med) @ T1
+        T = se3.exp(med) @ T1
+        return T, jnp.any(ok) & jnp.all(jnp.isfinite(T))
 
     return teach
 
@@ -464,7 +471,8 @@ class EpisodeConfig:
         ``T_cdo``. ``"taught"``: teach-by-showing; the detector first takes ``teach_frames``
         images at the desired pose, and the controller servos to what its own perception makes
         of them (:attr:`Controller.teach`). Success is judged against the trial's ``T_cdo``
-        either way.
+        either way. A failed teach (no frame gave a pose) aborts the episode: the robot
+        does not move, ``Episode.teach_ok`` is False and the trial is not converged.
       teach_frames: images at the desired pose for ``desired="taught"`` (a robot held still
         there for a third of a second at 30 Hz by default).
     """
@@ -492,7 +500,9 @@ class Episode:
     (T,), ``est_te`` (T,) m and ``est_re`` (T,) rad errors of the controller's pose estimate,
     ``n_used`` (T,), ``ok`` (T,), ``active`` (T,) False once converged (frozen). Final:
     ``T_co_final`` (4, 4), ``v_final`` (6,) the twist averaged over the last window, ``converged`` and
-    ``steps_run`` (frames before convergence or the cap)."""
+    ``steps_run`` (frames before convergence or the cap). ``T_cdo`` (4, 4): the desired pose the
+    controller servoed to (the trial's, or the taught one); ``teach_ok`` () bool: False when
+    teach-by-showing found no pose, and the episode was aborted (always True for ``"given"``)."""
 
     T_co: jax.Array
     v: jax.Array
@@ -508,6 +518,8 @@ class Episode:
     v_final: jax.Array
     converged: jax.Array
     steps_run: jax.Array
+    T_cdo: jax.Array
+    teach_ok: jax.Array
 
 
 def _tree_where(c, a, b):
@@ -536,7 +548,7 @@ def episode(
     det = detect if isinstance(detect, Detector) else stateless(detect)
     k0, k_run, k_det = jax.random.split(key, 3)
     w0 = world.reset(trial)
-    T_cdo = trial.T_cdo
+    T_cdo, teach_ok = trial.T_cdo, jnp.array(True)
     if cfg.desired == "taught":
         if controller.teach is None:
             raise ValueError('EpisodeConfig(desired="taught") needs a controller with teach')
@@ -547,7 +559,9 @@ def episode(
 
         k_teach = jax.random.split(jax.random.fold_in(k0, 1), cfg.teach_frames)
         _, meas_d = jax.lax.scan(look, det.init(k_det, trial), k_teach)
-        T_cdo = controller.teach(meas_d).astype(trial.T_cdo.dtype)
+        T_taught, teach_ok = controller.teach(meas_d)
+        teach_ok = jnp.asarray(teach_ok, bool)
+        T_cdo = jnp.where(teach_ok, T_taught.astype(trial.T_cdo.dtype), trial.T_cdo)
     ds0, meas0 = det.measure(det.init(k_det, trial), k0, world.T_co(w0))
     cs0 = controller.init(T_cdo, meas0)
     dtype = trial.T_co.dtype
@@ -594,14 +608,17 @@ def episode(
         return carry_n, rec
 
     buf0 = jnp.zeros((cfg.window, 6), dtype)
-    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), jnp.array(False), buf0)
+    # A failed teach starts the episode stopped: nothing moves, nothing is run.
+    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), ~teach_ok, buf0)
     (w, _, _, _, done, buf), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
     return Episode(
         **rec,
         T_co_final=world.T_co(w),
         v_final=buf.mean(0),
-        converged=done,
+        converged=done & teach_ok,
         steps_run=jnp.sum(rec["active"]),
+        T_cdo=T_cdo,
+        teach_ok=teach_ok,
     )
 
 
@@ -624,7 +641,7 @@ def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConf
 
     ``success`` (stopped and ADD < ``add_frac`` x diameter), ``te`` (m) and ``re`` (rad) of the
     final ``T_cdc``, ``lr`` (camera-centre path over the straight line from start to desired),
-    ``add`` (m), ``path`` (m), ``converged``, ``steps``.
+    ``add`` (m), ``path`` (m), ``converged``, ``steps``, ``teach_ok``.
     """
     positions = metrics.camera_centre(ep.T_co)
     p_final = metrics.camera_centre(ep.T_co_final)
@@ -652,4 +669,5 @@ def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConf
         path=path,
         converged=ep.converged,
         steps=ep.steps_run,
+        teach_ok=ep.teach_ok,
     )

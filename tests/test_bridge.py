@@ -211,6 +211,20 @@ def test_image_frame_runs_the_detector_on_the_payload(image_server):
     assert np.abs(r["velocity"]).max() > 0
 
 
+def test_teach_from_images_sets_the_pose_the_detector_sees(image_server):
+    server, det = image_server
+    img = np.zeros((480, 640, 3), np.uint8)
+    h = {"type": "teach", "image": {"shape": [480, 640, 3], "dtype": "uint8"}}
+    replies = [handle(server, h, img.tobytes()) for _ in range(CFG.teach_frames)]
+    assert [r["status"] for r in replies[:-1]] == ["collecting"] * (CFG.teach_frames - 1)
+    assert replies[-1]["status"] == "ok", replies[-1]
+    T_seen = np.array(CFG.T_cdo)
+    T_seen[2, 3] += 0.1  # FakeDetector's keypoints are the desired pose's, 10 cm further
+    np.testing.assert_allclose(replies[-1]["T_cdo"], T_seen, atol=1e-4)
+    assert np.allclose(server.servo.cfg.T_cdo, replies[-1]["T_cdo"])
+    assert handle(server, {"type": "configure", "T_cdo": CFG.T_cdo})["status"] == "ok"
+
+
 def test_image_frame_with_a_short_payload_is_an_error(image_server):
     server, _ = image_server
     h = {

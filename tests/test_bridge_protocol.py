@@ -213,7 +213,7 @@ def test_frames_do_not_recompile_the_controller(episode, client):
     compiled = client.ping().raw["compiled"]
     assert compiled == [
         {"object": "gear", "method": "ekf", "gate": 0.99, "init_robust": "cauchy", "init": 1,
-         "step": 1}
+         "step": 1, "teach": 1}
     ]  # fmt: skip
 
 
@@ -226,6 +226,7 @@ def test_configure_with_the_same_object_does_not_recompile(fresh):
         "init_robust": "cauchy",
         "init": 1,
         "step": 1,
+        "teach": 1,
     }
 
 
@@ -381,6 +382,77 @@ def test_reset_with_a_guess_starts_from_it(fresh):
     r = fresh.frame(cam.keypoints(), mask=mask, dt=DT)
     assert r.ok
     assert np.allclose(r.pose[:3, 3], cam.T_co[:3, 3], atol=0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# Teach-by-showing
+
+
+def _shown_pose(client):
+    """A desired pose other than the configured one: 4 cm to the side, tilted by 0.2 rad."""
+    T = np.asarray(client.config["T_cdo"]).copy()
+    T[:3, :3] = Rotation.from_rotvec([0.0, 0.2, 0.0]).as_matrix() @ T[:3, :3]
+    T[:3, 3] += [0.04, 0.0, 0.02]
+    return T
+
+
+def test_teach_collects_teach_frames_then_servo_goes_to_the_taught_pose(fresh):
+    assert fresh.configure(teach_frames=5).ok
+    shown = Camera(fresh, T_co=_shown_pose(fresh), noise_px=0.5, seed=1)
+    replies = [fresh.teach(shown.keypoints(), shown.covariances()) for _ in range(5)]
+    assert [r.status for r in replies] == ["collecting"] * 4 + ["ok"], [r.raw for r in replies]
+    assert [r.raw["frames"] for r in replies] == [1, 2, 3, 4, 5]
+    for r in replies:
+        assert_zero(r)
+    T_taught = np.asarray(replies[-1].raw["T_cdo"])
+    assert np.linalg.norm(T_taught[:3, 3] - shown.T_co[:3, 3]) < 0.003
+    assert np.allclose(fresh.ping().raw["config"]["T_cdo"], T_taught)
+    # Servo from the default start: the camera ends where it was shown the part.
+    cam = Camera(fresh)
+    cam.T_cdo = shown.T_co
+    run_episode(fresh, cam)
+    te, re = cam.errors()
+    assert te < 0.003 and re < math.radians(1.0), (te, math.degrees(re))
+
+
+def test_teach_without_a_pose_is_lost_and_keeps_the_desired_pose(fresh):
+    assert fresh.configure(teach_frames=3).ok
+    before = fresh.ping().raw["config"]["T_cdo"]
+    nothing = np.zeros((len(fresh.model), 2))
+    mask = np.zeros(len(fresh.model), bool)
+    replies = [fresh.teach(nothing, mask=mask) for _ in range(3)]
+    assert [r.status for r in replies] == ["collecting", "collecting", "lost"]
+    assert "teach-by-showing failed" in replies[-1].error
+    assert_zero(replies[-1])
+    assert fresh.ping().raw["config"]["T_cdo"] == before
+
+
+def test_teach_restart_drops_the_frames_collected_so_far(fresh):
+    assert fresh.configure(teach_frames=3).ok
+    shown = Camera(fresh, T_co=_shown_pose(fresh))
+    assert fresh.teach(shown.keypoints()).raw["frames"] == 1
+    assert fresh.ping().raw["teaching"] == 1
+    r = fresh.teach(shown.keypoints(), restart=True)
+    assert r.status == "collecting" and r.raw["frames"] == 1
+
+
+def test_configure_abandons_a_teach_in_progress(fresh):
+    assert fresh.configure(teach_frames=3).ok
+    shown = Camera(fresh, T_co=_shown_pose(fresh))
+    fresh.teach(shown.keypoints())
+    assert fresh.configure(gain=0.9).ok
+    assert fresh.ping().raw["teaching"] == 0
+
+
+def test_malformed_teach_is_an_error_naming_the_field(fresh):
+    r = fresh.request({"type": "teach", "keypoints": [[1.0, 2.0]], "restart": False})
+    assert r.status == "error" and r.error.startswith("keypoints")
+    r = fresh.request({"type": "teach", "keypoints": [[1.0, 2.0]] * 9, "restart": 1})
+    assert r.status == "error" and r.error.startswith("restart")
+    r = fresh.request({"type": "teach", "seq": 0, "keypoints": [[1.0, 2.0]] * 9})
+    assert r.status == "error" and r.error.startswith("seq")
+    assert fresh.configure(teach_frames=0).error.startswith("teach_frames")
+    assert fresh.ping().raw["teaching"] == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -117,6 +117,12 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: methods"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    other["methods"] = json.loads(pathlib.Path(paths[0]).read_text())["methods"]
+    other["desired"] = "taught"  # a teach-by-showing table's shard
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: desired"):
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    del other["desired"]
     other["trials"] = 3
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: trials"):
@@ -127,8 +133,25 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
         table1_synthetic.merge([str(whole)])
 
 
+def _without_teach_ok(path, out):
+    """A shard as written before the per-trial ``teach_ok`` score existed."""
+    sh = json.loads(pathlib.Path(path).read_text())
+    del sh["per_trial"]["dtypes"]["teach_ok"]
+    for sc in sh["per_trial"]["scores"].values():
+        del sc["teach_ok"]
+    out.write_text(json.dumps(sh))
+    return str(out)
+
+
 def test_merge_refuses_a_shard_whose_trials_are_not_its_objects(tmp_path):
     paths, _ = _shard_files(tmp_path, [["gear"], ["pipe"]])
+    # Shards written before teach_ok merge among themselves, not with newer ones.
+    old = [_without_teach_ok(p, tmp_path / f"old{i}.json") for i, p in enumerate(paths)]
+    merged = table1_synthetic.merge(old)
+    assert "teach_failed" not in merged["results"]["normal"]["ekf"]
+    assert table1_synthetic.merge(paths)["results"]["normal"]["ekf"]["teach_failed"] == 0
+    with pytest.raises(ValueError, match="scores"):
+        table1_synthetic.merge([old[0], paths[1]])
     bad = json.loads(pathlib.Path(paths[0]).read_text())
     bad["per_trial"]["trial_index"] = [i + 4 for i in bad["per_trial"]["trial_index"]]
     (tmp_path / "bad.json").write_text(json.dumps(bad))

@@ -418,6 +418,8 @@ def _perfect_episode(T_cdo, steps=10, n_active=7, converged=True, v_final=None):
         v_final=jnp.zeros(6) if v_final is None else jnp.asarray(v_final),
         converged=jnp.asarray(converged),
         steps_run=jnp.asarray(n_active),
+        T_cdo=jnp.asarray(T_cdo),
+        teach_ok=jnp.array(True),
     )
 
 
@@ -607,8 +609,23 @@ def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
         mask=jnp.ones((F, N), bool).at[0, :4].set(False),
         frame_ok=jnp.array([True, False, True]),
     )
-    T = servo.pnp_teacher(X, Kd)(meas)
+    T, ok = servo.pnp_teacher(X, Kd)(meas)
+    assert bool(ok)
     np.testing.assert_allclose(np.asarray(T), np.asarray(T_cdo), atol=1e-8)
+
+
+def test_pnp_teacher_says_when_no_frame_gives_a_pose():
+    X = jnp.asarray(X_O, jnp.float64)
+    F, N = 3, X.shape[0]
+    meas = detector.Measurement(
+        z=jnp.full((F, N, 2), 100.0),
+        Q=jnp.broadcast_to(jnp.eye(2, dtype=jnp.float64), (F, N, 2, 2)),
+        mask=jnp.ones((F, N), bool),
+        frame_ok=jnp.zeros(F, bool),
+    )
+    T, ok = servo.pnp_teacher(X, jnp.asarray(K, jnp.float64))(meas)
+    assert not bool(ok)
+    assert np.all(np.isfinite(np.asarray(T)))
 
 
 def _biased_detect(k, T_co):
@@ -628,11 +645,40 @@ def test_teaching_cancels_a_detector_bias_that_repeats_at_the_same_view(method):
     run = lambda cfg: jax.device_get(  # noqa: E731
         jax.jit(lambda k: servo.episode(k, tr, WORLD, _biased_detect, ctrl, cfg))(KEY)
     )
-    te_given = _score(run(cfg_given), tr)["te"]
-    sc_taught = _score(run(cfg_taught), tr)
+    ep_given, ep_taught = run(cfg_given), run(cfg_taught)
+    te_given = _score(ep_given, tr)["te"]
+    sc_taught = _score(ep_taught, tr)
+    # Each episode records the desired pose it servoed to: the trial's, or the taught one.
+    np.testing.assert_array_equal(ep_given.T_cdo, np.asarray(tr.T_cdo))
+    assert bool(ep_taught.teach_ok)
+    assert np.linalg.norm(ep_taught.T_cdo[:3, 3] - np.asarray(tr.T_cdo[:3, 3])) > 1e-4
     assert bool(sc_taught["converged"])
     assert sc_taught["te"] < 0.002
     assert te_given > 4 * sc_taught["te"]
+
+
+def _blind_detect(k, T_co):
+    """Sees nothing at the desired pose (where the camera starts nowhere near), the synthetic
+    detector elsewhere."""
+    m = detect(k, T_co)
+    at_goal = jnp.linalg.norm(T_co[:3, 3] - jnp.asarray(trial_at(MODERATE).T_cdo[:3, 3])) < 1e-6
+    return detector.Measurement(
+        z=m.z, Q=m.Q, mask=m.mask & ~at_goal, frame_ok=m.frame_ok & ~at_goal
+    )
+
+
+def test_a_teach_that_finds_no_pose_aborts_the_episode_and_says_so():
+    tr, ctrl = trial_at(MODERATE), controller("ekf")
+    cfg = servo.EpisodeConfig(steps=20, desired="taught", teach_frames=3)
+    ep = jax.device_get(
+        jax.jit(lambda k: servo.episode(k, tr, WORLD, _blind_detect, ctrl, cfg))(KEY)
+    )
+    assert not bool(ep.teach_ok)
+    assert not bool(ep.converged) and int(ep.steps_run) == 0
+    np.testing.assert_array_equal(ep.T_co_final, np.asarray(tr.T_co))  # the robot never moved
+    assert np.all(np.isfinite(ep.T_cdo))
+    sc = _score(ep, tr)
+    assert not bool(sc["success"]) and not bool(sc["teach_ok"])
 
 
 def test_taught_desired_needs_a_controller_that_can_teach():

@@ -15,7 +15,8 @@
 #   bash benchmarks/gpu_session.sh table1-shard gear zigzag  # the full network Table I (30
 #                                                trials), one shard per part, one process each,
 #                                                while BUDGET (default 540) lasts; merge the
-#                                                shards with table1_synthetic --merge
+#                                                shards with table1_synthetic --merge;
+#                                                DESIRED=taught: the teach-by-showing table
 #
 # Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
 # GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
@@ -118,9 +119,10 @@ case "$phase" in
         (( left >= ${MIN_LEFT:-200} )) || { echo "table1-shard: $left s of BUDGET left, $part not run"; break; }
         echo "== $part at $(( $(date +%s) - t_call )) s, $left s left"
         timeout "$left" python3 -m experiments.table1_synthetic --detector network \
-          --run-objects "$part" --render-workers "${WORKERS:-16}" --out "$OUT"
+          --run-objects "$part" --render-workers "${WORKERS:-16}" --out "$OUT" \
+          --desired "${DESIRED:-given}"
         echo "exit status $? at $(( $(date +%s) - t_call )) s"
-        rm -f "$OUT/table1_network_${part}_sr.png"  # at most 8 files come back
+        rm -f "$OUT"/table1_network*_"${part}"_sr.png  # at most 8 files come back
       done
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"

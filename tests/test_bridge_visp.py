@@ -72,19 +72,41 @@ def visp_client(tmp_path_factory):
     return build / "visp_client"
 
 
-def test_visp_client_servoes_to_the_desired_pose(visp_client):
+@pytest.fixture(scope="module")
+def server(visp_client):
     proc, endpoint = start_server("--object", "gear", "--method", "ekf")
-    try:
-        out = subprocess.run(
-            [str(visp_client), "--endpoint", endpoint, "--frames", "900"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-    finally:
-        stop_server(proc)
+    yield endpoint
+    stop_server(proc)
+
+
+def _run(visp_client, endpoint, *args):
+    out = subprocess.run(
+        [str(visp_client), "--endpoint", endpoint, "--frames", "900", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    m = re.search(r"final pose error.*: translation ([\d.]+) mm, rotation ([\d.]+) deg", out.stdout)
+    assert m, out.stdout + out.stderr
+    return out, float(m.group(1)), float(m.group(2))
+
+
+def test_visp_client_servoes_to_the_desired_pose(visp_client, server):
+    out, te, re_deg = _run(visp_client, server)
     assert out.returncode == 0, out.stdout + out.stderr
-    m = re.search(r"final pose error: translation ([\d.]+) mm, rotation ([\d.]+) deg", out.stdout)
-    assert m, out.stdout
-    assert float(m.group(1)) < 1.0 and float(m.group(2)) < 0.5
+    assert te < 1.0 and re_deg < 0.5
+    assert "(converged)" in out.stdout and "replies not ok: 0" in out.stdout
+
+
+def test_visp_client_teaches_the_server_and_servoes_to_the_shown_pose(visp_client, server):
+    # 4 cm to the side, tilted 0.2 rad. Ten teach frames at 0.5 px fix the pose to about
+    # 0.25 deg (median; the weak direction of a 5-cm part's PnP), about 1 mm of camera
+    # position at 17 cm; the servo then ends where the teach put it.
+    out, te, re_deg = _run(
+        visp_client, server, "--teach", "0.04", "0", "0.02", "0", "0.2", "0",
+        "--tolerance-mm", "3", "--tolerance-deg", "1",
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "taught T_cdo from 10 frames" in out.stdout and "against the shown pose" in out.stdout
+    assert te < 3.0 and re_deg < 1.0
     assert "(converged)" in out.stdout and "replies not ok: 0" in out.stdout

@@ -5,11 +5,18 @@
 // (REQ socket, multipart: one JSON header), applies the returned camera twist [v, w] in the
 // camera frame, and prints the final pose error against the server's desired pose T_cdo.
 //
+// With --teach tx ty tz tux tuy tuz, the desired pose is taught by showing first, as on a real
+// cell where it is not known as a matrix: the camera is put at the server's T_cdo displaced by
+// that offset (the "shown" pose), the client sends "teach" requests (the server's teach_frames
+// of them) while it is held there, the server's own estimate becomes its T_cdo, and the final
+// error is then measured against the shown pose.
+//
 // On a real Franka, replace vpSimulatorCamera by vpRobotFranka (same setVelocity(CAMERA_FRAME, v)
 // call) and the projected points by your keypoint detector's output, or send the image instead.
 //
 // Usage: visp_client [--endpoint tcp://127.0.0.1:5555] [--frames 600] [--noise-px 0.5]
 //                    [--initial tx ty tz tux tuy tuz] [--tolerance-mm 1] [--tolerance-deg 0.5]
+//                    [--teach tx ty tz tux tuy tuz]
 // Exit status: 0 when the final error is within the tolerances, 1 otherwise, 2 on a
 // communication error.
 
@@ -79,6 +86,29 @@ vpHomogeneousMatrix to_visp(const json &T) {
   return M;
 }
 
+// A pose near cdMo: the object at t (m) in the camera, plus cdMo's own translation when
+// `relative`, its orientation in the camera that of cdMo turned by theta-u (rad).
+vpHomogeneousMatrix displaced(const vpHomogeneousMatrix &cdMo, const double o[6], bool relative) {
+  vpTranslationVector t(o[0], o[1], o[2]);
+  if (relative) t = t + cdMo.getTranslationVector();
+  vpHomogeneousMatrix cMo(t, vpRotationMatrix(vpThetaUVector(o[3], o[4], o[5])) * cdMo.getRotationMatrix());
+  return cMo;
+}
+
+// The projected model keypoints (px) of the camera at cMo, with noise, and their covariances.
+void keypoints(std::vector<vpPoint> &points, const vpHomogeneousMatrix &cMo, const vpCameraParameters &cam,
+               std::mt19937 &rng, std::normal_distribution<double> &noise, double var, json &kp, json &cov) {
+  kp = json::array();
+  cov = json::array();
+  for (auto &P : points) {
+    P.track(cMo);
+    double u, w;
+    vpMeterPixelConversion::convertPoint(cam, P.get_x(), P.get_y(), u, w);
+    kp.push_back({u + noise(rng), w + noise(rng)});
+    cov.push_back({{var, 0.0}, {0.0, var}});
+  }
+}
+
 double now_seconds() {
   using namespace std::chrono;
   return duration<double>(system_clock::now().time_since_epoch()).count();
@@ -91,6 +121,8 @@ int main(int argc, char **argv) {
   int frames = 600;
   double noise_px = 0.5, tol_mm = 1.0, tol_deg = 0.5;
   double init[6] = {0.03, -0.02, 0.30, 0.25, -0.2, 0.35};  // t (m), theta-u (rad) wrt T_cdo
+  double shown[6] = {0, 0, 0, 0, 0, 0};  // --teach: the shown pose, t and theta-u added to T_cdo's
+  bool teach = false;
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     auto next = [&]() -> const char * {
@@ -107,9 +139,14 @@ int main(int argc, char **argv) {
     else if (a == "--tolerance-deg") tol_deg = std::atof(next());
     else if (a == "--initial")
       for (double &x : init) x = std::atof(next());
+    else if (a == "--teach") {
+      teach = true;
+      for (double &x : shown) x = std::atof(next());
+    }
     else {
       std::fprintf(stderr, "usage: %s [--endpoint E] [--frames N] [--noise-px S] "
-                           "[--initial tx ty tz tux tuy tuz] [--tolerance-mm T] [--tolerance-deg R]\n",
+                           "[--initial tx ty tz tux tuy tuz] [--tolerance-mm T] [--tolerance-deg R] "
+                           "[--teach tx ty tz tux tuy tuz]\n",
                    argv[0]);
       return 2;
     }
@@ -124,15 +161,36 @@ int main(int argc, char **argv) {
     const vpCameraParameters cam(K[0][0].get<double>(), K[1][1].get<double>(), K[0][2].get<double>(),
                                  K[1][2].get<double>());
     const double dt = cfg.at("dt").get<double>();
-    const vpHomogeneousMatrix cdMo = to_visp(cfg.at("T_cdo"));
+    const vpHomogeneousMatrix configured = to_visp(cfg.at("T_cdo"));
+    vpHomogeneousMatrix cdMo = configured;
 
     std::vector<vpPoint> points;
     for (const auto &X : info.at("keypoints"))
       points.emplace_back(X[0].get<double>(), X[1].get<double>(), X[2].get<double>());
 
-    // Initial pose: the desired one with the camera displaced.
-    vpHomogeneousMatrix cMo(init[0], init[1], init[2], 0, 0, 0);
-    cMo.insert(vpRotationMatrix(vpThetaUVector(init[3], init[4], init[5])) * cdMo.getRotationMatrix());
+    std::mt19937 rng(0);
+    std::normal_distribution<double> noise(0.0, noise_px);
+    const double var = std::pow(std::max(noise_px, 0.3), 2);
+    json kp, cov;
+
+    if (teach) {  // the robot held at the shown pose while the server collects its frames
+      cdMo = displaced(configured, shown, true);
+      const int n = cfg.at("teach_frames").get<int>();
+      json reply;
+      for (int k = 0; k < n; ++k) {
+        keypoints(points, cdMo, cam, rng, noise, var, kp, cov);
+        reply = link.request({{"type", "teach"}, {"restart", k == 0}, {"keypoints", kp}, {"covariances", cov}});
+      }
+      if (reply.at("status") != "ok") throw std::runtime_error("teach: " + reply.dump());
+      const vpHomogeneousMatrix taught = to_visp(reply.at("T_cdo"));
+      const vpHomogeneousMatrix d = cdMo * taught.inverse();
+      std::printf("taught T_cdo from %d frames: %.3f mm, %.3f deg from the shown pose\n", n,
+                  d.getTranslationVector().frobeniusNorm() * 1e3,
+                  vpThetaUVector(d.getRotationMatrix()).getTheta() * 180.0 / M_PI);
+    }
+
+    // Initial pose: the configured desired one with the camera displaced.
+    vpHomogeneousMatrix cMo = displaced(configured, init, false);
     const vpHomogeneousMatrix wMo;  // the object at the world origin
     vpSimulatorCamera robot;
     robot.setSamplingTime(dt);
@@ -140,22 +198,12 @@ int main(int argc, char **argv) {
 
     if (link.request({{"type", "reset"}}).at("status") != "ok") throw std::runtime_error("reset failed");
 
-    std::mt19937 rng(0);
-    std::normal_distribution<double> noise(0.0, noise_px);
-    const double var = std::pow(std::max(noise_px, 0.3), 2);
     int still = 0, seq = 0, not_ok = 0;
     vpColVector v(6);
     for (; seq < frames; ++seq) {
       robot.getPosition(cMo);  // wMc
       cMo = cMo.inverse() * wMo;
-      json kp = json::array(), cov = json::array();
-      for (auto &P : points) {
-        P.track(cMo);
-        double u, w;
-        vpMeterPixelConversion::convertPoint(cam, P.get_x(), P.get_y(), u, w);
-        kp.push_back({u + noise(rng), w + noise(rng)});
-        cov.push_back({{var, 0.0}, {0.0, var}});
-      }
+      keypoints(points, cMo, cam, rng, noise, var, kp, cov);
       const json reply = link.request({{"type", "frame"},
                                        {"seq", seq},
                                        {"stamp", now_seconds()},
@@ -182,7 +230,8 @@ int main(int argc, char **argv) {
     const vpThetaUVector tu(cdMc.getRotationMatrix());
     const double re = std::sqrt(tu[0] * tu[0] + tu[1] * tu[1] + tu[2] * tu[2]) * 180.0 / M_PI;
     std::printf("frames: %d (%s), replies not ok: %d\n", seq + (seq < frames), still >= 10 ? "converged" : "frame cap", not_ok);
-    std::printf("final pose error: translation %.3f mm, rotation %.3f deg\n", te, re);
+    std::printf("final pose error%s: translation %.3f mm, rotation %.3f deg\n",
+                teach ? " (against the shown pose)" : "", te, re);
     return (te <= tol_mm && re <= tol_deg) ? 0 : 1;
   } catch (const std::exception &e) {
     std::fprintf(stderr, "error: %s\n", e.what());

@@ -13,6 +13,19 @@ import jax
 import jax.numpy as jnp
 
 
+def after(x, dep):
+    """``x`` unchanged, but computed from ``dep`` (a finite array): a data dependency.
+
+    Closed-form PnP starts call LAPACK (eigh, SVD) on the CPU. Run concurrently under ``vmap``,
+    two such calls can deadlock XLA's CPU thread pool: each splits its batch over the pool and
+    blocks until the pieces are done, while the pool's threads are the ones blocking (seen with
+    1024 trials on a 2-core machine). XLA's thunk runtime orders work by data only
+    (``lax.optimization_barrier`` does not survive to it), so a later call is made to read an
+    earlier one's result. ``0 * dep`` is not folded away for floating point.
+    """
+    return x + jnp.zeros_like(x) * jnp.sum(dep)
+
+
 def materialize(x):
     """``x``, bit for bit (NaN and inf included), computed once into a buffer of its own.
 

@@ -168,19 +168,6 @@ def homography_start(xy, X_o, valid):
     )
 
 
-def _after(x, dep):
-    """``x`` unchanged, but computed from ``dep`` (a finite array): a data dependency.
-
-    The two closed-form starts call LAPACK (eigh, SVD) on the CPU. Run concurrently under
-    ``vmap``, two such calls can deadlock XLA's CPU thread pool: each splits its batch over the
-    pool and blocks until the pieces are done, while the pool's threads are the ones blocking
-    (seen with 1024 trials on a 2-core machine). XLA's thunk runtime orders work by data only
-    (``lax.optimization_barrier`` does not survive to it), so the second start is made to read
-    the first's result. ``0 * dep`` is not folded away for floating point.
-    """
-    return x + jnp.zeros_like(x) * jnp.sum(dep)
-
-
 def _canonical_starts(xy, X_o, valid):
     """Identity and three half-turns, placed at the depth implied by the image spread."""
     dtype = X_o.dtype
@@ -297,7 +284,7 @@ def solve(
     xy = jnp.where(valid[:, None], camera.normalize(K, z), 0.0)
 
     t0, C0 = dlt(xy, X_o, valid)
-    th, Ch = homography_start(_after(xy, C0), _after(X_o, C0), valid)
+    th, Ch = homography_start(la.after(xy, C0), la.after(X_o, C0), valid)
     ts, Cs = jnp.stack([t0, th]), jnp.stack([C0, Ch])
     if canonical_starts or init is None:
         tc, Cc = _canonical_starts(xy, X_o, valid)

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
@@ -332,7 +333,8 @@ def pnp_teacher(
                                 canonical_starts=False)  # fmt: skip
             return se3.log(T @ se3.inverse(T1)), info.ok & m.frame_ok
 
-        xi, ok = jax.vmap(frame)(meas)
+        # The frames' PnP (LAPACK starts) after the stacked one's: never two at once (la.after).
+        xi, ok = jax.vmap(frame)(dataclasses.replace(meas, z=la.after(meas.z, T1)))
         med = jnp.nanmedian(jnp.where(ok[:, None], xi, jnp.nan), axis=0)
         med = jnp.where(jnp.any(ok), med, 0.0)
         T = se3.exp(med) @ T1
@@ -563,6 +565,8 @@ def episode(
         teach_ok = jnp.asarray(teach_ok, bool)
         T_cdo = jnp.where(teach_ok, T_taught.astype(trial.T_cdo.dtype), trial.T_cdo)
     ds0, meas0 = det.measure(det.init(k_det, trial), k0, world.T_co(w0))
+    if cfg.desired == "taught":  # the start's PnP after the teach's (la.after)
+        meas0 = dataclasses.replace(meas0, z=la.after(meas0.z, T_cdo))
     cs0 = controller.init(T_cdo, meas0)
     dtype = trial.T_co.dtype
     zero6 = jnp.zeros((6,), dtype)

@@ -462,3 +462,36 @@ def test_batched_episodes_run_their_lapack_calls_one_after_another(method):
     run = jax.jit(lambda k, b: servo.run(k, b, worlds.free_camera(), det, ctrl, cfg))
     n, chained = _lapack_calls_are_chained(run.lower(jax.random.PRNGKey(1), tr).compile().as_text())
     assert n >= 2 and chained
+
+
+@pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
+def test_batched_teachers_run_their_lapack_calls_one_after_another(method):
+    # Teach-by-showing: a PnP of all frames, then (PBVS, IBVS) one per frame started from it.
+    # Unordered, 1024 vmapped PBVS teachers hung on this 2-core machine.
+    from jaxvs import detector, servo
+
+    X_o, Kf = jnp.asarray(X_O, jnp.float32), jnp.asarray(K, jnp.float32)
+    teach = servo.make_controller(method, X_o, Kf, 1 / 30).teach
+    B, F = 8, 4
+    meas = detector.Measurement(
+        z=jnp.zeros((B, F, N, 2), jnp.float32),
+        Q=jnp.broadcast_to(jnp.eye(2, dtype=jnp.float32), (B, F, N, 2, 2)),
+        mask=jnp.ones((B, F, N), bool),
+        frame_ok=jnp.ones((B, F), bool),
+    )
+    n, chained = _lapack_calls_are_chained(jax.jit(jax.vmap(teach)).lower(meas).compile().as_text())
+    assert n >= 2 and chained
+
+
+def test_batched_taught_episodes_run_their_lapack_calls_one_after_another():
+    # The episode's own PnP start must follow the teach's PnPs.
+    from jaxvs import detector, servo, trials, worlds
+
+    X_o, Kf = jnp.asarray(X_O, jnp.float32), jnp.asarray(K, jnp.float32)
+    tr = trials.sample_batch(jax.random.PRNGKey(0), 8, X_o, Kf)
+    ctrl = servo.make_controller("pbvs", X_o, Kf, 1 / 30)
+    det = lambda k, T: detector.synthetic(k, T, X_o, Kf)  # noqa: E731
+    cfg = servo.EpisodeConfig(steps=3, desired="taught", teach_frames=2)
+    run = jax.jit(lambda k, b: servo.run(k, b, worlds.free_camera(), det, ctrl, cfg))
+    n, chained = _lapack_calls_are_chained(run.lower(jax.random.PRNGKey(1), tr).compile().as_text())
+    assert n >= 2 and chained

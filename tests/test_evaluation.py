@@ -235,6 +235,25 @@ def test_summarize_scores_of_merged_shards_is_the_whole_summary(shards):
     assert results == whole["results"]
 
 
+def test_the_table_counts_trials_whose_teach_found_no_pose(shards):
+    (whole, scores, _, batch), _ = shards
+    sc = {k: np.array(v) for k, v in scores["ekf"].items()}
+    sc["teach_ok"][:3] = False  # three trials of the first object, normal conditions
+    results = evaluation.summarize_scores(
+        {"ekf": sc}, batch.object_id, batch.adverse, ["gear", "pipe"], ["normal", "adverse"]
+    )
+    assert results["normal"]["ekf"]["teach_failed"] == 2  # trials per condition and object
+    assert results["adverse"]["ekf"]["teach_failed"] == 1
+    assert whole["results"]["normal"]["ekf"]["teach_failed"] == 0
+    table = evaluation.format_table({**whole, "results": results})
+    assert (
+        "teach-by-showing found no pose (episode aborted, counted as failure): ekf 2 trials"
+        in table
+    )
+    assert "ekf 1 trial" in table
+    assert "teach-by-showing" not in evaluation.format_table(whole)
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [

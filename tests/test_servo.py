@@ -597,6 +597,12 @@ def test_episodes_split_over_two_cpu_devices_finish_and_match_one_device():
 # --------------------------------------------------------------------------------------------
 
 
+@functools.cache
+def _pnp_teacher64():
+    """The PBVS teacher in float64, jitted once for the tests below (F = 3 frames)."""
+    return jax.jit(servo.pnp_teacher(jnp.asarray(X_O, jnp.float64), jnp.asarray(K, jnp.float64)))
+
+
 def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
     T_co, T_cdo = (jnp.asarray(T, jnp.float64) for T in _moderate_trial())
     X = jnp.asarray(X_O, jnp.float64)
@@ -609,7 +615,7 @@ def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
         mask=jnp.ones((F, N), bool).at[0, :4].set(False),
         frame_ok=jnp.array([True, False, True]),
     )
-    T, ok = servo.pnp_teacher(X, Kd)(meas)
+    T, ok = _pnp_teacher64()(meas)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(T), np.asarray(T_cdo), atol=1e-8)
 
@@ -623,7 +629,7 @@ def test_pnp_teacher_says_when_no_frame_gives_a_pose():
         mask=jnp.ones((F, N), bool),
         frame_ok=jnp.zeros(F, bool),
     )
-    T, ok = servo.pnp_teacher(X, jnp.asarray(K, jnp.float64))(meas)
+    T, ok = _pnp_teacher64()(meas)
     assert not bool(ok)
     assert np.all(np.isfinite(np.asarray(T)))
 

@@ -123,6 +123,7 @@ def main(argv=None) -> int:
                                                   sc["re"][sel], sc["lr"][sel])  # fmt: skip
                         entry["converged"] = float(np.mean(sc["converged"][sel]))
                         entry["te_median_all"] = float(np.median(sc["te"][sel]))
+                        entry["teach_failed"] = int(np.sum(~sc["teach_ok"][sel].astype(bool)))
                         w = sel & whole
                         entry["whole_view"] = metrics.summarize(
                             sc["success"][w], sc["te"][w], sc["re"][w], sc["lr"][w]
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
         },
         definitions="results[stop][detector][desired][condition][method]: SR with its Wilson 95 "
         "% interval, TE (m), RE (rad), LR over successful trials (jaxvs.metrics.summarize), "
-        "converged, te_median_all (m, over all trials), whole_view: the same over the trials whose "
+        "converged, te_median_all (m, over all trials), teach_failed (trials whose teach found "
+        "no pose: aborted, counted as failures), whole_view: the same over the trials whose "
         "desired view shows every keypoint (whole_desired_view counts them); desired given: the controllers servo to "
         "the trial's T_cdo (the paper's protocol), taught: to their own estimate from "
         "teach_frames images at T_cdo; success judged against T_cdo in both; sigma_px null: "

@@ -33,6 +33,7 @@ def test_the_quick_run_covers_both_targets_for_its_methods_and_conditions(run):
                         e = desired[cond][m]
                         assert 0.0 <= e["sr"] <= 1.0 and e["n_trials"] == 5
                         assert e["whole_view"]["n_trials"] == d["whole_desired_view"][cond]
+                        assert 0 <= e["teach_failed"] <= e["n_trials"]
     assert d["stops"]["tight"]["steps"] == 2 * d["sizes"]["steps"]
     assert (out / "teach_by_showing.png").stat().st_size > 1000
 

@@ -504,7 +504,8 @@ class Episode:
     ``T_co_final`` (4, 4), ``v_final`` (6,) the twist averaged over the last window, ``converged`` and
     ``steps_run`` (frames before convergence or the cap). ``T_cdo`` (4, 4): the desired pose the
     controller servoed to (the trial's, or the taught one); ``teach_ok`` () bool: False when
-    teach-by-showing found no pose, and the episode was aborted (always True for ``"given"``)."""
+    teach-by-showing found no pose, and the episode was aborted (``T_cdo`` is then the trial's,
+    never used); always True for ``"given"``."""
 
     T_co: jax.Array
     v: jax.Array

@@ -747,6 +747,7 @@ class _Compiled:
 
         self._init = jax.jit(init, compiler_options=xla_options.compiler_options())
         self._teach = jax.jit(teach, compiler_options=xla_options.compiler_options())
+        self._teach_frames_compiled: set[int] = set()
         self._device_put = jax.device_put
         self._step = jax.jit(step, compiler_options=xla_options.compiler_options())
         self._zero6 = jnp.zeros((6,), jnp.float32)
@@ -831,8 +832,10 @@ class _Compiled:
         self.unpack(out)
 
     def warm_up_teach(self, cfg: ServoConfig, params: dict) -> None:
-        """Compile the teach program for ``cfg.teach_frames`` frames (a no-op once compiled)."""
+        """Compile the teach program for ``cfg.teach_frames`` frames (once per count)."""
         F = cfg.teach_frames
+        if F in self._teach_frames_compiled:
+            return
         z, Q, mask = self._desired_view(cfg)
         self.teach(
             np.broadcast_to(z, (F,) + z.shape),
@@ -841,6 +844,7 @@ class _Compiled:
             params,
             cfg.dt,
         )
+        self._teach_frames_compiled.add(F)
 
 
 # --------------------------------------------------------------------------------------------
@@ -932,7 +936,7 @@ class _Servo:
         params = self.compiled[key].put(_params(cfg))
         self.compiled[key].warm_up_teach(cfg, params)
         self.cfg, self.params, self.c = cfg, params, self.compiled[key]
-        self.teach_frames: list[tuple] = []  # (z, Q, mask) of a teach in progress
+        self.teach_buffer: list[tuple] = []  # (z, Q, mask) of a teach in progress
         self.reset(None)
 
     def reset(self, guess) -> None:
@@ -1036,14 +1040,14 @@ class _Servo:
         self.robot_told_to_stop()
         z, Q, mask = (f.z, f.Q, f.mask) if f.image is None else self._detect(f.image)
         if f.restart:
-            self.teach_frames = []
-        self.teach_frames.append((z, Q, mask))
+            self.teach_buffer = []
+        self.teach_buffer.append((z, Q, mask))
         F = cfg.teach_frames
-        counts = dict(frames=len(self.teach_frames), needed=F, n_keypoints=int(np.sum(mask)))
-        if len(self.teach_frames) < F:
+        counts = dict(frames=len(self.teach_buffer), needed=F, n_keypoints=int(np.sum(mask)))
+        if len(self.teach_buffer) < F:
             return _reply("teach", "collecting", **counts)
-        zs, Qs, masks = (np.stack(a) for a in zip(*self.teach_frames, strict=True))
-        self.teach_frames = []
+        zs, Qs, masks = (np.stack(a) for a in zip(*self.teach_buffer, strict=True))
+        self.teach_buffer = []
         out = self.c.teach(zs, Qs, masks, self.params, cfg.dt)
         counts["n_keypoints"] = out["n_keypoints"]
         med = out["median_px"]
@@ -1214,7 +1218,7 @@ class Server:
             config=s.cfg.to_json(),
             keypoints=np.asarray(s.c.X_o, np.float64).tolist(),
             tracking=s.cs is not None,
-            teaching=len(s.teach_frames),
+            teaching=len(s.teach_buffer),
             image_frames=callable(s.image_detector),
             compiled=[
                 {"object": o, "method": m, "gate": g, "init_robust": r, **c.traces}

@@ -7,7 +7,9 @@
 #                                                (BUDGET=seconds from the call's start, default 300)
 #   bash benchmarks/gpu_session.sh train-rest    # the other four parts
 #   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
-#                                                the GPU (BUDGET seconds, all in, default 450)
+#                                                the GPU (BUDGET seconds, all in, default 450;
+#                                                INIT=shipped trains the shipped files further,
+#                                                LR sets the peak learning rate)
 #   bash benchmarks/gpu_session.sh bridge        # the image-frame bridge benchmark alone
 #   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
 #                                                rendered closed loop with the shipped weights
@@ -66,9 +68,11 @@ case "$phase" in
     n=$#
     (( n )) || { echo "train-parallel: name at least one part"; exit 2; }
     [[ ${BUDGET:-450} =~ ^[0-9]+$ ]] || { echo "BUDGET must be whole seconds, got $BUDGET"; exit 2; }
-    P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch 32 --lr 2e-3"
+    P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch 32 --lr ${LR:-2e-3}"
     P="$P --crop ${CROP:-128 160} --dtype bfloat16 --reserve-s 45 --compile-s 60"
     P="$P --widths 16 32 48 96 128 --context 2 4 --workers $((16 / n)) --progress"
+    # INIT=shipped: train the shipped files further (the widths above must be theirs)
+    [[ -n ${INIT:-} ]] && P="$P --init-from $INIT"
     # What is left of BUDGET (default 450: a 600-s call, its setup, and slack for the
     # evaluation) after this call's setup. On 2026-12-15 BUDGET=540 counted from after the
     # setup, with 10 s allowed for compiling, ran past the 600-s limit and returned no weights.

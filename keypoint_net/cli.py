@@ -67,7 +67,7 @@ def cmd_train(args) -> int:
         args.object, steps=steps, count=args.count, seed=args.seed, data_dir=args.data,
         out=args.out, weights_path=args.weights, train_cfg=tc, workers=args.workers,
         mesh=args.part, calib_count=args.calib_count,
-        model_cfg=pipeline.ModelConfig(dtype=args.dtype),
+        model_cfg=pipeline.ModelConfig(dtype=args.dtype), init_from=args.init_from,
     )  # fmt: skip
     print(f"weights written to {path}")
     return 0
@@ -168,6 +168,14 @@ def add_commands(sub) -> None:
         default="float32",
         choices=("float32", "bfloat16"),
         help="training compute dtype (bfloat16 on a GPU); weights are float32",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="WEIGHTS",
+        help="train further from this weights file (or a built-in part's name: its shipped "
+        "weights) instead of a random initialisation: its architecture, a fresh optimiser "
+        "and schedule",
     )
     p.set_defaults(func=cmd_train)
 

@@ -97,6 +97,7 @@ def train_object(
     max_seconds: float | None = None,
     progress: bool = True,
     mesh: str | Path | UserPart | None = None,
+    init_from: str | Path | None = None,
 ) -> Path:
     """Train part ``name`` and write its weights file (calibrated); return the file's path.
 
@@ -108,8 +109,23 @@ def train_object(
     count is the dataset's (``model_cfg.n_keypoints`` is set to it). ``model_cfg.dtype`` is the
     training compute dtype (``"bfloat16"`` halves a GPU step); calibration and the saved
     weights use float32 compute, as inference does.
+
+    ``init_from``: a weights file (or a built-in part's name: its shipped file) to train further
+    instead of from a random initialisation (:func:`keypoint_net.train.train`'s
+    ``init_params``; a fresh optimiser and schedule). It must be this part's, with the same
+    keypoints; the network's architecture (widths, context) is the file's, and ``model_cfg``
+    may only differ from it in ``dtype`` (or keep :data:`keypoint_net.model.DEFAULT`'s).
+    The new file's ``info`` records the start (``init_from``) and ``steps_total``, the steps
+    of the whole chain of runs.
+
+    Raises:
+      ValueError: ``init_from`` is another part's, or another architecture than ``model_cfg``.
     """
     part = _user_part(mesh)
+    init = None if init_from is None else weights.load(init_from)
+    owner = None if init is None else init.info.get("object")
+    if owner is not None and owner != name:  # before any rendering
+        raise ValueError(f"init_from={init_from!s} holds weights of part {owner!r}, not {name!r}")
     if data_dir is not None:
         ds = data.load(data_dir)
         if ds.meta["object"] != name:
@@ -135,12 +151,15 @@ def train_object(
             f"model_cfg.n_keypoints={model_cfg.n_keypoints} but the part has {n_kp} keypoints"
         )
     model_cfg = dataclasses.replace(model_cfg, n_keypoints=n_kp)
+    if init is not None:
+        model_cfg = _init_model_cfg(init, init_from, name, obj, model_cfg)
     tc = train_cfg or train.TrainConfig(steps=steps, seed=seed)
     run = name if part is None else f"{name}_{part_key(part)}"  # another part: another run
     out = cache_dir() / "runs" / run if out is None else Path(out)
     t0 = time.perf_counter()
     params, history = train.train(ds, out, tc, model_cfg, progress=progress,
-                                  max_seconds=max_seconds)  # fmt: skip
+                                  max_seconds=max_seconds,
+                                  init_params=None if init is None else init.params)  # fmt: skip
     seconds = time.perf_counter() - t0
     done_steps = int(history[-1][0]) if history else tc.steps
     cal = dataset(name, seed + CALIB_OFFSET, calib_count, render_cfg, workers=workers,
@@ -164,6 +183,8 @@ def train_object(
         "data_seed": seed,
         "n_train": len(ds),
         "steps": done_steps,
+        "steps_total": done_steps + (0 if init is None else _steps_total(init.info)),
+        **({} if init is None else {"init_from": _init_record(init_from, init.info)}),
         "batch_size": tc.batch_size,
         "lr": tc.lr,
         "train_seconds": round(seconds, 1),
@@ -178,6 +199,36 @@ def train_object(
     path = weights.WEIGHTS_DIR / f"{name}.npz" if weights_path is None else Path(weights_path)
     weights.save(path, params, model_cfg, vote_cfg, scale, ds.K, ds.rgb.shape[1:3], info)
     return path
+
+
+def _steps_total(info: dict) -> int:
+    """Optimiser steps behind a weights file, its own and those of the files it started from."""
+    return int(info.get("steps_total", info.get("steps") or 0))
+
+
+def _init_record(init_from, info: dict) -> dict:
+    """What a run started from: the file (name and the first 16 hex digits of its SHA-256), its
+    steps and data, so that a chain of runs is traceable."""
+    path = weights.resolve(init_from)
+    keys = ("steps", "train_seconds", "data_seed", "n_train", "device")
+    rec = {k: info[k] for k in keys if k in info}
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return {"file": path.name, "sha256": sha, **rec, "steps_total": _steps_total(info)}
+
+
+def _init_model_cfg(init, init_from, name, obj, model_cfg) -> ModelConfig:
+    """``model_cfg`` with ``init``'s architecture, or a ValueError where they conflict."""
+    weights.check_keypoints(init, obj.keypoints, f"part {name!r}")
+    arch = ("widths", "context", "n_keypoints")
+    mine = {k: getattr(model_cfg, k) for k in arch}
+    theirs = {k: getattr(init.model_cfg, k) for k in arch}
+    default = {**{k: getattr(model.DEFAULT, k) for k in arch}, "n_keypoints": mine["n_keypoints"]}
+    if mine not in (theirs, default):
+        raise ValueError(
+            f"init_from={init_from!s} is a network with {theirs}, but model_cfg asks for {mine}; "
+            "leave model_cfg's architecture at its default to train the file's"
+        )
+    return dataclasses.replace(init.model_cfg, dtype=model_cfg.dtype)
 
 
 def _device() -> str:

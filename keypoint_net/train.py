@@ -215,6 +215,26 @@ def _make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
     return step, opt
 
 
+def _check_init(init_params, like):
+    """``init_params`` as float32 arrays in ``like``'s tree, or a ValueError saying how they differ."""
+    got = jax.tree_util.tree_structure(init_params)
+    want = jax.tree_util.tree_structure(like)
+    if got != want:
+        raise ValueError(
+            "init_params is not a parameter tree of this network (another architecture: "
+            "widths, context or keypoint count); got a tree with "
+            f"{got.num_leaves} arrays, expected {want.num_leaves}"
+        )
+    paths = jax.tree_util.tree_flatten_with_path(like)[0]
+    for (path, a), b in zip(paths, jax.tree_util.tree_leaves(init_params), strict=True):
+        if tuple(a.shape) != tuple(jnp.shape(b)):
+            raise ValueError(
+                f"init_params{jax.tree_util.keystr(path)} has shape {tuple(jnp.shape(b))}, "
+                f"expected {tuple(a.shape)} (another architecture or keypoint count)"
+            )
+    return jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, a.dtype), like, init_params)
+
+
 def _load(path: Path, like: TrainState) -> TrainState:
     """The checkpoint at ``path`` in ``like``'s structure; one written before the training clock
     existed (no ``seconds``) resumes with the clock at 0.
@@ -248,12 +268,20 @@ def train(
     progress: bool = True,
     max_seconds: float | None = None,
     until: int | None = None,
+    init_params=None,
 ):
     """Train on ``dataset`` (a :class:`keypoint_net.data.Dataset`); return ``(params, history)``.
 
     Resumes from ``out/checkpoint.msgpack`` if present. ``max_seconds`` stops early (with a
     checkpoint) when the wall-clock budget is spent; ``until`` stops after that step (the
     schedule still spans ``cfg.steps``). ``history`` is the list of this call's loss-log rows.
+
+    ``init_params``: start from these parameters (e.g. a weights file's, to train a shipped
+    network further) instead of a random initialisation: a fresh optimiser, step 0 and the
+    schedule from its start (warm-up included). A checkpoint in ``out`` still wins (resuming).
+
+    Raises:
+      ValueError: ``init_params`` is not a parameter tree of ``model_cfg``'s network.
     """
     from tqdm import tqdm
 
@@ -269,6 +297,8 @@ def train(
     step_fn, opt = make_step(cfg, model_cfg)
     key = jax.random.PRNGKey(cfg.seed)
     params = _model.init(key, model_cfg, (h, w))
+    if init_params is not None:
+        params = _check_init(init_params, params)
     state = init_state(params, opt)
     ckpt = out / "checkpoint.msgpack"
     if ckpt.exists():

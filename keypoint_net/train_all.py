@@ -58,6 +58,14 @@ def main(argv=None) -> int:
     ap.add_argument("--context", type=int, nargs="+", default=None,
                     help="dilations of the stride-16 context blocks (default: ModelConfig's)")  # fmt: skip
     ap.add_argument(
+        "--init-from",
+        default=None,
+        metavar="DIR",
+        help="train further from DIR/<part>.npz ('shipped': keypoint_net/weights) instead of "
+        "a random initialisation; the network's architecture is the file's (--widths and "
+        "--context must match it or be left out)",
+    )
+    ap.add_argument(
         "--dtype",
         default="float32",
         choices=("float32", "bfloat16"),
@@ -78,6 +86,14 @@ def main(argv=None) -> int:
     from keypoint_net import data, evaluate, pipeline, render, train, weights
 
     names = args.objects or list(objects.names())
+    init_dir = None
+    if args.init_from is not None:
+        init_dir = weights.WEIGHTS_DIR if args.init_from == "shipped" else Path(args.init_from)
+        missing = [n for n in names if not (init_dir / f"{n}.npz").is_file()]
+        if missing:  # before any rendering
+            ap.error(
+                f"--init-from {args.init_from}: no {', '.join(m + '.npz' for m in missing)} in {init_dir}"
+            )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = render.RenderConfig()
@@ -125,6 +141,7 @@ def main(argv=None) -> int:
             name, count=args.count, seed=args.seed, train_cfg=tc, out=run_dir,
             weights_path=out / f"{name}.npz", calib_count=args.calib_count,
             workers=args.workers, progress=args.progress, model_cfg=mcfg,
+            init_from=None if init_dir is None else init_dir / f"{name}.npz",
         )  # fmt: skip
         loss_log = (run_dir / "loss_log.csv").read_text()
         rows = loss_log.strip().splitlines()
@@ -188,6 +205,8 @@ def install(src, names=None, directory=None) -> list[str]:
         entry = {
             "file": f"{name}.npz",
             **{k: info.get(k) for k in ("data_seed", "steps", "n_train", "batch_size", "lr")},
+            "steps_total": info.get("steps_total", info.get("steps")),
+            **({"init_from": info["init_from"]} if "init_from" in info else {}),
             **{k: info.get(k) for k in ("train_seconds", "crop", "calib_count")},
             "device": info.get("device", "unknown"),
             "model": {"widths": list(w.model_cfg.widths), "context": list(w.model_cfg.context)},

@@ -9,7 +9,7 @@
 #   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
 #                                                the GPU (BUDGET seconds, all in, default 450;
 #                                                INIT=shipped trains the shipped files further,
-#                                                LR sets the peak learning rate)
+#                                                LR, BATCH: peak learning rate, batch size)
 #   bash benchmarks/gpu_session.sh bridge        # the image-frame bridge benchmark alone
 #   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
 #                                                rendered closed loop with the shipped weights
@@ -68,7 +68,7 @@ case "$phase" in
     n=$#
     (( n )) || { echo "train-parallel: name at least one part"; exit 2; }
     [[ ${BUDGET:-450} =~ ^[0-9]+$ ]] || { echo "BUDGET must be whole seconds, got $BUDGET"; exit 2; }
-    P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch 32 --lr ${LR:-2e-3}"
+    P="--count ${COUNT:-6000} --calib-count 150 --eval-count 150 --batch ${BATCH:-32} --lr ${LR:-2e-3}"
     P="$P --crop ${CROP:-128 160} --dtype bfloat16 --reserve-s 45 --compile-s 60"
     P="$P --widths 16 32 48 96 128 --context 2 4 --workers $((16 / n)) --progress"
     # INIT=shipped: train the shipped files further (the widths above must be theirs)

@@ -10,6 +10,10 @@
 (d) The filter's initialisation: ``ekf`` (Cauchy-robust PnP on the first frame) against
     ``ekf-plain-init`` (plain PnP): SR, the estimate's translation error at the first step, and
     how long the trials that never converge go without using a keypoint.
+(e) Lockout recovery: ``ekf`` against ``ekf-reinit`` (the filter started again from the frame's
+    Cauchy-robust PnP after 15 consecutive frames whose keypoints were all gated out, as
+    ``jaxvs serve`` re-initialises a lost filter): SR, trials that never converge, and the same
+    lockout statistics as (d).
 """
 
 from __future__ import annotations
@@ -181,7 +185,7 @@ def _sr_bars(ax, part, names, title) -> None:
 
 def _figure(res, path):
     plt = c.plt()
-    fig, ax = plt.subplots(1, 4, figsize=(18, 3.8))
+    fig, ax = plt.subplots(1, 5, figsize=(22, 3.8))
     a = res["a_propagation"]
     for k, lab in (("consistent", "consistent"), ("paper", "paper (Eqs. 7-11)")):
         h = np.asarray(a["nees_hist"][k])
@@ -205,6 +209,8 @@ def _figure(res, path):
     ax[2].legend(fontsize=8)
     _sr_bars(ax[3], res["d_init"], (("ekf-plain-init", "plain PnP"), ("ekf", "Cauchy PnP")),
              "(d) the filter's initialisation")  # fmt: skip
+    _sr_bars(ax[4], res["e_reinit"], (("ekf", "no recovery"), ("ekf-reinit", "re-initialised")),
+             "(e) lockout recovery")  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -217,7 +223,7 @@ def main(argv=None) -> int:
     batch = c.trial_batch(args, sizes)
     adverse = np.asarray(batch.adverse)
     key = jax.random.PRNGKey(args.seed + 1)  # the same noise streams for every variant
-    methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init")
+    methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init", "ekf-reinit")
     runs = {m: c.episodes(m, batch, key, sizes) for m in methods}
 
     # (a) propagation
@@ -292,14 +298,14 @@ def main(argv=None) -> int:
         "true pose, not counting keypoints that are outside the image at the desired pose (some "
         "desired poses, 15 cm above with +-5 cm offsets, clip the part); the off run is the ekf run of (b) (same trials, same noise streams)",
     )
-    # (d) initialisation
-    d_res = {}
-    for m in ("ekf-plain-init", "ekf"):
+
+    # (d) initialisation, (e) lockout recovery
+    def lockout_stats(m):
         sc, eps = runs[m]
         e0 = np.asarray(eps.est_te, float)[:, 0]
         none_used = _longest_run(np.asarray(eps.n_used) == 0)
         stuck = ~np.asarray(sc["converged"], bool)
-        d_res[m] = {
+        return {
             cond: dict(
                 _summary(sc, sel),
                 first_step_est_te_mm=np.percentile(1e3 * e0[sel], [10, 50, 90]).round(1),
@@ -311,6 +317,16 @@ def main(argv=None) -> int:
             )
             for cond, sel in (("normal", normal), ("adverse", adverse))
         }
+
+    d_res = {m: lockout_stats(m) for m in ("ekf-plain-init", "ekf")}
+    e_res = {m: lockout_stats(m) for m in ("ekf", "ekf-reinit")}
+    e_res["reinit_after"] = evaluation.METHODS["ekf-reinit"][1]["reinit_after"]
+    e_res["note"] = (
+        "ekf-reinit: servo.ekf_controller(reinit_after=15): after 15 consecutive frames in which "
+        "fewer than 4 keypoints entered the update while at least 4 were gated out, the filter "
+        "starts again from that frame's Cauchy-robust PnP (if it fits >= 4 inliers at <= 5 px RMS); "
+        "same trials and noise streams as ekf; statistics as in d_init"
+    )
     d_res["note"] = (
         "first_step_est_te_mm: 10th/50th/90th percentiles of the filter's translation error at "
         "the first recorded step (the PnP initialisation on the first frame, then one predict and "
@@ -319,7 +335,7 @@ def main(argv=None) -> int:
         "longest_run_no_keypoint_used: the longest run of consecutive steps whose update used no "
         "keypoint (all missing or gated out), median over the trials that never converged"
     )
-    res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res, d_init=d_res)
+    res = dict(a_propagation=a, b_gating=b, c_slowdown=c_res, d_init=d_res, e_reinit=e_res)
     os.makedirs(args.out, exist_ok=True)
     _figure(res, os.path.join(args.out, "ablations.png"))
     data = dict(
@@ -356,6 +372,15 @@ def main(argv=None) -> int:
             + "  ".join(
                 f"{cond} SR {100 * d_res[m][cond]['sr']:.1f} (first-step error > 30 mm: "
                 f"{100 * d_res[m][cond]['first_step_est_te_over_30mm']:.1f} %)"
+                for cond in c.CONDITIONS
+            )
+        )
+    for m in ("ekf", "ekf-reinit"):
+        print(
+            f"lockout recovery {m:<10} "
+            + "  ".join(
+                f"{cond} SR {100 * e_res[m][cond]['sr']:.1f} (never converged "
+                f"{e_res[m][cond]['not_converged']})"
                 for cond in c.CONDITIONS
             )
         )

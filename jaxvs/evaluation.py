@@ -53,12 +53,15 @@ METHODS: dict[str, tuple[str, dict]] = {
     "ekf-nogate": ("ekf", dict(gate=None, init_robust="cauchy")),
     "ekf-paper": ("ekf", dict(gate=None, propagation="paper", init_robust="cauchy")),
     "ekf-plain-init": ("ekf", dict(gate=0.99)),
+    "ekf-reinit": ("ekf", dict(gate=0.99, init_robust="cauchy", reinit_after=15)),
 }
 """Named strategies. ``ekf`` is our default EKF-PBVS (consistent propagation, 99 % Mahalanobis
 gate, initialised by a Cauchy-robust PnP); ``ekf-paper`` is the paper's literal filter (its
 propagation, no gating; the paper does not say how its PnP initialisation treats outliers, so it
 shares ours, and the ablations isolate one change at a time); ``ekf-plain-init`` is ``ekf``
-initialised by the plain PnP (our ``ekf`` until 2026-12-15); the baselines ``ibvs`` and ``pbvs``
+initialised by the plain PnP (our ``ekf`` until 2026-12-15); ``ekf-reinit`` is ``ekf`` with the
+lockout recovery of :func:`jaxvs.servo.ekf_controller` (``reinit_after=15``, as ``jaxvs serve``'s
+``lost_frames``); the baselines ``ibvs`` and ``pbvs``
 are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-huber`` and
 ``pbvs-cauchy`` the same PBVS on a robust per-frame PnP."""
 

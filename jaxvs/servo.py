@@ -129,10 +129,16 @@ def _velocity_and_covariance(t, C, P, T_cdo, gain):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class EKFControllerState:
+    """The EKF-PBVS controller's carry: the filter, the last command (the next motion prior),
+    the desired pose, whether the filter has a pose (its first PnP succeeded) and
+    ``bad_frames``, the consecutive frames without enough usable keypoints (int32; counted
+    only with ``reinit_after``, else 0)."""
+
     filter: ekf.EKFState
     v_prev: jax.Array
     T_cdo: jax.Array
     initialised: jax.Array
+    bad_frames: jax.Array = dataclasses.field(default_factory=lambda: jnp.zeros((), jnp.int32))
 
 
 def ekf_controller(
@@ -150,6 +156,9 @@ def ekf_controller(
     P0_floor=(1e-3, 1e-3, 1e-3, 0.02, 0.02, 0.02),
     q_inflation: float = 1.0,
     init_robust: pnp.Robust = "none",
+    reinit_after: int | None = None,
+    reinit_min_keypoints: int = 4,
+    reinit_max_rmse_px: float = 5.0,
 ) -> Controller:
     """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
     estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
@@ -172,7 +181,25 @@ def ekf_controller(
         occluder) starts the filter far off and confident, its gate then rejects every correct
         keypoint, and the robot servos on the prediction alone: the commonest adverse failure
         in ``experiments/ablations.py`` (d). ``evaluation.METHODS["ekf"]`` uses ``"cauchy"``.
+      reinit_after: recover from a lockout, as ``jaxvs serve`` does (``lost_frames``): after
+        this many consecutive frames in which fewer than ``reinit_min_keypoints`` keypoints
+        entered the update (all gated out, occluded or undetected), start the filter again
+        from this frame's PnP (``init_robust`` kernel, or Cauchy with ``"none"``), if that
+        PnP fits at least ``reinit_min_keypoints`` keypoints with an RMS reprojection error
+        over its inliers of at most ``reinit_max_rmse_px`` pixels; else keep counting. The
+        twist of that step is the new filter's. None (the default, the paper's filter): never.
+        It solves a PnP in every step (under ``vmap`` both branches run), so it costs about
+        what PBVS-PnP costs.
     """
+    if reinit_after is not None and (
+        isinstance(reinit_after, bool) or not isinstance(reinit_after, int) or reinit_after < 1
+    ):
+        raise ValueError(f"reinit_after must be None or an int >= 1, got {reinit_after!r}")
+    if not (isinstance(reinit_min_keypoints, int) and reinit_min_keypoints >= 4):
+        raise ValueError(f"reinit_min_keypoints must be an int >= 4, got {reinit_min_keypoints!r}")
+    if not float(reinit_max_rmse_px) > 0.0:
+        raise ValueError(f"reinit_max_rmse_px must be > 0, got {reinit_max_rmse_px!r}")
+    reinit_robust = "cauchy" if init_robust == "none" else init_robust
     q_inflation = float(q_inflation)
     if not q_inflation >= 1.0:
         raise ValueError(f"q_inflation must be >= 1, got {q_inflation!r}")
@@ -200,17 +227,39 @@ def ekf_controller(
             initialised=info.ok,
         )
 
+    def _reinit(post, info, bad, meas: Measurement):
+        """The filter after a lockout check: ``(post or a re-initialised filter, bad_frames)``."""
+        locked = (info.n_used < reinit_min_keypoints) & (info.n_gated >= reinit_min_keypoints)
+        tracking = info.n_used >= reinit_min_keypoints
+        bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
+        mask = meas.mask & meas.frame_ok
+        T, pinfo = pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=reinit_robust)
+        fits = (
+            pinfo.ok
+            & (pinfo.n_inliers >= reinit_min_keypoints)
+            & (pinfo.rmse_inliers_px <= reinit_max_rmse_px)
+        )
+        do = (bad >= reinit_after) & fits
+        fresh = ekf.init(T, initial_P(pinfo))
+        post = jax.tree.map(lambda a, b: jnp.where(do, a, b), fresh, post)
+        return post, jnp.where(do, 0, bad).astype(jnp.int32)
+
     def step(cs: EKFControllerState, meas: Measurement):
         pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
         Q = meas.Q if q_inflation == 1.0 else q_inflation * meas.Q
         post, info = ekf.update(
             pred, meas.z, Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
         )
+        bad = cs.bad_frames
+        if reinit_after is not None:
+            post, bad = _reinit(post, info, bad, meas)
         v, Sigma, h = _velocity_and_covariance(post.t, post.C, post.P, cs.T_cdo, gain)
         v, s = scale_fn(v, h)
         go = cs.initialised
         v = jnp.where(go, v, 0.0)
-        new = EKFControllerState(filter=post, v_prev=v, T_cdo=cs.T_cdo, initialised=go)
+        new = EKFControllerState(
+            filter=post, v_prev=v, T_cdo=cs.T_cdo, initialised=go, bad_frames=bad
+        )
         extras = Extras(
             Sigma_v=Sigma,
             entropy=h,

@@ -24,10 +24,19 @@ def abl(tmp_path_factory):
 # Ablations
 
 
-def test_ablations_exit_zero_with_the_four_parts(abl):
+def test_ablations_exit_zero_with_the_five_parts(abl):
     rc, _, d = abl
     assert rc == 0
-    assert set(d["results"]) == {"a_propagation", "b_gating", "c_slowdown", "d_init"}
+    assert set(d["results"]) == {"a_propagation", "b_gating", "c_slowdown", "d_init", "e_reinit"}
+
+
+def test_ablation_e_runs_the_same_ekf_as_d_beside_the_recovering_one(abl):
+    d, e = abl[2]["results"]["d_init"], abl[2]["results"]["e_reinit"]
+    assert e["reinit_after"] == 15
+    for cond in ("normal", "adverse"):
+        assert e["ekf"][cond] == d["ekf"][cond]  # one run of ekf, the same trials and noise
+        r = e["ekf-reinit"][cond]
+        assert 0 <= r["sr"] <= 1 and r["n_trials"] == 5 and 0 <= r["not_converged"] <= 5
 
 
 def test_ablation_d_compares_plain_and_robust_initialisation_on_both_conditions(abl):

@@ -188,8 +188,8 @@ def ekf_controller(
         PnP fits at least ``reinit_min_keypoints`` keypoints with an RMS reprojection error
         over its inliers of at most ``reinit_max_rmse_px`` pixels; else keep counting. The
         twist of that step is the new filter's. None (the default, the paper's filter): never.
-        It solves a PnP in every step (under ``vmap`` both branches run), so it costs about
-        what PBVS-PnP costs.
+        It solves a PnP in every step (under ``vmap`` both branches run): Table I's 300
+        trials take about 3x as long as without it (README, "The EKF's initialisation").
     """
     if reinit_after is not None and (
         isinstance(reinit_after, bool) or not isinstance(reinit_after, int) or reinit_after < 1

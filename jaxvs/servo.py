@@ -131,8 +131,8 @@ def _velocity_and_covariance(t, C, P, T_cdo, gain):
 class EKFControllerState:
     """The EKF-PBVS controller's carry: the filter, the last command (the next motion prior),
     the desired pose, whether the filter has a pose (its first PnP succeeded) and
-    ``bad_frames``, the consecutive frames without enough usable keypoints (int32; counted
-    only with ``reinit_after``, else 0)."""
+    ``bad_frames`` (int32), the locked-out frames in a row (see :func:`ekf_controller`'s
+    ``reinit_after``; always 0 without it)."""
 
     filter: ekf.EKFState
     v_prev: jax.Array
@@ -181,13 +181,17 @@ def ekf_controller(
         occluder) starts the filter far off and confident, its gate then rejects every correct
         keypoint, and the robot servos on the prediction alone: the commonest adverse failure
         in ``experiments/ablations.py`` (d). ``evaluation.METHODS["ekf"]`` uses ``"cauchy"``.
-      reinit_after: recover from a lockout, as ``jaxvs serve`` does (``lost_frames``): after
-        this many consecutive frames in which fewer than ``reinit_min_keypoints`` keypoints
-        entered the update (all gated out, occluded or undetected), start the filter again
-        from this frame's PnP (``init_robust`` kernel, or Cauchy with ``"none"``), if that
-        PnP fits at least ``reinit_min_keypoints`` keypoints with an RMS reprojection error
-        over its inliers of at most ``reinit_max_rmse_px`` pixels; else keep counting. The
-        twist of that step is the new filter's. None (the default, the paper's filter): never.
+      reinit_after: recover from a lockout, as ``jaxvs serve`` re-initialises a lost filter
+        (``lost_frames``): after this many locked-out frames in a row (fewer than
+        ``reinit_min_keypoints`` keypoints entered the update while at least that many valid
+        ones were gated out), start the filter again from this frame's PnP (``init_robust``
+        kernel, or Cauchy with ``"none"``), if that PnP fits at least
+        ``reinit_min_keypoints`` inliers with an RMS reprojection error over them of at most
+        ``reinit_max_rmse_px`` pixels; else keep counting. A frame that updates with enough
+        keypoints ends the run; one with too few keypoints in view (occluded, undetected,
+        dropped) neither counts nor ends it, since a PnP of it would be no better a start.
+        The twist of the restarting step is the new filter's. None (the default, the paper's
+        filter): never.
         It solves a PnP in every step (under ``vmap`` both branches run): Table I's 300
         trials take about 3x as long as without it (README, "The EKF's initialisation").
     """

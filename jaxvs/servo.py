@@ -192,8 +192,9 @@ def ekf_controller(
         dropped) neither counts nor ends it, since a PnP of it would be no better a start.
         The twist of the restarting step is the new filter's. None (the default, the paper's
         filter): never.
-        It solves a PnP in every step (under ``vmap`` both branches run): Table I's 300
-        trials take about 3x as long as without it (README, "The EKF's initialisation").
+        For one trial it solves a PnP only in the frames that may restart (``lax.cond``);
+        under ``vmap`` both branches run in every step, and Table I's 300 trials take about 3x
+        as long as without it (README, "The EKF's initialisation").
     """
     if reinit_after is not None and (
         isinstance(reinit_after, bool) or not isinstance(reinit_after, int) or reinit_after < 1
@@ -236,17 +237,21 @@ def ekf_controller(
         locked = (info.n_used < reinit_min_keypoints) & (info.n_gated >= reinit_min_keypoints)
         tracking = info.n_used >= reinit_min_keypoints
         bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
-        mask = meas.mask & meas.frame_ok
-        T, pinfo = pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=reinit_robust)
-        fits = (
-            pinfo.ok
-            & (pinfo.n_inliers >= reinit_min_keypoints)
-            & (pinfo.rmse_inliers_px <= reinit_max_rmse_px)
-        )
-        do = (bad >= reinit_after) & fits
-        fresh = ekf.init(T, initial_P(pinfo))
-        post = jax.tree.map(lambda a, b: jnp.where(do, a, b), fresh, post)
-        return post, jnp.where(do, 0, bad).astype(jnp.int32)
+
+        def restart(post, bad):
+            mask = meas.mask & meas.frame_ok
+            T, pinfo = pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=reinit_robust)
+            fits = (
+                pinfo.ok
+                & (pinfo.n_inliers >= reinit_min_keypoints)
+                & (pinfo.rmse_inliers_px <= reinit_max_rmse_px)
+            )
+            fresh = ekf.init(T, initial_P(pinfo))
+            post = jax.tree.map(lambda a, b: jnp.where(fits, a, b), fresh, post)
+            return post, jnp.where(fits, 0, bad).astype(jnp.int32)
+
+        # One trial: the PnP runs only in a frame that may restart; under vmap, in every frame.
+        return jax.lax.cond(bad >= reinit_after, restart, lambda p, b: (p, b), post, bad)
 
     def step(cs: EKFControllerState, meas: Measurement):
         pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)

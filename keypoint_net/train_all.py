@@ -206,7 +206,7 @@ def install(src, names=None, directory=None) -> list[str]:
             "file": f"{name}.npz",
             **{k: info.get(k) for k in ("data_seed", "steps", "n_train", "batch_size", "lr")},
             "steps_total": info.get("steps_total", info.get("steps")),
-            **({"init_from": info["init_from"]} if "init_from" in info else {}),
+            "init_from": info.get("init_from"),  # None replaces an earlier file's record
             **{k: info.get(k) for k in ("train_seconds", "crop", "calib_count")},
             "device": info.get("device", "unknown"),
             "model": {"widths": list(w.model_cfg.widths), "context": list(w.model_cfg.context)},
@@ -216,10 +216,13 @@ def install(src, names=None, directory=None) -> list[str]:
             # On the clock (--budget-s) the steps depend on the machine: "steps" is what ran.
         }
         weights.update_manifest(name, entry, directory)
+        steps = info.get("steps")
+        if entry["init_from"] is not None:  # the chain's steps, and this run's
+            steps = f"{entry['steps_total']} ({steps} from {entry['init_from']['file']})"
         for cond in ("normal", "occluded"):
             r = rec["metrics"][cond]
             rows.append(
-                f"| {name} | {info.get('steps')} ({entry['device'].split(':')[-1]}) | {cond} "
+                f"| {name} | {steps} ({entry['device'].split(':')[-1]}) | {cond} "
                 f"({r['n_images']}) | {100 * r['add_01d']:.1f} % | {100 * r['proj2d_5px']:.1f} % "
                 f"| {r['kp_err_px']:.1f} / {r['kp_err_median_px']:.1f} | "
                 f"{100 * r['coverage95']:.1f} % | {100 * r['detect_rate']:.0f} % |"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 import types
 
@@ -118,3 +119,42 @@ def test_train_all_names_missing_init_files_before_rendering(tmp_path, capsys):
                         "--init-from", str(tmp_path)])  # fmt: skip
     assert "no gear.npz in" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+METRICS = {"n_images": 2, "add_01d": 0.5, "proj2d_5px": 0.5, "kp_err_px": 3.0,
+           "kp_err_median_px": 2.0, "coverage95": 0.95, "detect_rate": 1.0}  # fmt: skip
+
+
+def _run_folder(d, path, args):
+    """A ``train_all --out`` folder holding ``path`` as gear.npz and its summary entry."""
+    d.mkdir()
+    (d / "gear.npz").write_bytes(path.read_bytes())
+    info = weights.load(path).info
+    rec = {"metrics": {"normal": METRICS, "occluded": METRICS}, "info": info}
+    (d / "summary.json").write_text(json.dumps({"args": args, "gear": rec}))
+    return d
+
+
+def test_install_ships_the_file_and_records_the_chain_in_the_manifest(chain, tmp_path):
+    src = _run_folder(tmp_path / "run", chain.second, {"batch": 2, "init_from": "shipped"})
+    rows = train_all.install(src, directory=tmp_path / "shipped")
+    entry = weights.manifest(tmp_path / "shipped")["gear"]
+    assert (tmp_path / "shipped" / "gear.npz").read_bytes() == chain.second.read_bytes()
+    assert entry["steps"] == 3 and entry["steps_total"] == 5
+    assert entry["init_from"]["file"] == chain.first.name
+    assert "--init-from shipped" in entry["command"]
+    assert rows[0].startswith(f"| gear | 5 (3 from {chain.first.name})")
+
+
+def test_install_of_a_file_from_scratch_clears_an_earlier_init_record(chain, tmp_path):
+    shipped = tmp_path / "shipped"
+    train_all.install(_run_folder(tmp_path / "a", chain.second, {}), directory=shipped)
+    train_all.install(_run_folder(tmp_path / "b", chain.first, {}), directory=shipped)
+    entry = weights.manifest(shipped)["gear"]
+    assert entry["init_from"] is None and entry["steps_total"] == entry["steps"] == 2
+
+
+def test_install_names_a_part_without_files(tmp_path):
+    (tmp_path / "summary.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="no weights file and summary entry for 'cat'"):
+        train_all.install(tmp_path, ["cat"], directory=tmp_path / "shipped")

@@ -126,6 +126,8 @@ def train_object(
     owner = None if init is None else init.info.get("object")
     if owner is not None and owner != name:  # before any rendering
         raise ValueError(f"init_from={init_from!s} holds weights of part {owner!r}, not {name!r}")
+    if init is not None:
+        model_cfg = _init_model_cfg(init, init_from, model_cfg)
     if data_dir is not None:
         ds = data.load(data_dir)
         if ds.meta["object"] != name:
@@ -141,6 +143,8 @@ def train_object(
         ds = dataset(name, seed, count, render_cfg, workers=workers, progress=progress,
                      mesh=part)  # fmt: skip
     obj = data.part(name, part)
+    if init is not None:
+        weights.check_keypoints(init, obj.keypoints, f"part {name!r}")
     n_kp = int(ds.keypoints.shape[1])
     if n_kp != len(obj.keypoints):
         raise ValueError(
@@ -151,8 +155,6 @@ def train_object(
             f"model_cfg.n_keypoints={model_cfg.n_keypoints} but the part has {n_kp} keypoints"
         )
     model_cfg = dataclasses.replace(model_cfg, n_keypoints=n_kp)
-    if init is not None:
-        model_cfg = _init_model_cfg(init, init_from, name, obj, model_cfg)
     tc = train_cfg or train.TrainConfig(steps=steps, seed=seed)
     run = name if part is None else f"{name}_{part_key(part)}"  # another part: another run
     out = cache_dir() / "runs" / run if out is None else Path(out)
@@ -216,13 +218,14 @@ def _init_record(init_from, info: dict) -> dict:
     return {"file": path.name, "sha256": sha, **rec, "steps_total": _steps_total(info)}
 
 
-def _init_model_cfg(init, init_from, name, obj, model_cfg) -> ModelConfig:
-    """``model_cfg`` with ``init``'s architecture, or a ValueError where they conflict."""
-    weights.check_keypoints(init, obj.keypoints, f"part {name!r}")
-    arch = ("widths", "context", "n_keypoints")
+def _init_model_cfg(init, init_from, model_cfg) -> ModelConfig:
+    """``model_cfg`` with ``init``'s architecture (before any rendering; the keypoint count is
+    checked against the part's by ``weights.check_keypoints``), or a ValueError where the widths
+    or context blocks conflict."""
+    arch = ("widths", "context")
     mine = {k: getattr(model_cfg, k) for k in arch}
     theirs = {k: getattr(init.model_cfg, k) for k in arch}
-    default = {**{k: getattr(model.DEFAULT, k) for k in arch}, "n_keypoints": mine["n_keypoints"]}
+    default = {k: getattr(model.DEFAULT, k) for k in arch}
     if mine not in (theirs, default):
         raise ValueError(
             f"init_from={init_from!s} is a network with {theirs}, but model_cfg asks for {mine}; "

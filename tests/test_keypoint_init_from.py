@@ -103,14 +103,16 @@ def test_a_file_trained_from_scratch_counts_only_its_own_steps(chain):
     assert info["steps_total"] == info["steps"] == 2 and "init_from" not in info
 
 
-def test_continuing_from_another_parts_file_is_a_value_error(chain):
+def test_continuing_from_another_parts_file_is_a_value_error_before_rendering(chain, tmp_path):
     with pytest.raises(ValueError, match="holds weights of part 'gear', not 'pipe'"):
-        _fit("pipe", chain.root, init_from=chain.first, tag="x")
+        _fit("pipe", tmp_path, init_from=chain.first, tag="x")
+    assert not (tmp_path / "cache").exists()
 
 
-def test_continuing_with_another_architecture_is_a_value_error(chain):
+def test_continuing_with_another_architecture_is_a_value_error_before_rendering(chain, tmp_path):
     with pytest.raises(ValueError, match="leave model_cfg's architecture at its default"):
-        _fit("gear", chain.root, init_from=chain.first, model_cfg=OTHER, tag="y")
+        _fit("gear", tmp_path, init_from=chain.first, model_cfg=OTHER, tag="y")
+    assert not (tmp_path / "cache").exists()
 
 
 def test_train_all_names_missing_init_files_before_rendering(tmp_path, capsys):

@@ -193,7 +193,7 @@ def ekf_controller(
         The twist of the restarting step is the new filter's. None (the default, the paper's
         filter): never.
         For one trial it solves a PnP only in the frames that may restart (``lax.cond``);
-        under ``vmap`` both branches run in every step, and Table I's 300 trials take about 3x
+        under ``vmap`` both branches run in every step, and Table I's 300 trials take about 2.2x
         as long as without it (README, "The EKF's initialisation").
     """
     if reinit_after is not None and (

@@ -296,9 +296,11 @@ def train(
         )
     step_fn, opt = make_step(cfg, model_cfg)
     key = jax.random.PRNGKey(cfg.seed)
-    params = _model.init(key, model_cfg, (h, w))
-    if init_params is not None:
-        params = _check_init(init_params, params)
+    if init_params is None:
+        params = _model.init(key, model_cfg, (h, w))
+    else:  # checked against the network's shapes, no random initialisation computed
+        shapes = jax.eval_shape(lambda k: _model.init(k, model_cfg, (h, w)), key)
+        params = _check_init(init_params, shapes)
     state = init_state(params, opt)
     ckpt = out / "checkpoint.msgpack"
     if ckpt.exists():

@@ -1,8 +1,9 @@
 """Benchmark of one perception-control step: jaxvs (jit, vmap, scan) against plain NumPy.
 
 One step = ``ekf.predict`` (consistent propagation) + ``ekf.update`` with 9 keypoints
-(information form) + ``control.pbvs_velocity_from_state`` + ``control.velocity_covariance``
-(``J P J^T``, ``J = dv/d dx``) + ``control.entropy``, built from the public API only. The peer
+(information form) + ``control.velocity_and_covariance`` (the twist and ``J P J^T``,
+``J = dv/d dx`` by ``jax.jacfwd``, or with ``--jacobian analytic`` in closed form, as the NumPy
+peer takes it) + ``control.entropy``, built from the public API only. The peer
 is ``benchmarks/numpy_reference.py``; both run in this process, on the same inputs, and must
 agree (float64, relative 1e-6) before anything is timed.
 
@@ -130,11 +131,15 @@ def jit(f, **kw):
 # --------------------------------------------------------------------------- the steps
 
 
+# How the step takes the velocity Jacobian ("jacfwd" or "analytic"); set once by main().
+STEP = {"jacobian": "jacfwd"}
+
+
 def jax_step(state, v_c, z, Q, X_o, K, T_cdo):
     """One step from the public API: ``(state, v, Sigma_v, h)``."""
     state = ekf.predict(state, v_c, DT, SIGMA_V, SIGMA_W)
     state, _ = ekf.update(state, z, Q, X_o, K)
-    v, Sigma_v = control.velocity_and_covariance(state, T_cdo, GAIN)
+    v, Sigma_v = control.velocity_and_covariance(state, T_cdo, GAIN, jacobian=STEP["jacobian"])
     return state, v, Sigma_v, control.entropy(Sigma_v)
 
 
@@ -267,7 +272,9 @@ def rel(a, b):
 def agreement(trials, X_o, K, dtype, n):
     """Largest relative differences JAX vs NumPy over ``n`` trials, per output."""
     step = jax.jit(jax_step)
-    jacobian = jax.jit(control.velocity_jacobian)
+    jacobian = jax.jit(
+        lambda s, T, g: control.velocity_jacobian(s, T, g, jacobian=STEP["jacobian"])
+    )
     args = jax_args(trials, X_o, K, dtype)
     worst = dict.fromkeys(("t", "C", "P", "v", "Sigma_v", "h", "J"), 0.0)
     for i in range(n):
@@ -606,7 +613,11 @@ def profile(pool, X_o, K, dtype, B):
             lambda s, T: control.pbvs_velocity_from_state(s, T, GAIN),
             (0, 0),
         ),
-        ("velocity_covariance", lambda s, T: control.velocity_covariance(s, T, GAIN), (0, 0)),
+        (
+            "velocity_covariance",
+            lambda s, T: control.velocity_covariance(s, T, GAIN, jacobian=STEP["jacobian"]),
+            (0, 0),
+        ),
         ("entropy", control.entropy, (0,)),
     ]
     # Inputs of each part: the outputs of the parts before it.
@@ -658,12 +669,20 @@ def main(argv=None):
         "--profile", action="store_true", help="time each part alone (float32, vmap 65536)"
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke test)")
+    p.add_argument(
+        "--jacobian",
+        choices=control.VELOCITY_JACOBIANS,
+        default="jacfwd",
+        help="how the step takes Sigma_v's Jacobian (the NumPy peer's is analytic)",
+    )
     add_xla_arguments(p)
     opts = p.parse_args(argv)
     apply_xla_arguments(opts)
+    STEP["jacobian"] = opts.jacobian
 
     info = machine()
     info["XLA compiler options"] = XLA["options"] or "XLA defaults"
+    info["velocity Jacobian"] = opts.jacobian
     print("One perception-control step: jaxvs vs NumPy")
     for k, v in info.items():
         print(f"  {k}: {v}")

@@ -7,20 +7,22 @@ current interaction matrix::
 
 The velocity covariance propagates the EKF posterior through the law, ``Sigma_v = J P J^T`` with
 ``J = d v_c / d dx`` at the estimate, taken with ``jax.jacfwd`` through the filter's own injection
-(``t + dt``, ``exp(dphi^) C``). Its differential entropy is
+(``t + dt``, ``exp(dphi^) C``), or in closed form (``jacobian="analytic"``, the same ``J`` to
+rounding and about 4x cheaper; :func:`velocity_jacobian`). Its differential entropy is
 ``h = 0.5 ln((2 pi e)^6 det Sigma_v)`` nats, computed from a Cholesky factor.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import ekf, se3, so3
-from jaxvs._checks import as_float
+from jaxvs._checks import as_float, choice
 
 __all__ = [
     "pbvs_velocity",
@@ -28,6 +30,7 @@ __all__ = [
     "velocity_jacobian",
     "velocity_covariance",
     "velocity_and_covariance",
+    "VELOCITY_JACOBIANS",
     "entropy",
     "entropy_scale",
     "smooth_entropy_scale",
@@ -63,6 +66,10 @@ def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
     return pbvs_velocity(ekf.pose(state), T_cdo, gain)
 
 
+VelocityJacobian = Literal["jacfwd", "analytic"]
+VELOCITY_JACOBIANS = ("jacfwd", "analytic")
+
+
 def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
     """``(J, v_c)`` from one ``jax.jacfwd`` pass: the velocity is its primal output (the
     injection of ``dx = 0`` is exact, so it equals :func:`pbvs_velocity_from_state`)."""
@@ -71,21 +78,57 @@ def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
     return jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
 
 
-def velocity_jacobian(state: ekf.EKFState, T_cdo, gain):
-    """``J = d v_c / d dx`` (6, 6) at the estimate, by ``jax.jacfwd`` through the injection."""
-    return _jacobian_and_velocity(state, T_cdo, gain)[0]
+def _analytic_jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
+    """``(J, v_c)`` in closed form (see :func:`velocity_jacobian`)."""
+    T_cdo = as_float(T_cdo, "T_cdo", (4, 4)).astype(state.t.dtype)
+    C_cdo, t_cdo = T_cdo[:3, :3], T_cdo[:3, 3]
+    a = la.matvec(state.C, la.matvec(C_cdo.T, t_cdo))
+    thetau = so3.log(la.matmul(C_cdo, state.C.T))
+    v = -gain * jnp.concatenate([a - state.t, thetau])  # C_cdc^T t_cdc = a - t
+    eye = jnp.eye(3, dtype=state.t.dtype)
+    zero = jnp.zeros((3, 3), state.t.dtype)
+    J = gain * jnp.block([[eye, so3.hat(a)], [zero, so3.right_jacobian_inv(thetau)]])
+    return J, v
 
 
-def velocity_covariance(state: ekf.EKFState, T_cdo, gain):
-    """Velocity covariance ``Sigma_v = J P J^T`` (6, 6), (m/s, rad/s)^2."""
-    J = velocity_jacobian(state, T_cdo, gain)
+def _jacobian_fn(jacobian: VelocityJacobian):
+    choice(jacobian, "jacobian", VELOCITY_JACOBIANS)
+    return _jacobian_and_velocity if jacobian == "jacfwd" else _analytic_jacobian_and_velocity
+
+
+def velocity_jacobian(state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJacobian = "jacfwd"):
+    """``J = d v_c / d dx`` (6, 6) at the estimate, for the filter's injection
+    ``t + dt``, ``exp(dphi^) C``.
+
+    ``jacobian="jacfwd"`` (the default) differentiates the law through the injection with
+    ``jax.jacfwd``; ``"analytic"`` is its closed form: with ``C_cdc = C_cdo C^T``,
+    ``theta u = log(C_cdc)`` and ``a = C C_cdo^T t_cdo`` (so that ``C_cdc^T t_cdc = a - t``),
+
+        J = gain [[I, a^], [0, J_r^-1(theta u)]],
+
+    since ``exp(dphi^) a = a - a^ dphi`` to first order and ``C_cdc exp(-dphi^)`` moves
+    ``theta u`` by ``-J_r^-1(theta u) dphi``. The two agree to rounding (tested); the closed form
+    is cheaper (velocity and ``Sigma_v`` about 4x faster under ``vmap`` on the CPU, BENCHMARKS.md).
+    """
+    return _jacobian_fn(jacobian)(state, T_cdo, gain)[0]
+
+
+def velocity_covariance(state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJacobian = "jacfwd"):
+    """Velocity covariance ``Sigma_v = J P J^T`` (6, 6), (m/s, rad/s)^2; ``jacobian`` as in
+    :func:`velocity_jacobian`."""
+    J = velocity_jacobian(state, T_cdo, gain, jacobian=jacobian)
     return la.sandwich(J, state.P)
 
 
-def velocity_and_covariance(state: ekf.EKFState, T_cdo, gain):
-    """``(v_c, Sigma_v)``: :func:`pbvs_velocity_from_state` and :func:`velocity_covariance` from
-    one ``jax.jacfwd`` pass (the twist is its primal output; the law is evaluated once)."""
-    J, v = _jacobian_and_velocity(state, T_cdo, gain)
+def velocity_and_covariance(
+    state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJacobian = "jacfwd"
+):
+    """``(v_c, Sigma_v)``: :func:`pbvs_velocity_from_state` and :func:`velocity_covariance` in
+    one pass (with ``"jacfwd"``, the twist is the ``jacfwd``'s primal output, so the law is
+    evaluated once). Either ``jacobian`` gives the same twist and ``Sigma_v`` to rounding (about 1e-7
+    relative in float32), not bit for bit: a chaotic episode (PBVS on per-frame PnP under
+    occlusion) may then take another path."""
+    J, v = _jacobian_fn(jacobian)(state, T_cdo, gain)
     return v, la.sandwich(J, state.P)
 
 

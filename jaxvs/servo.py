@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
+from jaxvs._checks import choice
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
 
@@ -116,9 +117,9 @@ def _no_slowdown(v, h):
     return v, jnp.ones((), v.dtype)
 
 
-def _velocity_and_covariance(t, C, P, T_cdo, gain):
+def _velocity_and_covariance(t, C, P, T_cdo, gain, jacobian="jacfwd"):
     state = ekf.EKFState(t=t, C=C, P=P)
-    v, Sigma = control.velocity_and_covariance(state, T_cdo, gain)
+    v, Sigma = control.velocity_and_covariance(state, T_cdo, gain, jacobian=jacobian)
     return v, Sigma, control.entropy(Sigma)
 
 
@@ -159,6 +160,7 @@ def ekf_controller(
     reinit_after: int | None = None,
     reinit_min_keypoints: int = 4,
     reinit_max_rmse_px: float = 5.0,
+    velocity_jacobian: control.VelocityJacobian = "jacfwd",
 ) -> Controller:
     """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
     estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
@@ -195,7 +197,11 @@ def ekf_controller(
         For one trial it solves a PnP only in the frames that may restart (``lax.cond``);
         under ``vmap`` both branches run in every step, and Table I's 300 trials take about 2.2x
         as long as without it (README, "The EKF's initialisation").
+      velocity_jacobian: how ``Sigma_v``'s Jacobian is taken: ``"jacfwd"`` (the default) or
+        ``"analytic"``, its closed form (:func:`jaxvs.control.velocity_jacobian`; equal to
+        rounding, cheaper).
     """
+    choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     if reinit_after is not None and (
         isinstance(reinit_after, bool) or not isinstance(reinit_after, int) or reinit_after < 1
     ):
@@ -262,7 +268,9 @@ def ekf_controller(
         bad = cs.bad_frames
         if reinit_after is not None:
             post, bad = _reinit(post, info, bad, meas)
-        v, Sigma, h = _velocity_and_covariance(post.t, post.C, post.P, cs.T_cdo, gain)
+        v, Sigma, h = _velocity_and_covariance(
+            post.t, post.C, post.P, cs.T_cdo, gain, velocity_jacobian
+        )
         v, s = scale_fn(v, h)
         go = cs.initialised
         v = jnp.where(go, v, 0.0)
@@ -409,6 +417,7 @@ def pbvs_controller(
     robust: pnp.Robust = "none",
     warm_start: bool = True,
     slowdown: Slowdown | None = None,
+    velocity_jacobian: control.VelocityJacobian = "jacfwd",
 ) -> Controller:
     """PBVS on a per-frame uncertainty-weighted PnP pose (the paper's PBVS+PVNet baseline).
 
@@ -416,8 +425,10 @@ def pbvs_controller(
     ``cv2.solvePnP(useExtrinsicGuess=True)``); the closed-form DLT start is always tried, so every
     frame's pose is still estimated from that frame's keypoints alone. The velocity covariance is
     the PnP covariance pushed through the law (not in the paper; reported, and used only if a
-    ``slowdown`` is given). A frame where PnP fails gives zero velocity.
+    ``slowdown`` is given; ``velocity_jacobian`` as in :func:`ekf_controller`). A frame where
+    PnP fails gives zero velocity.
     """
+    choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     first = _pnp_init(X_o, K, robust)
@@ -431,7 +442,7 @@ def pbvs_controller(
     def step(cs: PnPControllerState, meas):
         T, info = track(cs.T_prev, meas)
         C, t = se3.to_rt(T)
-        v, Sigma, h = _velocity_and_covariance(t, C, info.cov, cs.T_cdo, gain)
+        v, Sigma, h = _velocity_and_covariance(t, C, info.cov, cs.T_cdo, gain, velocity_jacobian)
         v, s = scale_fn(v, h)
         v = jnp.where(info.ok, v, 0.0)
         T_keep = jnp.where(info.ok, T, cs.T_prev)

@@ -277,6 +277,12 @@ CONTROL_CASES = {
     ),
     "velocity_jacobian": lambda a: control.velocity_jacobian(_st(a), a["T_cdo"], a["gain"]),
     "velocity_covariance": lambda a: control.velocity_covariance(_st(a), a["T_cdo"], a["gain"]),
+    "velocity_jacobian_analytic": lambda a: control.velocity_jacobian(
+        _st(a), a["T_cdo"], a["gain"], jacobian="analytic"
+    ),
+    "velocity_and_covariance_analytic": lambda a: control.velocity_and_covariance(
+        _st(a), a["T_cdo"], a["gain"], jacobian="analytic"
+    ),
     "entropy": lambda a: control.entropy(a["Sigma"]),
     "entropy_scale": lambda a: control.entropy_scale(a["h"], 0.0, 0.2),
     "smooth_entropy_scale": lambda a: control.smooth_entropy_scale(a["h"], 0.0, 0.5, 0.2),

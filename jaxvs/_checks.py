@@ -53,6 +53,16 @@ def positive_scalar(x, name: str) -> None:
         raise ValueError(f"{name} must be > 0, got {x}")
 
 
+def real_number(x, name: str) -> float:
+    """``float(x)`` of a concrete real number, or a ValueError naming the argument."""
+    try:
+        if isinstance(x, (bool, str, bytes)):
+            raise TypeError
+        return float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {x!r}") from None
+
+
 def choice(value: str, name: str, options: Sequence[str]) -> str:
     if value not in options:
         raise ValueError(f"{name} must be one of {list(options)}, got {value!r}")

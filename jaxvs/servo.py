@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
-from jaxvs._checks import choice
+from jaxvs._checks import choice, real_number
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
 
@@ -208,10 +208,10 @@ def ekf_controller(
         raise ValueError(f"reinit_after must be None or an int >= 1, got {reinit_after!r}")
     if not (isinstance(reinit_min_keypoints, int) and reinit_min_keypoints >= 4):
         raise ValueError(f"reinit_min_keypoints must be an int >= 4, got {reinit_min_keypoints!r}")
-    if not float(reinit_max_rmse_px) > 0.0:
+    if not real_number(reinit_max_rmse_px, "reinit_max_rmse_px") > 0.0:
         raise ValueError(f"reinit_max_rmse_px must be > 0, got {reinit_max_rmse_px!r}")
     reinit_robust = "cauchy" if init_robust == "none" else init_robust
-    q_inflation = float(q_inflation)
+    q_inflation = real_number(q_inflation, "q_inflation")
     if not q_inflation >= 1.0:
         raise ValueError(f"q_inflation must be >= 1, got {q_inflation!r}")
     if init_robust not in pnp.ROBUST_KERNELS:

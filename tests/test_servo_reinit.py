@@ -92,6 +92,9 @@ def test_a_tracking_filter_steps_as_without_recovery():
         (dict(reinit_after=2.5), "reinit_after"),
         (dict(reinit_after=5, reinit_min_keypoints=3), "reinit_min_keypoints"),
         (dict(reinit_after=5, reinit_max_rmse_px=0.0), "reinit_max_rmse_px"),
+        (dict(reinit_after=5, reinit_max_rmse_px="5 px"), "reinit_max_rmse_px"),
+        (dict(reinit_after=5, reinit_max_rmse_px=None), "reinit_max_rmse_px"),
+        (dict(q_inflation="ten"), "q_inflation"),
     ],
 )
 def test_bad_recovery_settings_are_errors_naming_them(kw, match):

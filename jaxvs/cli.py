@@ -1,4 +1,6 @@
-"""The ``jaxvs`` command line: ``jaxvs demo`` (more subcommands arrive with their issues)."""
+"""The ``jaxvs`` command line: simulate (``demo``, ``evaluate``), drive a robot (``serve``,
+``keys``) and make the keypoint network (``render-keypoints``, ``train-keypoints``,
+``eval-keypoints``). ``jaxvs COMMAND --help`` for each."""
 
 from __future__ import annotations
 
@@ -288,7 +290,7 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxvs", description=__doc__)
+    p = argparse.ArgumentParser(prog="jaxvs", description=__doc__.replace("``", ""))
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="one closed-loop episode on a free-flying camera")
     d.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")

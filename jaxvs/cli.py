@@ -292,26 +292,53 @@ def cmd_evaluate(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvs", description=__doc__.replace("``", ""))
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="one closed-loop episode on a free-flying camera")
-    d.add_argument("--method", choices=["ekf", "pbvs", "ibvs"], default="ekf")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--steps", type=int, default=300)
+    d = sub.add_parser(
+        "demo",
+        help="one closed-loop episode on a free-flying camera",
+        description="One closed-loop episode on a kinematic free-flying camera (like ViSP's "
+        "vpSimulatorCamera) with noisy synthetic keypoints; prints the final translation and "
+        "rotation errors.",
+    )
+    d.add_argument(
+        "--method",
+        choices=["ekf", "pbvs", "ibvs"],
+        default="ekf",
+        help="EKF-PBVS (the paper's), PBVS on per-frame PnP, or IBVS",
+    )
+    d.add_argument("--seed", type=int, default=0, help="seed of the trial and its noise")
+    d.add_argument("--steps", type=int, default=300, help="frames at 30 Hz")
     d.add_argument("--gain", type=float, default=1.0, help="control gain lambda, 1/s")
     d.add_argument("--noise-px", type=float, default=1.0, help="keypoint noise std, px")
-    d.add_argument("--outlier-rate", type=float, default=0.0)
-    d.add_argument("--dropout-rate", type=float, default=0.0)
+    d.add_argument(
+        "--outlier-rate", type=float, default=0.0, help="fraction of keypoints that are outliers"
+    )
+    d.add_argument(
+        "--dropout-rate", type=float, default=0.0, help="fraction of keypoints not detected"
+    )
     d.add_argument("--plot", default=None, help="write pose error and velocity to this PNG")
     d.set_defaults(func=cmd_demo)
 
-    e = sub.add_parser("evaluate", help="batched Monte-Carlo evaluation (the paper's Table I)")
-    e.add_argument("--objects", default="zigzag,pipe,gear,cat,connector")
+    e = sub.add_parser(
+        "evaluate",
+        help="batched Monte-Carlo evaluation (the paper's Table I)",
+        description="Batched Monte-Carlo evaluation of servo strategies: the paper's Table I "
+        "(success rate, final errors and more, with 95 % intervals) over objects, "
+        "conditions and trials, vmapped; writes JSON and plots under --out.",
+    )
+    e.add_argument(
+        "--objects",
+        default="zigzag,pipe,gear,cat,connector",
+        help="comma-separated names of jaxvs.objects parts",
+    )
     e.add_argument(
         "--methods",
         default="ibvs,pbvs,ekf",
         help="comma-separated names of jaxvs.evaluation.METHODS, e.g. ekf-plain-init, "
         "pbvs-cauchy (an unknown name lists them all; default: Table I's three)",
     )
-    e.add_argument("--conditions", default="normal,adverse")
+    e.add_argument(
+        "--conditions", default="normal,adverse", help="normal and/or adverse (comma-separated)"
+    )
     e.add_argument("--trials", type=int, default=30, help="trials per object and condition")
     e.add_argument(
         "--world",
@@ -340,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="render processes for --detector network (1: a thread of this process)",
     )
-    e.add_argument("--steps", type=int, default=300)
+    e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(
         "--v-tol-lin",
         type=float,
@@ -357,11 +384,11 @@ def build_parser() -> argparse.ArgumentParser:
         "the desired pose, servo.EpisodeConfig.teach_frames; it cancels a detector's error that "
         "repeats at the same view); success is judged against the given pose either way",
     )
-    e.add_argument("--gain", type=float, default=1.0)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--gain", type=float, default=1.0, help="control gain lambda, 1/s")
+    e.add_argument("--seed", type=int, default=0, help="seed of the trials and their noise")
     e.add_argument("--chunk", type=int, default=1024, help="trials per jitted call")
-    e.add_argument("--out", default="results")
-    e.add_argument("--no-plots", action="store_true")
+    e.add_argument("--out", default="results", help="folder for the JSON and plots")
+    e.add_argument("--no-plots", action="store_true", help="JSON only")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
     _add_plugin_commands(sub)

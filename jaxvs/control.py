@@ -15,7 +15,7 @@ rounding and about 4x cheaper; :func:`velocity_jacobian`). Its differential entr
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -67,7 +67,7 @@ def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
 
 
 VelocityJacobian = Literal["jacfwd", "analytic"]
-VELOCITY_JACOBIANS = ("jacfwd", "analytic")
+VELOCITY_JACOBIANS = get_args(VelocityJacobian)
 
 
 def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):

@@ -117,7 +117,7 @@ def _no_slowdown(v, h):
     return v, jnp.ones((), v.dtype)
 
 
-def _velocity_and_covariance(t, C, P, T_cdo, gain, jacobian="jacfwd"):
+def _velocity_and_covariance(t, C, P, T_cdo, gain, jacobian):
     state = ekf.EKFState(t=t, C=C, P=P)
     v, Sigma = control.velocity_and_covariance(state, T_cdo, gain, jacobian=jacobian)
     return v, Sigma, control.entropy(Sigma)
@@ -208,7 +208,8 @@ def ekf_controller(
         raise ValueError(f"reinit_after must be None or an int >= 1, got {reinit_after!r}")
     if not (isinstance(reinit_min_keypoints, int) and reinit_min_keypoints >= 4):
         raise ValueError(f"reinit_min_keypoints must be an int >= 4, got {reinit_min_keypoints!r}")
-    if not real_number(reinit_max_rmse_px, "reinit_max_rmse_px") > 0.0:
+    reinit_max_rmse_px = real_number(reinit_max_rmse_px, "reinit_max_rmse_px")
+    if not reinit_max_rmse_px > 0.0:
         raise ValueError(f"reinit_max_rmse_px must be > 0, got {reinit_max_rmse_px!r}")
     reinit_robust = "cauchy" if init_robust == "none" else init_robust
     q_inflation = real_number(q_inflation, "q_inflation")

@@ -143,7 +143,8 @@ def test_ekf_controller_with_the_analytic_jacobian_commands_the_same_twist_and_c
     np.testing.assert_allclose(v_a, v_j, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(ex_a.Sigma_v, ex_j.Sigma_v, rtol=1e-4, atol=1e-12)
     np.testing.assert_allclose(ex_a.entropy, ex_j.entropy, rtol=1e-5)
-    np.testing.assert_array_equal(s_a.filter.P, s_j.filter.P)  # the filter is untouched
+    # The filter's update is the same computation either way (to rounding: two programs).
+    np.testing.assert_allclose(s_a.filter.P, s_j.filter.P, rtol=1e-6, atol=1e-12)
 
 
 @pytest.mark.parametrize("factory", [servo.ekf_controller, servo.pbvs_controller])

@@ -345,7 +345,9 @@ def initialised_on_a_frame_with_displaced_keypoints():
     ``{init_robust: translation error of the init, m}``."""
     tr = trial_at(MODERATE)
     uv = jax.vmap(lambda X: camera.project(K32, (tr.T_co[:3, :3] @ X) + tr.T_co[:3, 3]))(X32)
-    uv = uv.at[jnp.array([0, 3, 6])].add(jnp.array([[40.0, 0.0], [0.0, -40.0], [-180.0, 150.0]]))
+    uv = uv.at[jnp.array([0, 3, 6])].add(
+        jnp.array([[40.0, 0.0], [0.0, -40.0], [-180.0, 150.0]], dtype=F32)
+    )
     meas = detector.Measurement.create(uv, jnp.broadcast_to(jnp.eye(2, dtype=F32), (9, 2, 2)))
     out = {}
     for kind in ("none", "huber", "cauchy"):

@@ -63,6 +63,16 @@ def real_number(x, name: str) -> float:
         raise ValueError(f"{name} must be a real number, got {x!r}") from None
 
 
+def bool_mask(mask, n: int, name: str = "mask"):
+    """``mask`` as a boolean ``(n,)`` array (all True when None), or a ValueError naming it."""
+    if mask is None:
+        return jnp.ones((n,), bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {tuple(mask.shape)}")
+    return mask.astype(bool)
+
+
 def choice(value: str, name: str, options: Sequence[str]) -> str:
     if value not in options:
         raise ValueError(f"{name} must be one of {list(options)}, got {value!r}")

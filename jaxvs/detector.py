@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3
-from jaxvs._checks import as_float
+from jaxvs._checks import as_float, bool_mask
 
 __all__ = [
     "Measurement",
@@ -57,9 +57,7 @@ class Measurement:
         if Q.shape[0] != z.shape[0]:
             raise ValueError(f"z and Q must agree on N: got {z.shape[0]} and {Q.shape[0]}")
         n = z.shape[0]
-        mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
-        if mask.shape != (n,):
-            raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
+        mask = bool_mask(mask, n)
         return Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask))
 
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3, so3
-from jaxvs._checks import as_float, choice, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, same_dim
 
 __all__ = [
     "EKFState",
@@ -291,13 +291,7 @@ def update(
     n = z.shape[0]
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
-    if mask is None:
-        mask = jnp.ones((n,), bool)
-    else:
-        mask = jnp.asarray(mask)
-        if mask.shape != (n,):
-            raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
-        mask = mask.astype(bool)
+    mask = bool_mask(mask, n)
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations must be a positive int, got {iterations!r}")
     gate_d2 = None if gate is None else chi2_2dof(gate)

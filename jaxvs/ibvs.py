@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3
-from jaxvs._checks import as_float, choice, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, same_dim
 
 __all__ = [
     "IBVSInfo",
@@ -124,15 +124,6 @@ def pinv(L, rcond=1e-6):
     return (Vt.T * inv[None, :]) @ U.T
 
 
-def _bool_mask(mask, n):
-    if mask is None:
-        return jnp.ones((n,), bool)
-    mask = jnp.asarray(mask)
-    if mask.shape != (n,):
-        raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
-    return mask.astype(bool)
-
-
 def velocity(
     s,
     s_star,
@@ -175,7 +166,7 @@ def velocity(
     same_dim("s", n, "s_star", s_star.shape[0])
     same_dim("s", n, "Z", Z.shape[0])
     same_dim("s", n, "Z_star", Z_star.shape[0])
-    mask = _bool_mask(mask, n)
+    mask = bool_mask(mask, n)
     dtype = jnp.result_type(s, s_star, Z, Z_star)
     s, s_star, Z, Z_star = (a.astype(dtype) for a in (s, s_star, Z, Z_star))
     gain = jnp.asarray(gain, dtype)

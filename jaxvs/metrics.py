@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import se3, so3
-from jaxvs._checks import as_float, same_dim
+from jaxvs._checks import as_float, bool_mask, same_dim
 
 __all__ = [
     "add",
@@ -121,13 +121,7 @@ def path_length(positions, mask=None):
     """
     positions = as_float(positions, "positions", ("T", 3))
     T = positions.shape[0]
-    if mask is None:
-        mask = jnp.ones((T,), bool)
-    else:
-        mask = jnp.asarray(mask)
-        if mask.shape != (T,):
-            raise ValueError(f"mask must have shape ({T},), got {tuple(mask.shape)}")
-        mask = mask.astype(bool)
+    mask = bool_mask(mask, T)
     if T < 2:
         return jnp.zeros((), positions.dtype)
     p = jnp.where(mask[:, None], positions, 0.0)
@@ -232,13 +226,7 @@ def pearson(a, b, mask=None):
     dtype = jnp.result_type(a, b)
     a, b = a.astype(dtype), b.astype(dtype)
     n = a.shape[0]
-    if mask is None:
-        mask = jnp.ones((n,), bool)
-    else:
-        mask = jnp.asarray(mask)
-        if mask.shape != (n,):
-            raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
-        mask = mask.astype(bool)
+    mask = bool_mask(mask, n)
     use = mask & jnp.isfinite(a) & jnp.isfinite(b)
     w = use.astype(dtype)
     count = jnp.sum(w)

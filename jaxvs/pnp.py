@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import camera, ekf, se3, so3
-from jaxvs._checks import as_float, choice, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, same_dim
 
 __all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost", "ROBUST_KERNELS"]
 
@@ -269,9 +269,7 @@ def solve(
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
     choice(robust, "robust", ROBUST_KERNELS)
-    mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask).astype(bool)
-    if mask.shape != (n,):
-        raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
+    mask = bool_mask(mask, n)
     if init is not None:
         init = as_float(init, "init", (4, 4)).astype(dtype)
 

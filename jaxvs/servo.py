@@ -194,12 +194,16 @@ def ekf_controller(
         dropped) neither counts nor ends it, since a PnP of it would be no better a start.
         The twist of the restarting step is the new filter's. None (the default, the paper's
         filter): never.
-        For one trial it solves a PnP only in the frames that may restart (``lax.cond``);
-        under ``vmap`` both branches run in every step, and Table I's 300 trials take about 2.2x
-        as long as without it (README, "The EKF's initialisation").
       velocity_jacobian: how ``Sigma_v``'s Jacobian is taken: ``"jacfwd"`` (the default) or
         ``"analytic"``, its closed form (:func:`jaxvs.control.velocity_jacobian`; equal to
         rounding, cheaper).
+
+    A filter without a pose (its first frame's PnP failed: too few keypoints in view, a
+    dropped frame) commands zero and tries again on each later frame, with ``init_robust``'s
+    PnP accepted as :func:`init` accepts one, as ``jaxvs serve`` does; the frame that starts it
+    gives the first twist (``Extras.n_used``: that PnP's inliers). For one trial these PnPs
+    run only in the frames that need one (``lax.cond``); under ``vmap`` both branches of the
+    ``cond`` run in every step.
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     if reinit_after is not None and (
@@ -239,26 +243,34 @@ def ekf_controller(
             initialised=info.ok,
         )
 
-    def _reinit(post, info, bad, meas: Measurement):
-        """The filter after a lockout check: ``(post or a re-initialised filter, bad_frames)``."""
-        locked = (info.n_used < reinit_min_keypoints) & (info.n_gated >= reinit_min_keypoints)
-        tracking = info.n_used >= reinit_min_keypoints
-        bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
+    # The kernels of the PnPs that start the filter (a first pose) and restart it (lockout).
+    kernels = (init_robust,) if reinit_after is None else (init_robust, reinit_robust)
 
-        def restart(post, bad):
-            mask = meas.mask & meas.frame_ok
-            T, pinfo = pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=reinit_robust)
-            fits = (
-                pinfo.ok
-                & (pinfo.n_inliers >= reinit_min_keypoints)
-                & (pinfo.rmse_inliers_px <= reinit_max_rmse_px)
+    def _pnp_branch(post, bad, go, meas: Measurement):
+        """A PnP of this frame: the first pose while the filter has none (accepted as
+        :func:`init` accepts one: the fit succeeded), or a restart after ``reinit_after``
+        locked-out frames (accepted if it fits well enough). ``(post, bad, go, n_used)``."""
+        mask = meas.mask & meas.frame_ok
+        fits = {r: pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=r) for r in kernels}
+        T0, info0 = fits[init_robust]
+        start = ~go & info0.ok
+        fresh = ekf.init(T0, initial_P(info0))  # the first pose
+        n_used = jnp.where(start, info0.n_inliers, -1)
+        if reinit_after is not None:
+            T1, info1 = fits[reinit_robust]
+            restart = (
+                go
+                & (bad >= reinit_after)
+                & info1.ok
+                & (info1.n_inliers >= reinit_min_keypoints)
+                & (info1.rmse_inliers_px <= reinit_max_rmse_px)
             )
-            fresh = ekf.init(T, initial_P(pinfo))
-            post = jax.tree.map(lambda a, b: jnp.where(fits, a, b), fresh, post)
-            return post, jnp.where(fits, 0, bad).astype(jnp.int32)
-
-        # One trial: the PnP runs only in a frame that may restart; under vmap, in every frame.
-        return jax.lax.cond(bad >= reinit_after, restart, lambda p, b: (p, b), post, bad)
+            again = ekf.init(T1, initial_P(info1))
+            fresh = jax.tree.map(lambda a, b: jnp.where(restart, a, b), again, fresh)
+            start = start | restart
+            n_used = jnp.where(restart, info1.n_inliers, n_used)
+        post = jax.tree.map(lambda a, b: jnp.where(start, a, b), fresh, post)
+        return post, jnp.where(start, 0, bad).astype(jnp.int32), go | start, n_used
 
     def step(cs: EKFControllerState, meas: Measurement):
         pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
@@ -266,25 +278,39 @@ def ekf_controller(
         post, info = ekf.update(
             pred, meas.z, Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
         )
-        bad = cs.bad_frames
+        bad, go = cs.bad_frames, cs.initialised
+        need = ~go
         if reinit_after is not None:
-            post, bad = _reinit(post, info, bad, meas)
+            locked = (info.n_used < reinit_min_keypoints) & (info.n_gated >= reinit_min_keypoints)
+            tracking = info.n_used >= reinit_min_keypoints
+            bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
+            need = need | (bad >= reinit_after)
+        # One trial: the PnP runs only in a frame that needs it; under vmap, in every frame.
+        post, bad, go, n_pnp = jax.lax.cond(
+            need,
+            _pnp_branch,
+            lambda p, b, g, m: (p, b, g, jnp.full((), -1, info.n_used.dtype)),
+            post,
+            bad,
+            go,
+            meas,
+        )
         v, Sigma, h = _velocity_and_covariance(
             post.t, post.C, post.P, cs.T_cdo, gain, velocity_jacobian
         )
         v, s = scale_fn(v, h)
-        go = cs.initialised
         v = jnp.where(go, v, 0.0)
         new = EKFControllerState(
             filter=post, v_prev=v, T_cdo=cs.T_cdo, initialised=go, bad_frames=bad
         )
+        started = n_pnp >= 0  # this frame's PnP (re)started the filter
         extras = Extras(
             Sigma_v=Sigma,
             entropy=h,
             scale=s,
             T_co_est=ekf.pose(post),
-            ok=go & info.applied,
-            n_used=info.n_used,
+            ok=go & (info.applied | started),
+            n_used=jnp.where(started, n_pnp, info.n_used).astype(info.n_used.dtype),
         )
         return new, v, extras
 

@@ -413,6 +413,31 @@ def test_iterated_update_beats_single_update_from_a_large_initial_error():
     assert np.linalg.norm(iekf_err[3:]) < 0.5 * np.linalg.norm(ekf_err[3:])
 
 
+def _map_cost(state, z, Q, x):
+    """The MAP cost that the iterated update minimises, at ``x = (t, C)``:
+    ``sum_i |z_i - h_i(x)|^2_{Q_i^-1} + e^T P^-1 e`` with ``e = [t - t_prior, log(C C_prior^T)]``."""
+    t, C = x
+    r = z - jax.vmap(lambda X: camera.project(K, C @ X + t))(X_O)
+    e = jnp.concatenate([t - state.t, so3.log(C @ state.C.T)])
+    return jnp.sum(r * jnp.linalg.solve(Q, r[..., None])[..., 0]) + e @ jnp.linalg.solve(state.P, e)
+
+
+def test_iterated_update_converges_to_the_map_estimate_under_a_correlated_rotation_prior():
+    # A prior 0.47 rad off with an anisotropic, correlated rotation block: the prior residual's
+    # Jacobian diag(I, J_l^-1(e_rot)) matters (with it taken as I the fixed point is off the MAP
+    # by about half the posterior's standard deviation here).
+    P = np.diag([1e-4] * 3 + [0.01, 0.09, 0.25])
+    P[3, 4] = P[4, 3] = 0.02
+    s0 = state_of(perturb(T_CO, np.array([0.0, 0, 0, 0.3, -0.3, 0.2])), P)
+    z = project(K, T_CO, X_O)
+    Q = 25.0 * IDENTITY_Q
+    s, info = update(s0, z, Q, X_O, K, iterations=20)
+    assert bool(info.applied)
+    grad = jax.grad(lambda dx: _map_cost(s0, z, Q, ekf.retract(s.t, s.C, dx)))(jnp.zeros(6))
+    g0 = jax.grad(lambda dx: _map_cost(s0, z, Q, ekf.retract(s0.t, s0.C, dx)))(jnp.zeros(6))
+    assert np.linalg.norm(grad) < 1e-8 * np.linalg.norm(g0)
+
+
 # --------------------------------------------------------------------------------------------
 # Update: gating, masks, invalid inputs
 # --------------------------------------------------------------------------------------------

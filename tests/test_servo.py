@@ -703,3 +703,34 @@ def test_taught_desired_needs_a_controller_that_can_teach():
 def test_episode_config_refuses_unknown_desired_and_teach_frames(kw, match):
     with pytest.raises(ValueError, match=match):
         servo.EpisodeConfig(**kw)
+
+
+def _first_frames_dropped(n):
+    """The synthetic detector with its first ``n`` frames dropped (a frame counter as state)."""
+
+    def measure(count, key, T_co):
+        m = detect(key, T_co)
+        keep = count >= n
+        return count + 1, dataclasses.replace(m, mask=m.mask & keep, frame_ok=m.frame_ok & keep)
+
+    return detector.Detector(init=lambda key, trial: jnp.zeros((), jnp.int32), measure=measure)
+
+
+@functools.cache
+def ekf_episode_with_first_frames_dropped(n, reinit_after):
+    ctrl = servo.ekf_controller(
+        X32, K32, CFG.dt, gate=0.99, init_robust="cauchy", reinit_after=reinit_after
+    )
+    trial = trial_at(MODERATE)
+    run = jax.jit(lambda k: servo.episode(k, trial, WORLD, _first_frames_dropped(n), ctrl, CFG))
+    return jax.device_get(run(KEY))
+
+
+@pytest.mark.parametrize("reinit_after", [None, 15])
+def test_ekf_without_a_first_pose_waits_then_starts_from_a_later_frame(reinit_after):
+    ep = ekf_episode_with_first_frames_dropped(3, reinit_after)
+    speed = np.abs(np.asarray(ep.v)).max(axis=1)
+    assert np.all(speed[:2] == 0.0)  # no pose yet (the init's frame and two more dropped)
+    assert speed[2] > 0.0  # the first frame with keypoints starts the filter and the servo
+    score = servo.score(ep, trial_at(MODERATE), X32, DIAMETER, CFG)
+    assert bool(score["success"])

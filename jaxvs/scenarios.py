@@ -45,7 +45,7 @@ class Scenario:
 
 
 def _occluders(key, dtype):
-    k = jax.random.split(key, 6)
+    k = jax.random.split(key, 7)
     ang = jax.random.uniform(k[0], (2,), dtype, 0.0, 2 * jnp.pi)
     r = jnp.stack(
         [
@@ -58,7 +58,7 @@ def _occluders(key, dtype):
         [jax.random.uniform(k[4], (2,), dtype, 0.01, 0.025), (0.5 * height)[None]]
     )
     half_float = jax.random.uniform(k[5], (3,), dtype, 0.008, 0.015)
-    z_float = jax.random.uniform(k[5], (), dtype, 0.05, 0.10)
+    z_float = jax.random.uniform(k[6], (), dtype, 0.05, 0.10)
     centre = jnp.stack(
         [
             jnp.stack([r[0] * jnp.cos(ang[0]), r[0] * jnp.sin(ang[0]), 0.5 * height]),

@@ -39,6 +39,7 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3, so3
@@ -118,6 +119,18 @@ def _check_state(state: EKFState) -> EKFState:
     return EKFState(t=t, C=C.astype(t.dtype), P=P.astype(t.dtype))
 
 
+def _is_positive_definite(P) -> bool:
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def _check_tC(t, C):
+    return as_float(t, "t", (3,)), as_float(C, "C", (3, 3))
+
+
 def init(T_co, P0) -> EKFState:
     """Filter state from an initial pose ``T_co`` (4, 4) and covariance ``P0`` (6, 6) or its diagonal (6,)."""
     T_co = as_float(T_co, "T_co", (4, 4))
@@ -125,6 +138,13 @@ def init(T_co, P0) -> EKFState:
     if P0.ndim == 1:
         P0 = jnp.diag(as_float(P0, "P0", (6,)))
     P0 = as_float(P0, "P0", (6, 6)).astype(T_co.dtype)
+    if not isinstance(P0, jax.core.Tracer):
+        P_np = np.asarray(P0, np.float64)
+        if not np.all(np.isfinite(P_np)) or not _is_positive_definite(0.5 * (P_np + P_np.T)):
+            raise ValueError(
+                "P0 must be symmetric positive definite (the update factors P with a Cholesky; "
+                f"a zero or negative variance never lets a keypoint in), got diagonal {np.diag(P_np)}"
+            )
     C, t = se3.to_rt(T_co)
     return EKFState(t=t, C=C, P=la.symmetrize(P0))
 
@@ -136,11 +156,15 @@ def pose(state: EKFState):
 
 def retract(t, C, dx):
     """Inject an error state ``dx`` (6,): ``(t + dx[:3], exp(dx[3:]^) C)``."""
+    t, C = _check_tC(t, C)
+    dx = as_float(dx, "dx", (6,))
     return t + dx[:3], so3.exp(dx[3:]) @ C
 
 
 def error(T_true, state: EKFState):
     """Error state ``[t_true - t, log(C_true C^T)]`` (6,) of the estimate against the truth."""
+    T_true = as_float(T_true, "T_true", (4, 4))
+    state = _check_state(state)
     C_true, t_true = se3.to_rt(T_true)
     return jnp.concatenate([t_true - state.t, so3.log(C_true @ state.C.T)])
 
@@ -157,8 +181,10 @@ def motion_model(t, C, v_c, dt, noise=None):
     ``t' = exp(-(w+n_w)^ dt) t - (v_p+n_v) dt``, ``C' = exp(-(w+n_w)^ dt) C`` with
     ``v_c = [v_p, w]`` (6,) and an optional velocity noise ``noise`` (6,) (m/s, rad/s).
     """
+    t, C = _check_tC(t, C)
+    v_c = as_float(v_c, "v_c", (6,))
     if noise is not None:
-        v_c = v_c + noise
+        v_c = v_c + as_float(noise, "noise", (6,))
     R = so3.exp(-v_c[3:] * dt)
     return R @ t - v_c[:3] * dt, R @ C
 
@@ -171,6 +197,8 @@ def transition_jacobians(t, C, v_c, dt, propagation: Propagation = "consistent")
     ``"paper"``: ``F = blockdiag(R, J_r^-1(log(R C)))``, ``G = I`` (Eqs. 7-11 taken literally).
     """
     choice(propagation, "propagation", ("consistent", "paper"))
+    t, C = _check_tC(t, C)
+    v_c = as_float(v_c, "v_c", (6,))
     dtype = t.dtype
     wdt = -v_c[3:] * dt
     R = so3.exp(wdt)
@@ -227,6 +255,9 @@ def measurement_jacobian(t, C, X_o, K):
     ``H_i = J_proj(p_i) [I, -(C X_i)^]`` with ``p_i = C X_i + t``: a left perturbation moves
     ``p_i`` by ``dt + dphi x (C X_i)``.
     """
+    t, C = _check_tC(t, C)
+    X_o = as_float(X_o, "X_o", ("N", 3))
+    K = as_float(K, "K", (3, 3))
     CX = la.matvec(C[None], X_o)  # (N, 3)
     p_c = CX + t
     uv = camera.project(K, p_c)
@@ -248,6 +279,14 @@ def _valid_keypoints(z, Q, p_c, mask, min_depth):
     in_front = p_c[:, 2] > min_depth
     valid = finite & spd & in_front & jnp.all(jnp.isfinite(p_c), -1)
     return mask & valid, jnp.sum(~mask), jnp.sum(mask & ~valid)
+
+
+def _prior_residual_jacobian(e_rot):
+    """(6, 6) ``d e / d dx`` of the prior residual ``e = [t - t_prior, log(C C_prior^T)]``
+    under the left perturbation ``t + dt, exp(dphi^) C``: ``diag(I, J_l^-1(e_rot))``."""
+    J = jnp.zeros((6, 6), e_rot.dtype)
+    J = J.at[:3, :3].set(jnp.eye(3, dtype=e_rot.dtype))
+    return J.at[3:, 3:].set(so3.left_jacobian_inv(e_rot))
 
 
 def update(
@@ -344,13 +383,20 @@ def update(
         L_inv = la.tril_inverse(L)
         P_inv = la.matmul(L_inv.T, L_inv)
     for _ in range(iterations - 1):
+        # Gauss-Newton on the MAP cost |z - h(x)|^2_W + e(x)^T P^-1 e(x) about the iterate x_j,
+        # with e(x) = [t - t_prior, log(C C_prior^T)] and de/d(dx) = J = diag(I, J_l^-1(e_rot))
+        # for the left perturbation: (H^T W H + J^T P^-1 J) step = H^T W eps - J^T P^-1 e.
         uv_j, _, H_j = measurement_jacobian(t_new, C_new, X_o, K)
         H_j = jnp.where(used[:, None, None], H_j, 0.0)
         eps_j = jnp.where(used[:, None], z_s - uv_j, zero2)
         A_j, b_j = normal_equations(H_j, eps_j)
         e_prior = jnp.concatenate([t_new - state.t, so3.log(C_new @ state.C.T)])
-        P_post = posterior(A_j)
-        step = la.matvec(P_post, b_j - la.matvec(P_inv, e_prior))
+        J = _prior_residual_jacobian(e_prior[3:])
+        JtP = la.matmul(J.T, P_inv)
+        Lj = la.cholesky(la.symmetrize(A_j + la.matmul(JtP, J)))
+        B = la.tril_inverse(Lj).T  # P_post = M^-1 = B B^T
+        P_post = la.matmul(B, B.T)
+        step = la.matvec(P_post, b_j - la.matvec(JtP, e_prior))
         t_new, C_new = retract(t_new, C_new, step)
 
     n_used = jnp.sum(used)

@@ -858,6 +858,8 @@ def test_predict_rejects_bad_velocity_naming_it(v_c, match):
         (T_CO, np.ones(5), "P0"),
         (T_CO, np.eye(6, dtype=np.int64), "P0"),
         (T_CO, np.ones(6, np.int32), "P0"),
+        (T_CO, np.array([1e-4] * 3 + [0.0] * 3), "positive definite"),
+        (T_CO, -np.eye(6), "positive definite"),
         (T_CO[:3], np.eye(6), "T_co"),
         (np.eye(4, dtype=np.int64), np.eye(6), "T_co"),
     ],
@@ -873,3 +875,19 @@ def test_filter_functions_reject_a_state_with_a_bad_covariance_shape():
         ekf.predict(s, np.zeros(6), 0.05, 0.01, 0.01)
     with pytest.raises(ValueError, match="state.P"):
         ekf.update(s, np.zeros((N_KP, 2)), IDENTITY_Q, X_O, K)
+
+
+@pytest.mark.parametrize(
+    "fn, args, match",
+    [
+        (ekf.retract, (np.zeros(3), np.eye(3), np.zeros(3)), "dx"),
+        (ekf.retract, (np.zeros(2), np.eye(3), np.zeros(6)), "t"),
+        (ekf.motion_model, (np.zeros(3), np.eye(3), np.zeros(3), 0.1), "v_c"),
+        (ekf.transition_jacobians, (np.zeros(3), np.eye(2), np.zeros(6), 0.1), "C"),
+        (ekf.measurement_jacobian, (np.zeros(3), np.eye(3), np.zeros((8, 2)), K), "X_o"),
+        (ekf.error, (np.eye(3), ekf.init(T_CO, np.ones(6))), "T_true"),
+    ],
+)
+def test_model_functions_reject_bad_shapes_naming_the_argument(fn, args, match):
+    with pytest.raises(ValueError, match=match):
+        fn(*args)

@@ -53,6 +53,13 @@ def pbvs_velocity(T_co, T_cdo, gain):
     return -gain * jnp.concatenate([C.T @ t, so3.log(C)])
 
 
+def _state_and_target(state: ekf.EKFState, T_cdo):
+    """The checked state and ``T_cdo`` (4, 4) in the state's dtype (so that every option
+    computes in the filter's precision)."""
+    state = ekf._check_state(state)
+    return state, as_float(T_cdo, "T_cdo", (4, 4)).astype(state.t.dtype)
+
+
 def _velocity_of_error(state: ekf.EKFState, T_cdo, gain):
     def v(dx):
         t, C = ekf.retract(state.t, state.C, dx)
@@ -62,7 +69,8 @@ def _velocity_of_error(state: ekf.EKFState, T_cdo, gain):
 
 
 def pbvs_velocity_from_state(state: ekf.EKFState, T_cdo, gain):
-    """:func:`pbvs_velocity` at the filter's estimate."""
+    """:func:`pbvs_velocity` at the filter's estimate (in the state's dtype)."""
+    state, T_cdo = _state_and_target(state, T_cdo)
     return pbvs_velocity(ekf.pose(state), T_cdo, gain)
 
 
@@ -73,6 +81,7 @@ VELOCITY_JACOBIANS = get_args(VelocityJacobian)
 def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
     """``(J, v_c)`` from one ``jax.jacfwd`` pass: the velocity is its primal output (the
     injection of ``dx = 0`` is exact, so it equals :func:`pbvs_velocity_from_state`)."""
+    state, T_cdo = _state_and_target(state, T_cdo)
     zero = jnp.zeros((6,), state.t.dtype)
     f = _velocity_of_error(state, T_cdo, gain)
     return jax.jacfwd(lambda dx: (f(dx), f(dx)), has_aux=True)(zero)
@@ -80,7 +89,7 @@ def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
 
 def _analytic_jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
     """``(J, v_c)`` in closed form (see :func:`velocity_jacobian`)."""
-    T_cdo = as_float(T_cdo, "T_cdo", (4, 4)).astype(state.t.dtype)
+    state, T_cdo = _state_and_target(state, T_cdo)
     C_cdo, t_cdo = T_cdo[:3, :3], T_cdo[:3, 3]
     a = la.matvec(state.C, la.matvec(C_cdo.T, t_cdo))
     thetau = so3.log(la.matmul(C_cdo, state.C.T))

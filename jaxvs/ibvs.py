@@ -206,8 +206,8 @@ def velocity(
     ok = (n_used >= min_points) & jnp.all(jnp.isfinite(v))
     v = jnp.where(ok, v, jnp.zeros_like(v))
     if sig.shape[0] >= 6:
-        s_min = sig[5]
-        cond = jnp.where(s_min > 0, sig[0] / jnp.where(s_min > 0, s_min, 1.0), jnp.inf)
+        full = keep[5]  # rank 6: the same rcond test as ``rank``
+        cond = jnp.where(full, sig[0] / jnp.where(full, sig[5], 1.0), jnp.inf)
     else:
         cond = jnp.asarray(jnp.inf, dtype)
     info = IBVSInfo(

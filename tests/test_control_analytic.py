@@ -100,6 +100,15 @@ def test_analytic_jacobian_in_float32_is_the_float64_one_to_float32_rounding(ang
     )
 
 
+@pytest.mark.parametrize("jacobian", ["jacfwd", "analytic"])
+def test_either_jacobian_computes_in_the_filters_precision_whatever_the_targets(jacobian):
+    s32, _ = _with_rotation_error(0.3, np.float32)
+    T_cdo64 = np.asarray(T_CDO, np.float64)  # a NumPy pose: float64 under jax_enable_x64
+    v, Sigma = control.velocity_and_covariance(s32, T_cdo64, 0.7, jacobian=jacobian)
+    assert v.dtype == Sigma.dtype == jnp.float32
+    assert control.pbvs_velocity_from_state(s32, T_cdo64, 0.7).dtype == jnp.float32
+
+
 def test_analytic_velocity_covariance_is_J_P_Jt():
     s = state_of(T_CO, random_spd(np.random.default_rng(2), 6, scale=1e-4))
     J = np.asarray(ANALYTIC(s, T_CDO, 0.5))

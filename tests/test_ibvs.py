@@ -203,6 +203,18 @@ def test_non_finite_inputs_give_zero_velocity_and_not_ok(mode):
         assert not bool(info.ok)
 
 
+def test_conditioning_is_infinite_whenever_the_rank_is_below_six():
+    # Three collinear points and three coincident ones: rank 5 and 4, though the smallest
+    # singular value is a rounding residue above zero.
+    for s in (
+        np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0]]),
+        np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.1, 0.1]]),
+    ):
+        Z = np.full(len(s), 0.3)
+        _, info = _velocity(s, s + 0.01, Z, Z, 0.5, "current")
+        assert int(info.rank) < 6 and np.isinf(float(info.cond))
+
+
 def test_fewer_than_three_points_give_zero_velocity():
     s, s_star, Z, Z_star = _scene(8, n=4)
     v, info = _velocity(s, s_star, Z, Z_star, 0.5, "current", np.array([1, 1, 0, 0], bool))

@@ -139,6 +139,9 @@ class ServoConfig:
       lost_frames: this many consecutive bad frames and the filter is lost.
       max_reinit_rmse_px: a PnP (re-)initialisation is accepted below this RMS reprojection
         error, px, with at least ``min_keypoints`` keypoints.
+      max_depth: and only if it puts the object in front of the camera no farther than this, m
+        (keypoints that nearly coincide fit exactly at a great depth: a pose hundreds of metres
+        away is not a start).
       max_age: a frame whose ``stamp`` is older than this (s, server clock) is stale; None: off.
       max_gap: frames that may be missing between two frames before the later one is stale.
       v_max: per-axis velocity limits ``(vx, vy, vz, wx, wy, wz)``, m/s and rad/s.
@@ -166,6 +169,7 @@ class ServoConfig:
     min_keypoints: int = 4
     lost_frames: int = 15
     max_reinit_rmse_px: float = 5.0
+    max_depth: float = 5.0
     max_age: float | None = 0.25
     max_gap: int = 0
     v_max: tuple = (0.1, 0.1, 0.1, 0.5, 0.5, 0.5)
@@ -362,6 +366,7 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "min_keypoints": lambda x, f: _integer(x, f, lo=3, hi=1000),
     "lost_frames": lambda x, f: _integer(x, f, lo=1, hi=100000),
     "max_reinit_rmse_px": lambda x, f: _number(x, f, lo=0, lo_open=True),
+    "max_depth": lambda x, f: _number(x, f, lo=0, hi=1000, lo_open=True),
     "max_age": lambda x, f: _optional(x, _number, f, lo=0, lo_open=True),
     "max_gap": lambda x, f: _integer(x, f, lo=0, hi=1000000),
     "v_max": _vector6_positive,
@@ -650,6 +655,7 @@ def _params(cfg: ServoConfig) -> dict:
         a_max=f(cfg.a_max),
         min_keypoints=np.asarray(cfg.min_keypoints, np.int32),
         max_rmse=f(cfg.max_reinit_rmse_px),
+        max_depth=f(cfg.max_depth),
     )
 
 
@@ -692,11 +698,12 @@ class _Compiled:
             meas = measurement(z, Q, mask)
             cs = controller(p, dt).init(T_cdo, meas)
             robust = init_robust if method == "ekf" else "none"
-            _, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
+            T_fit, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
             # Over the fit's inliers (all valid keypoints for "none"): one gross outlier does
             # not hold a robust start back.
-            n_fit, rmse = info.n_inliers, info.rmse_inliers_px
+            n_fit, rmse, depth = info.n_inliers, info.rmse_inliers_px, T_fit[2, 3]
             good = info.ok & (n_fit >= p["min_keypoints"]) & (rmse <= p["max_rmse"])
+            good = good & (depth > 0) & (depth <= p["max_depth"])
             if method == "ekf":
                 g = dataclasses.replace(
                     cs, filter=ekf.init(guess, P_guess), initialised=jnp.array(True)
@@ -704,7 +711,7 @@ class _Compiled:
             else:
                 g = dataclasses.replace(cs, T_prev=guess)
             cs = jax.tree.map(lambda a, b: jnp.where(use_guess, a, b), g, cs)
-            return cs, good | use_guess, n_fit, rmse
+            return cs, good | use_guess, n_fit, rmse, depth
 
         def step(cs, z, Q, mask, p, dt, v_last):
             self.traces["step"] += 1
@@ -714,6 +721,7 @@ class _Compiled:
                 jnp.all(jnp.isfinite(v))
                 & jnp.all(jnp.isfinite(ex.T_co_est))
                 & jnp.all(jnp.isfinite(ex.Sigma_v))
+                & jnp.isfinite(ex.entropy)  # +inf: Sigma_v is not positive definite
             )
             v_cmd = limit_velocity(v, v_last, p["v_max"], p["a_max"], dt)
             v_cmd = jnp.where(finite, v_cmd, 0.0).astype(v.dtype)
@@ -984,14 +992,15 @@ class _Servo:
         dt = f.dt if f.dt is not None else cfg.dt
 
         if self.cs is None:
-            cs, accepted, n_valid, rmse = self.c.init(
+            cs, accepted, n_valid, rmse, depth = self.c.init(
                 cfg.T_cdo, z, Q, mask, self.params, dt, self.guess
             )
             if not bool(accepted):
                 self.lost_reason = (
                     f"no pose: PnP (re-)initialisation failed ({int(n_valid)} keypoints fit, "
-                    f"RMS error {float(rmse):.1f} px; needs >= {cfg.min_keypoints} and "
-                    f"<= {cfg.max_reinit_rmse_px} px)"
+                    f"RMS error {float(rmse):.1f} px, object depth {float(depth):.3g} m; needs "
+                    f">= {cfg.min_keypoints}, <= {cfg.max_reinit_rmse_px} px and depth in "
+                    f"(0, {cfg.max_depth}] m)"
                 )
                 return self._stop("lost", f.seq, self.lost_reason)
             self.cs, self.guess, self.bad_frames = cs, None, 0
@@ -1002,7 +1011,7 @@ class _Servo:
         self.bad_frames = self.bad_frames + 1 if out["n_used"] < cfg.min_keypoints else 0
         reason = None
         if not out["finite"]:
-            reason = "the estimate became non-finite"
+            reason = "the estimate became non-finite or its velocity covariance degenerate"
         elif cfg.entropy_lost is not None and out["entropy"] > cfg.entropy_lost:
             reason = (
                 f"velocity entropy {float(out['entropy']):.2f} nats above entropy_lost "
@@ -1093,6 +1102,22 @@ class _Servo:
         return z, Q, mask
 
 
+def _encode_reply(reply: dict) -> bytes:
+    """Strict JSON (no NaN or Infinity literals, which PROTOCOL.md forbids and strict parsers
+    refuse); a reply that would need one becomes an error reply saying so."""
+    try:
+        return json.dumps(reply, allow_nan=False).encode()
+    except ValueError:
+        log.error("reply with a non-finite number replaced by an error: %r", reply)
+        bad = _reply(
+            reply.get("type", "error"),
+            "error",
+            seq=reply.get("seq"),
+            error="internal: the reply held a non-finite number",
+        )
+        return json.dumps(bad, allow_nan=False).encode()
+
+
 def _as_list(x):
     return None if x is None else np.asarray(x, np.float64).tolist()
 
@@ -1177,6 +1202,19 @@ class Server:
         self._ctx = None
         self._stop = threading.Event()
         self.endpoint: str | None = None
+        self._frame_status: str | None = None
+
+    def _log_reply(self, reply: dict) -> None:
+        """An INFO line (``jaxvs serve`` shows them unless ``--quiet``) for every request but a
+        frame, and for a frame whose status differs from the previous frame's (the robot
+        starting, stopping, getting lost and found again), with the reason."""
+        type_, status, err = reply.get("type"), reply.get("status"), reply.get("error")
+        if type_ == "frame":
+            if status == self._frame_status:
+                return
+            self._frame_status = status
+            type_ = f"frame seq {reply.get('seq')}"
+        log.info("%s: %s%s", type_, status, f" ({err})" if err else "")
 
     # -- protocol (no I/O) -----------------------------------------------------------------
     def handle(self, parts: Sequence[bytes]) -> dict:
@@ -1311,8 +1349,9 @@ class Server:
                 continue
             envelope, parts = _split_envelope(frames)
             reply = self.handle(parts)
+            self._log_reply(reply)
             try:
-                sock.send_multipart(envelope + [json.dumps(reply).encode()], zmq.NOBLOCK)
+                sock.send_multipart(envelope + [_encode_reply(reply)], zmq.NOBLOCK)
             except zmq.ZMQError as err:  # the peer went away
                 log.warning("reply dropped: %s", err)
 

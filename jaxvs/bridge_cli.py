@@ -46,7 +46,11 @@ def add_commands(sub) -> None:
     s.add_argument("--curve-secret", default=None, help="server secret certificate (jaxvs keys)")
     s.add_argument("--curve-clients", default=None, help="folder of authorised client .key files")
     s.add_argument("--keypoint-weights", default=None, help="keypoint_net weights for image frames")
-    s.add_argument("--quiet", action="store_true", help="no per-connection log lines")
+    s.add_argument(
+        "--quiet",
+        action="store_true",
+        help="log warnings only: no line per request, nor per change of a frame's status",
+    )
     s.add_argument(
         "--cpu",
         type=int,

@@ -392,3 +392,56 @@ def test_cli_pins_the_server_to_the_given_core_before_serving(monkeypatch, capsy
     assert cli.main(["serve", "--cpu", str(core), "--quiet"]) == 2
     assert pinned == [{core}]
     assert "not starting in this test" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------
+# What the server refuses to start from, and what it will not write
+
+
+@pytest.fixture(scope="module")
+def keypoint_server():
+    return bridge.Server(bridge.ServoConfig(max_age=None))
+
+
+def test_coincident_keypoints_do_not_start_the_servo(keypoint_server):
+    # Nine keypoints on one pixel fit exactly with the part hundreds of metres away.
+    server = keypoint_server
+    server.handle([b'{"type": "reset"}'])
+    r = handle(server, kp_frame(keypoints=[[100.0, 100.0]] * N, stamp=time.time()))
+    assert r["status"] == "lost" and "depth" in r["error"], r
+    assert r["velocity"] == [0.0] * 6
+
+
+def test_a_reply_is_strict_json_or_an_error_saying_why():
+    ok = bridge._reply("frame", "ok", seq=3, velocity=np.ones(6), entropy=-30.0)
+    assert json.loads(bridge._encode_reply(ok))["status"] == "ok"
+    bad = json.loads(bridge._encode_reply(dict(ok, entropy=float("inf"))))
+    assert bad["status"] == "error" and "non-finite" in bad["error"] and bad["seq"] == 3
+
+
+def test_a_vanishing_gain_stops_the_robot_rather_than_reply_an_infinite_entropy(keypoint_server):
+    server = keypoint_server
+    server.handle([b'{"type": "reset"}'])
+    handle(server, {"type": "configure", "gain": 1e-30})
+    try:
+        det = FakeDetector(bridge.ServoConfig())
+        h = kp_frame(keypoints=det.z.tolist(), stamp=time.time())
+        r = handle(server, h)
+        assert r["status"] == "lost" and "degenerate" in r["error"], r
+        bridge._encode_reply(r)  # strict JSON as it is
+    finally:
+        handle(server, {"type": "configure", "gain": 1.0})
+
+
+def test_the_server_logs_requests_and_frame_status_changes_only(keypoint_server, caplog):
+    server = keypoint_server
+    server._frame_status = None
+    frames = [{"type": "frame", "seq": i, "status": s} for i, s in enumerate(["ok", "ok", "lost"])]
+    with caplog.at_level("INFO", logger="jaxvs.bridge"):
+        for reply in [{"type": "reset", "status": "ok"}, *frames]:
+            server._log_reply(reply)
+    assert [r.getMessage() for r in caplog.records] == [
+        "reset: ok",
+        "frame seq 0: ok",
+        "frame seq 2: lost",
+    ]

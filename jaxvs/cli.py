@@ -186,6 +186,19 @@ def _plot_episode(ep, trial, cfg, path) -> None:
     plt.close(fig)
 
 
+def _names(text: str, flag: str, what: str, choices) -> list[str]:
+    """A comma-separated list of known, distinct names (ValueError naming ``flag`` otherwise)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"{flag}: name at least one {what}; choose from {list(choices)}")
+    for n in names:
+        if n not in choices:
+            raise ValueError(f"{flag}: unknown {what} {n!r}; choose from {list(choices)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{flag}: {what}s given twice in {names}")
+    return names
+
+
 def cmd_evaluate(args) -> int:
     enable_compilation_cache()
     import json
@@ -194,25 +207,22 @@ def cmd_evaluate(args) -> int:
     from tqdm import tqdm
 
     from jaxvs import evaluation, plots, servo
-
-    objects_ = [o.strip().lower() for o in args.objects.split(",") if o.strip()]
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    for m in methods:
-        if m not in evaluation.METHODS:
-            print(
-                f"error: --methods: unknown method {m!r}; choose from {list(evaluation.METHODS)}",
-                file=sys.stderr,
-            )
-            return 2
     from jaxvs import objects as objlib
 
-    for o in objects_:
-        if o not in objlib.names():
-            print(
-                f"error: --objects: unknown object {o!r}; choose from {list(objlib.names())}",
-                file=sys.stderr,
-            )
+    try:
+        objects_ = _names(args.objects.lower(), "--objects", "object", objlib.names())
+        methods = _names(args.methods, "--methods", "method", evaluation.METHODS)
+        conditions = _names(args.conditions, "--conditions", "condition", ("normal", "adverse"))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for flag, value in (
+        ("--trials", args.trials),
+        ("--steps", args.steps),
+        ("--chunk", args.chunk),
+    ):
+        if value < 1:
+            print(f"error: {flag} must be >= 1, got {value}", file=sys.stderr)
             return 2
     world = args.world or evaluation.default_world()
     if args.v_tol_lin is not None and not args.v_tol_lin > 0:

@@ -82,6 +82,21 @@ def test_cli_rejects_unknown_method_and_object(capsys):
 
 @pytest.mark.parametrize(
     "argv, message",
+    [
+        (["--conditions", "foggy"], "--conditions"),
+        (["--conditions", ","], "--conditions"),
+        (["--objects", "gear,gear"], "twice"),
+        (["--trials", "0"], "--trials"),
+        (["--steps", "0"], "--steps"),
+    ],
+)
+def test_cli_rejects_bad_lists_and_counts_with_a_message_not_a_traceback(argv, message, capsys):
+    assert cli.main(["evaluate", *argv, "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
     [(["--persistent", "1.5"], "--persistent"), (["--persistent", "-0.5"], "--persistent"),
      (["--persistent", "0.5", "--detector", "network"], "--persistent")],
 )  # fmt: skip

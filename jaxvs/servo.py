@@ -123,6 +123,26 @@ def _velocity_and_covariance(t, C, P, T_cdo, gain, jacobian):
     return v, Sigma, control.entropy(Sigma)
 
 
+def _only_where(need, fn, x, data):
+    """``fn(x, data)`` where ``need`` (a bool scalar), else ``x``; ``fn`` maps ``x`` to its own
+    structure.
+
+    A ``lax.while_loop`` of at most one pass rather than a ``lax.cond``: for one trial the two
+    are the same, but under ``vmap`` a ``cond`` whose predicate differs between trials runs
+    ``fn`` for every trial in every step (a select of both branches), while the loop runs it
+    only in the steps in which at least one trial needs it, and keeps ``x`` for the others.
+    ``data`` rides in the loop's carry and is zeroed by the pass, so that XLA cannot hoist
+    ``fn``'s work on it out of the loop as loop-invariant (it would then run in every step).
+    (Forward-mode differentiable, like everything in an episode; not reverse-mode.)
+    """
+
+    def body(c):
+        go, x, d = c
+        return jnp.zeros_like(go), fn(x, d), jax.tree.map(jnp.zeros_like, d)
+
+    return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(need, bool), x, data))[1]
+
+
 # --------------------------------------------------------------------------------------------
 # EKF-PBVS (the paper's method)
 
@@ -201,9 +221,9 @@ def ekf_controller(
     A filter without a pose (its first frame's PnP failed: too few keypoints in view, a
     dropped frame) commands zero and tries again on each later frame, with ``init_robust``'s
     PnP accepted as :func:`init` accepts one, as ``jaxvs serve`` does; the frame that starts it
-    gives the first twist (``Extras.n_used``: that PnP's inliers). For one trial these PnPs
-    run only in the frames that need one (``lax.cond``); under ``vmap`` both branches of the
-    ``cond`` run in every step.
+    gives the first twist (``Extras.n_used``: that PnP's inliers). These PnPs (and the
+    lockout restart's) run only in the frames that need one, and under ``vmap`` only in the
+    steps in which some trial needs one (:func:`_only_where`).
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     if reinit_after is not None and (
@@ -285,15 +305,9 @@ def ekf_controller(
             tracking = info.n_used >= reinit_min_keypoints
             bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
             need = need | (bad >= reinit_after)
-        # One trial: the PnP runs only in a frame that needs it; under vmap, in every frame.
-        post, bad, go, n_pnp = jax.lax.cond(
-            need,
-            _pnp_branch,
-            lambda p, b, g, m: (p, b, g, jnp.full((), -1, info.n_used.dtype)),
-            post,
-            bad,
-            go,
-            meas,
+        no_pnp = jnp.full((), -1, info.n_used.dtype)
+        post, bad, go, n_pnp = _only_where(
+            need, lambda x, m: _pnp_branch(*x[:3], m), (post, bad, go, no_pnp), meas
         )
         v, Sigma, h = _velocity_and_covariance(
             post.t, post.C, post.P, cs.T_cdo, gain, velocity_jacobian

@@ -734,3 +734,25 @@ def test_ekf_without_a_first_pose_waits_then_starts_from_a_later_frame(reinit_af
     assert speed[2] > 0.0  # the first frame with keypoints starts the filter and the servo
     score = servo.score(ep, trial_at(MODERATE), X32, DIAMETER, CFG)
     assert bool(score["success"])
+
+
+def test_only_where_applies_fn_to_the_trials_that_need_it_and_keeps_the_others():
+    need = jnp.array([True, False, True, False])
+    out = jax.jit(jax.vmap(lambda n, x: servo._only_where(n, lambda x, d: x + d, x, 10.0)))(
+        need, jnp.arange(4.0)
+    )
+    np.testing.assert_array_equal(out, [10.0, 1.0, 12.0, 3.0])
+
+
+def test_only_where_under_vmap_skips_fn_in_a_step_in_which_no_trial_needs_it():
+    calls = []
+
+    def fn(x, d):
+        jax.debug.callback(lambda: calls.append(1))
+        return x + d
+
+    f = jax.jit(jax.vmap(lambda n, x: servo._only_where(n, fn, x, 1.0)))
+    jax.block_until_ready(f(jnp.zeros(4, bool), jnp.arange(4.0)))
+    assert calls == []
+    jax.block_until_ready(f(jnp.array([False, True, False, False]), jnp.arange(4.0)))
+    assert calls

@@ -1003,11 +1003,19 @@ class _Servo:
                     f"(0, {cfg.max_depth}] m)"
                 )
                 return self._stop("lost", f.seq, self.lost_reason)
+            # The EKF started from this frame's keypoints: its update must not count them a
+            # second time (the step predicts only; the reply's n_used is the PnP's).
+            started_from = int(n_valid) if self.guess is None and cfg.method == "ekf" else None
             self.cs, self.guess, self.bad_frames = cs, None, 0
             self.v_last = np.zeros(6, _DTYPE)
+        else:
+            started_from = None
 
-        cs, out = self.c.step(self.cs, z, Q, mask, self.params, dt, self.v_last)
+        step_mask = mask if started_from is None else np.zeros_like(mask)
+        cs, out = self.c.step(self.cs, z, Q, step_mask, self.params, dt, self.v_last)
         out = self.c.unpack(out)
+        if started_from is not None:
+            out["n_used"] = started_from
         self.bad_frames = self.bad_frames + 1 if out["n_used"] < cfg.min_keypoints else 0
         reason = None
         if not out["finite"]:

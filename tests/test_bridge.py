@@ -445,3 +445,27 @@ def test_the_server_logs_requests_and_frame_status_changes_only(keypoint_server,
         "frame seq 0: ok",
         "frame seq 2: lost",
     ]
+
+
+def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_server):
+    from jaxvs import detector, objects, servo
+
+    server = keypoint_server
+    server.handle([b'{"type": "reset"}'])
+    det = FakeDetector(bridge.ServoConfig())
+    rng = np.random.default_rng(3)
+    z = det.z + rng.normal(0.0, 1.0, det.z.shape)
+    r = handle(server, kp_frame(keypoints=z.tolist(), stamp=time.time()))
+    assert r["status"] == "ok" and r["n_used"] == N, r
+    # The filter the server holds is the PnP start, predicted one frame: not the start updated
+    # with the same keypoints again (which would halve its covariance).
+    cfg = server.servo.cfg
+    X_o = np.asarray(objects.get(cfg.object).keypoints, np.float32)
+    ctrl = servo.ekf_controller(X_o, np.asarray(cfg.K, np.float32), cfg.dt, gate=0.99,
+                                init_robust="cauchy")  # fmt: skip
+    meas = detector.Measurement.create(
+        z.astype(np.float32), np.broadcast_to(np.eye(2, dtype=np.float32), (N, 2, 2))
+    )
+    P0 = np.asarray(ctrl.init(np.asarray(cfg.T_cdo, np.float32), meas).filter.P)
+    P1 = np.asarray(server.servo.cs.filter.P)
+    assert np.trace(P1) >= 0.99 * np.trace(P0)

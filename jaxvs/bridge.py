@@ -685,7 +685,8 @@ class _Compiled:
                 kw["slowdown"] = servo.Slowdown(p["threshold"], p["slow_factor"])
             if method == "ekf":
                 kw.update(sigma_v=p["sigma_v"], sigma_w=p["sigma_w"])
-                kw.update(gate=gate, init_robust=init_robust)
+                # The server starts the filter itself (``init`` while it has no pose).
+                kw.update(gate=gate, init_robust=init_robust, init_retry=False)
             return servo.make_controller(method, X_o, p["K"], dt, **kw)
 
         def measurement(z, Q, mask):

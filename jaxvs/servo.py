@@ -181,6 +181,7 @@ def ekf_controller(
     reinit_min_keypoints: int = 4,
     reinit_max_rmse_px: float = 5.0,
     velocity_jacobian: control.VelocityJacobian = "jacfwd",
+    init_retry: bool = True,
 ) -> Controller:
     """EKF-PBVS: predict with the last commanded twist, update with the keypoints, PBVS on the
     estimate, ``Sigma_v = J P J^T``, optional entropy slow-down (the slowed twist is the next
@@ -218,14 +219,20 @@ def ekf_controller(
         ``"analytic"``, its closed form (:func:`jaxvs.control.velocity_jacobian`; equal to
         rounding, cheaper).
 
-    A filter without a pose (its first frame's PnP failed: too few keypoints in view, a
-    dropped frame) commands zero and tries again on each later frame, with ``init_robust``'s
-    PnP accepted as :func:`init` accepts one, as ``jaxvs serve`` does; the frame that starts it
-    gives the first twist (``Extras.n_used``: that PnP's inliers). These PnPs (and the
-    lockout restart's) run only in the frames that need one, and under ``vmap`` only in the
-    steps in which some trial needs one (:func:`_only_where`).
+      init_retry: a filter without a pose (its first frame's PnP failed: too few keypoints in
+        view, a dropped frame) commands zero and tries again on each later frame, with
+        ``init_robust``'s PnP accepted as :func:`init` accepts one; the frame that starts it
+        gives the first twist (``Extras.n_used``: that PnP's inliers). False: it stays
+        without a pose, for a loop that initialises the filter itself (``jaxvs serve``
+        starts over from ``init``): the step then has no loop in its program, which XLA:CPU
+        runs in 66 instead of 175 us for one trial (float32, inline dispatch).
+
+    These PnPs (and the lockout restart's) run only in the frames that need one, and under
+    ``vmap`` only in the steps in which some trial needs one (:func:`_only_where`).
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
+    if not isinstance(init_retry, bool):
+        raise ValueError(f"init_retry must be a bool, got {init_retry!r}")
     if reinit_after is not None and (
         isinstance(reinit_after, bool) or not isinstance(reinit_after, int) or reinit_after < 1
     ):
@@ -264,7 +271,9 @@ def ekf_controller(
         )
 
     # The kernels of the PnPs that start the filter (a first pose) and restart it (lockout).
-    kernels = (init_robust,) if reinit_after is None else (init_robust, reinit_robust)
+    kernels = ((init_robust,) if init_retry else ()) + (
+        () if reinit_after is None else (reinit_robust,)
+    )
 
     def _pnp_branch(post, bad, go, meas: Measurement):
         """A PnP of this frame: the first pose while the filter has none (accepted as
@@ -272,10 +281,12 @@ def ekf_controller(
         locked-out frames (accepted if it fits well enough). ``(post, bad, go, n_used)``."""
         mask = meas.mask & meas.frame_ok
         fits = {r: pnp.solve(meas.z, meas.Q, X_o, K, mask=mask, robust=r) for r in kernels}
-        T0, info0 = fits[init_robust]
-        start = ~go & info0.ok
-        fresh = ekf.init(T0, initial_P(info0))  # the first pose
-        n_used = jnp.where(start, info0.n_inliers, -1)
+        start, fresh, n_used = jnp.zeros((), bool), post, jnp.full((), -1, jnp.int32)
+        if init_retry:
+            T0, info0 = fits[init_robust]
+            start = ~go & info0.ok
+            fresh = ekf.init(T0, initial_P(info0))  # the first pose
+            n_used = jnp.where(start, info0.n_inliers, -1)
         if reinit_after is not None:
             T1, info1 = fits[reinit_robust]
             restart = (
@@ -299,16 +310,17 @@ def ekf_controller(
             pred, meas.z, Q, X_o, K, mask=meas.mask, gate=gate, iterations=iterations
         )
         bad, go = cs.bad_frames, cs.initialised
-        need = ~go
+        need = ~go if init_retry else jnp.zeros((), bool)
         if reinit_after is not None:
             locked = (info.n_used < reinit_min_keypoints) & (info.n_gated >= reinit_min_keypoints)
             tracking = info.n_used >= reinit_min_keypoints
             bad = jnp.where(tracking, 0, jnp.where(locked, bad + 1, bad)).astype(jnp.int32)
             need = need | (bad >= reinit_after)
-        no_pnp = jnp.full((), -1, info.n_used.dtype)
-        post, bad, go, n_pnp = _only_where(
-            need, lambda x, m: _pnp_branch(*x[:3], m), (post, bad, go, no_pnp), meas
-        )
+        n_pnp = jnp.full((), -1, info.n_used.dtype)
+        if kernels:  # else no PnP can be needed: no loop in the program
+            post, bad, go, n_pnp = _only_where(
+                need, lambda x, m: _pnp_branch(*x[:3], m), (post, bad, go, n_pnp), meas
+            )
         v, Sigma, h = _velocity_and_covariance(
             post.t, post.C, post.P, cs.T_cdo, gain, velocity_jacobian
         )

@@ -717,9 +717,15 @@ def _first_frames_dropped(n):
 
 
 @functools.cache
-def ekf_episode_with_first_frames_dropped(n, reinit_after):
+def ekf_episode_with_first_frames_dropped(n, reinit_after, init_retry=True):
     ctrl = servo.ekf_controller(
-        X32, K32, CFG.dt, gate=0.99, init_robust="cauchy", reinit_after=reinit_after
+        X32,
+        K32,
+        CFG.dt,
+        gate=0.99,
+        init_robust="cauchy",
+        reinit_after=reinit_after,
+        init_retry=init_retry,
     )
     trial = trial_at(MODERATE)
     run = jax.jit(lambda k: servo.episode(k, trial, WORLD, _first_frames_dropped(n), ctrl, CFG))
@@ -756,3 +762,14 @@ def test_only_where_under_vmap_skips_fn_in_a_step_in_which_no_trial_needs_it():
     assert calls == []
     jax.block_until_ready(f(jnp.array([False, True, False, False]), jnp.arange(4.0)))
     assert calls
+
+
+def test_ekf_without_init_retry_stays_without_a_pose_for_its_caller_to_start():
+    ep = ekf_episode_with_first_frames_dropped(3, None, init_retry=False)
+    assert np.all(np.asarray(ep.v) == 0.0) and not np.any(np.asarray(ep.ok))
+
+
+@pytest.mark.parametrize("bad", [1, "yes", None])
+def test_ekf_init_retry_must_be_a_bool(bad):
+    with pytest.raises(ValueError, match="init_retry"):
+        servo.ekf_controller(X32, K32, CFG.dt, init_retry=bad)

@@ -218,14 +218,13 @@ def ekf_controller(
       velocity_jacobian: how ``Sigma_v``'s Jacobian is taken: ``"jacfwd"`` (the default) or
         ``"analytic"``, its closed form (:func:`jaxvs.control.velocity_jacobian`; equal to
         rounding, cheaper).
-
       init_retry: a filter without a pose (its first frame's PnP failed: too few keypoints in
         view, a dropped frame) commands zero and tries again on each later frame, with
         ``init_robust``'s PnP accepted as :func:`init` accepts one; the frame that starts it
         gives the first twist (``Extras.n_used``: that PnP's inliers). False: it stays
         without a pose, for a loop that initialises the filter itself (``jaxvs serve``
         starts over from ``init``): the step then has no loop in its program, which XLA:CPU
-        runs in 66 instead of 175 us for one trial (float32, inline dispatch).
+        runs in 54 instead of 242 us for one trial (float32, inline dispatch; BENCHMARKS.md).
 
     These PnPs (and the lockout restart's) run only in the frames that need one, and under
     ``vmap`` only in the steps in which some trial needs one (:func:`_only_where`).
@@ -303,6 +302,10 @@ def ekf_controller(
         post = jax.tree.map(lambda a, b: jnp.where(start, a, b), fresh, post)
         return post, jnp.where(start, 0, bad).astype(jnp.int32), go | start, n_used
 
+    def _pnp_pass(x, meas):
+        post, bad, go, n_used = _pnp_branch(*x[:3], meas)
+        return post, bad, go, n_used.astype(x[3].dtype)  # the loop's carry keeps its dtypes
+
     def step(cs: EKFControllerState, meas: Measurement):
         pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
         Q = meas.Q if q_inflation == 1.0 else q_inflation * meas.Q
@@ -318,9 +321,7 @@ def ekf_controller(
             need = need | (bad >= reinit_after)
         n_pnp = jnp.full((), -1, info.n_used.dtype)
         if kernels:  # else no PnP can be needed: no loop in the program
-            post, bad, go, n_pnp = _only_where(
-                need, lambda x, m: _pnp_branch(*x[:3], m), (post, bad, go, n_pnp), meas
-            )
+            post, bad, go, n_pnp = _only_where(need, _pnp_pass, (post, bad, go, n_pnp), meas)
         v, Sigma, h = _velocity_and_covariance(
             post.t, post.C, post.P, cs.T_cdo, gain, velocity_jacobian
         )

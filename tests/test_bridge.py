@@ -448,6 +448,8 @@ def test_the_server_logs_requests_and_frame_status_changes_only(keypoint_server,
 
 
 def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_server):
+    import jax
+
     from jaxvs import detector, objects, servo
 
     server = keypoint_server
@@ -466,6 +468,6 @@ def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_se
     meas = detector.Measurement.create(
         z.astype(np.float32), np.broadcast_to(np.eye(2, dtype=np.float32), (N, 2, 2))
     )
-    P0 = np.asarray(ctrl.init(np.asarray(cfg.T_cdo, np.float32), meas).filter.P)
+    P0 = np.asarray(jax.jit(ctrl.init)(np.asarray(cfg.T_cdo, np.float32), meas).filter.P)
     P1 = np.asarray(server.servo.cs.filter.P)
     assert np.trace(P1) >= 0.99 * np.trace(P0)

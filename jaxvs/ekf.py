@@ -284,9 +284,8 @@ def _valid_keypoints(z, Q, p_c, mask, min_depth):
 def _prior_residual_jacobian(e_rot):
     """(6, 6) ``d e / d dx`` of the prior residual ``e = [t - t_prior, log(C C_prior^T)]``
     under the left perturbation ``t + dt, exp(dphi^) C``: ``diag(I, J_l^-1(e_rot))``."""
-    J = jnp.zeros((6, 6), e_rot.dtype)
-    J = J.at[:3, :3].set(jnp.eye(3, dtype=e_rot.dtype))
-    return J.at[3:, 3:].set(so3.left_jacobian_inv(e_rot))
+    eye, zero = jnp.eye(3, dtype=e_rot.dtype), jnp.zeros((3, 3), e_rot.dtype)
+    return jnp.block([[eye, zero], [zero, so3.left_jacobian_inv(e_rot)]])
 
 
 def update(
@@ -393,9 +392,7 @@ def update(
         e_prior = jnp.concatenate([t_new - state.t, so3.log(C_new @ state.C.T)])
         J = _prior_residual_jacobian(e_prior[3:])
         JtP = la.matmul(J.T, P_inv)
-        Lj = la.cholesky(la.symmetrize(A_j + la.matmul(JtP, J)))
-        B = la.tril_inverse(Lj).T  # P_post = M^-1 = B B^T
-        P_post = la.matmul(B, B.T)
+        P_post = la.spd_inverse(la.symmetrize(A_j + la.matmul(JtP, J)))
         step = la.matvec(P_post, b_j - la.matvec(JtP, e_prior))
         t_new, C_new = retract(t_new, C_new, step)
 

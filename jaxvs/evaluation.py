@@ -204,17 +204,17 @@ def _trial_fn(method, world, cfg: servo.EpisodeConfig, K, gain: float, options: 
         ctrl = servo.make_controller(family, b.X_o, K, cfg.dt, gain=gain, **opts)
         ep = servo.episode(key, b.scenario, world, det, ctrl, cfg)
         sc = servo.score(ep, b.scenario, b.points, b.diameter, cfg)
-        sc.update(_uncertainty_stats(ep, ep.T_cdo, gain))  # the pose it servoed to
+        sc.update(_uncertainty_stats(ep, gain))
         return ep, sc
 
     return one
 
 
-def _uncertainty_stats(ep: servo.Episode, T_cdo, gain):
+def _uncertainty_stats(ep: servo.Episode, gain):
     """Predicted velocity uncertainty ``sqrt(tr Sigma_v)`` against the actual velocity error
-    ``|v - v_true|`` (``v_true`` the law at the true pose towards ``T_cdo``, the desired pose
+    ``|v - v_true|`` (``v_true`` the law at the true pose towards ``ep.T_cdo``, the desired pose
     the episode servoed to: the given one, or a teach-by-showing's), over the active steps."""
-    v_true = jax.vmap(lambda T: control.pbvs_velocity(T, T_cdo, gain))(ep.T_co)
+    v_true = jax.vmap(lambda T: control.pbvs_velocity(T, ep.T_cdo, gain))(ep.T_co)
     err = jnp.linalg.norm(ep.v - v_true * ep.scale[:, None], axis=-1)
     unc = jnp.sqrt(jnp.maximum(jnp.trace(ep.Sigma_v, axis1=-2, axis2=-1), 0.0))
     m = ep.active

@@ -18,7 +18,7 @@ import pytest
 import scipy.linalg
 from helpers import X_O, K, pose, prior_covariance, rot, rotvec
 
-from jaxvs import camera, detector, ekf, ibvs, metrics, se3, servo, trials, worlds
+from jaxvs import camera, control, detector, ekf, ibvs, metrics, se3, servo, trials, worlds
 
 F32 = np.float32
 X32 = jnp.asarray(X_O, F32)
@@ -773,3 +773,15 @@ def test_ekf_without_init_retry_stays_without_a_pose_for_its_caller_to_start():
 def test_ekf_init_retry_must_be_a_bool(bad):
     with pytest.raises(ValueError, match="init_retry"):
         servo.ekf_controller(X32, K32, CFG.dt, init_retry=bad)
+
+
+def test_velocity_error_statistics_are_against_the_pose_the_episode_servoed_to():
+    from jaxvs import evaluation
+
+    ep = jax.tree.map(lambda x: jnp.asarray(x[MODERATE]), batch_episodes("ekf"))
+    # As if taught: the episode servoed to another pose, and commanded exactly the law towards it.
+    T_taught = jnp.asarray(pose(rot([0.0, 0.0, 0.3]), [0.01, 0.0, 0.0]), F32) @ ep.T_cdo
+    v = jax.vmap(lambda T: control.pbvs_velocity(T, T_taught, 1.0))(ep.T_co) * ep.scale[:, None]
+    ep = dataclasses.replace(ep, T_cdo=T_taught, v=v)
+    stats = evaluation._uncertainty_stats(ep, 1.0)
+    assert float(stats["mean_err"]) < 1e-5

@@ -56,13 +56,21 @@ def start(args):
     return Sizes(args.quick), Timer()
 
 
+def keys(seed: int):
+    """``(k_batch, k_run)``: the trial key and the run key that ``evaluation.evaluate`` (and so
+    ``jaxvs evaluate --seed``) derives from ``seed``. An experiment that makes its trials with
+    the first and runs them with the second runs Table I's very trials, scenes and noise (each
+    trial's keys depend on the trial alone: ``evaluation.trial_keys``)."""
+    k_batch, k_run = jax.random.split(jax.random.PRNGKey(seed))
+    return k_batch, k_run
+
+
 def trial_batch(args, sizes):
-    """The experiment's trials: its objects x both conditions x ``sizes.trials``, seeded."""
+    """The experiment's trials: its objects x both conditions x ``sizes.trials``, Table I's at
+    the same seed (:func:`keys`)."""
     from jaxvs import evaluation
 
-    return evaluation.make_batch(
-        jax.random.PRNGKey(args.seed), sizes.objects, list(CONDITIONS), sizes.trials
-    )
+    return evaluation.make_batch(keys(args.seed)[0], sizes.objects, list(CONDITIONS), sizes.trials)
 
 
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
@@ -100,10 +108,11 @@ def episodes(method, batch, key, sizes: Sizes, options=None):
     Quick: each trial in turn is rotated to the front of a chunk-sized batch and run with
     ``keep=1``, so the program is the very one ``evaluation.evaluate`` compiled (no new compile;
     the other episodes of that chunk are wasted work, cheap at quick sizes). Full: chunks with
-    ``keep`` = the chunk (one extra compile, no wasted work). Trial ``i`` gets its own key.
+    ``keep`` = the chunk (one extra compile, no wasted work). Each trial runs on its own key
+    (``evaluation.trial_keys(key, batch.trial_id)``), so with ``evaluate``'s run key its episode
+    is the one ``evaluate`` scored.
     """
     B = batch.X_o.shape[0]
-    keys = jax.random.split(key, B)
     scores, eps = [], []
     if sizes.quick:
         n = min(sizes.chunk, B)
@@ -111,7 +120,7 @@ def episodes(method, batch, key, sizes: Sizes, options=None):
             idx = (jnp.arange(n) + i) % B
             sub = jax.tree.map(lambda x, idx=idx: x[idx], batch)
             sc, ex = evaluation.run_method(
-                method, sub, keys[i], cfg=sizes.cfg, chunk=sizes.chunk, keep=1, options=options
+                method, sub, key, cfg=sizes.cfg, chunk=sizes.chunk, keep=1, options=options
             )
             scores.append({k: v[:1] for k, v in sc.items()})
             eps.append(ex)
@@ -122,7 +131,7 @@ def episodes(method, batch, key, sizes: Sizes, options=None):
             sc, ex = evaluation.run_method(
                 method,
                 sub,
-                keys[s],
+                key,
                 cfg=sizes.cfg,
                 chunk=step,
                 keep=sub.X_o.shape[0],

@@ -100,7 +100,7 @@ def _nees_replay(batch: evaluation.Batch, T_co, v, active, key, dt):
     dtype = batch.X_o.dtype
     out = np.asarray(
         f(
-            jax.random.split(key, T_co.shape[0]),
+            evaluation.trial_keys(key, batch.trial_id),
             batch,
             jnp.asarray(T_co, dtype),
             jnp.asarray(v, dtype),
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     sizes, timer = c.start(args)
     batch = c.trial_batch(args, sizes)
     adverse = np.asarray(batch.adverse)
-    key = jax.random.PRNGKey(args.seed + 1)  # the same noise streams for every variant
+    key = c.keys(args.seed)[1]  # Table I's noise streams, the same for every variant
     methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init", "ekf-reinit")
     runs = {m: c.episodes(m, batch, key, sizes) for m in methods}
 

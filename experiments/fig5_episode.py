@@ -73,13 +73,12 @@ def main(argv=None) -> int:
     p.add_argument("--condition", choices=list(c.CONDITIONS), default="normal")
     args = p.parse_args(argv)
     sizes, timer = c.start(args)
-    # A chunk of trials (the first is the episode shown): the same compiled program as Table I.
-    batch = evaluation.make_batch(
-        jax.random.PRNGKey(args.seed), [OBJECT], [args.condition], c.QUICK_CHUNK
-    )
+    # A chunk of trials (the first, Table I's first trial of the part in this condition, is the
+    # episode shown): the same compiled program as Table I.
+    k_batch, key = c.keys(args.seed)
+    batch = evaluation.make_batch(k_batch, [OBJECT], [args.condition], c.QUICK_CHUNK)
     T_cdo = np.asarray(batch.scenario.T_cdo[0], float)
     T_co0 = np.asarray(batch.scenario.T_co[0], float)
-    key = jax.random.PRNGKey(args.seed + 1)
     examples, out = {}, {}
     for m in METHODS:
         sc, ex = evaluation.run_method(m, batch, key, cfg=sizes.cfg, chunk=sizes.chunk, keep=1)

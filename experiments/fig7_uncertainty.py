@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import sys
 
-import jax
 import numpy as np
 
 from experiments import _common as c
@@ -85,7 +84,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     sizes, timer = c.start(args)
     batch = c.trial_batch(args, sizes)
-    scores, eps = c.episodes(METHOD, batch, jax.random.PRNGKey(args.seed + 1), sizes)
+    scores, eps = c.episodes(METHOD, batch, c.keys(args.seed)[1], sizes)
     T_cdo = np.asarray(batch.scenario.T_cdo)
     unc, err, d2 = c.velocity_errors(eps, T_cdo)
     use = np.asarray(eps.active) & np.asarray(eps.ok) & np.isfinite(unc) & np.isfinite(err)

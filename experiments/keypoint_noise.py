@@ -24,7 +24,6 @@ import dataclasses
 import os
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -86,7 +85,7 @@ def main(argv=None) -> int:
     sigmas = [float(s) for s in (args.sigmas or (SIGMAS_QUICK if args.quick else SIGMAS_FULL))]
     if min(sigmas) <= 0:
         p.error(f"--sigmas must be positive, got {sigmas}")
-    k_batch, k_run = jax.random.split(jax.random.PRNGKey(args.seed))
+    k_batch, k_run = c.keys(args.seed)
     batch = evaluation.make_batch(k_batch, sizes.objects, list(c.CONDITIONS), sizes.trials)
     adverse = np.asarray(batch.adverse)
     results = {md: {cond: {m: [] for m in METHODS} for cond in c.CONDITIONS} for md in MODELS}

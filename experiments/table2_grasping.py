@@ -404,7 +404,7 @@ def main(argv=None) -> int:
     names = list(counts)
     grasp_plans = plans(names)
     trial_cfg = trials.TrialConfig(max_rotation_deg=MAX_ROTATION_DEG)
-    k_batch, k_run = jax.random.split(jax.random.PRNGKey(args.seed))
+    k_batch, k_run = c.keys(args.seed)
     per_object = max(counts.values())
     full = evaluation.make_batch(k_batch, names, [CONDITION], per_object, trial_cfg=trial_cfg)
     batch = _select(full, counts, per_object)

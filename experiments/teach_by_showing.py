@@ -34,7 +34,6 @@ import dataclasses
 import os
 import sys
 
-import jax
 import numpy as np
 
 from experiments import _common as c
@@ -92,7 +91,7 @@ def main(argv=None) -> int:
     p = c.parser(NAME, __doc__.splitlines()[0])
     args = p.parse_args(argv)
     sizes, timer = c.start(args)
-    k_batch, k_run = jax.random.split(jax.random.PRNGKey(args.seed))
+    k_batch, k_run = c.keys(args.seed)
     batch = evaluation.make_batch(k_batch, sizes.objects, list(c.CONDITIONS), sizes.trials)
     adverse = np.asarray(batch.adverse)
     # Trials whose desired view shows the whole part: the sampler's desired pose (15 cm above,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import zlib
 from collections.abc import Sequence
 
 import jax
@@ -25,6 +26,7 @@ __all__ = [
     "METHODS",
     "Batch",
     "make_batch",
+    "trial_keys",
     "run_method",
     "evaluate",
     "summarize_scores",
@@ -71,7 +73,10 @@ are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-hu
 class Batch:
     """Trials as data (leading axis B): ``scenario`` (:class:`jaxvs.scenarios.Scenario`),
     ``X_o`` (B, N, 3) keypoints, ``diameter`` (B,), ``points`` (B, P, 3) model points for ADD,
-    ``object_id`` (B,), ``adverse`` (B,)."""
+    ``object_id`` (B,) (the object's index in the evaluation's list), ``adverse`` (B,), and
+    ``trial_id`` (B, 3) uint32: the trial's identity (CRC-32 of its object's name, CRC-32 of its
+    condition's name, its index among that object's trials in that condition), from which its
+    random numbers derive (:func:`trial_keys`)."""
 
     scenario: scenarios.Scenario
     X_o: jax.Array
@@ -79,6 +84,7 @@ class Batch:
     points: jax.Array
     object_id: jax.Array
     adverse: jax.Array
+    trial_id: jax.Array
 
 
 def _model_points(obj: objects.ObjectModel, n: int = 256) -> np.ndarray:
@@ -88,7 +94,35 @@ def _model_points(obj: objects.ObjectModel, n: int = 256) -> np.ndarray:
     return v[idx]
 
 
-_sample_batch = jax.jit(scenarios.sample_batch, static_argnums=(1, 4, 5))
+def _name_id(name: str) -> int:
+    """A name's stable 32-bit id (CRC-32 of its UTF-8 bytes)."""
+    return zlib.crc32(name.encode())
+
+
+def trial_keys(key, trial_id):
+    """(B,) PRNG keys, one per trial: ``key`` folded with each of the trial's three ids.
+
+    ``trial_id`` (B, 3) uint32 (:attr:`Batch.trial_id`). A trial's key depends on ``key`` and on
+    the trial alone, not on which other objects, conditions or trials are in the batch, so
+    ``jaxvs evaluate --objects gear --conditions adverse`` runs the very trials (scenes and noise)
+    that the whole evaluation runs for the gear's adverse condition, and ``--trials 5`` the
+    first five of ``--trials 30``."""
+    trial_id = jnp.asarray(trial_id, jnp.uint32)
+    if trial_id.ndim != 2 or trial_id.shape[-1] != 3:
+        raise ValueError(f"trial_id must be (B, 3) uint32, got shape {trial_id.shape}")
+
+    def one(ids):
+        k = key
+        for i in range(3):
+            k = jax.random.fold_in(k, ids[i])
+        return k
+
+    return jax.vmap(one)(trial_id)
+
+
+_sample_trials = jax.jit(
+    jax.vmap(scenarios.sample, in_axes=(0, None, None, None, None)), static_argnums=(3, 4)
+)
 _DEFAULT_TRIAL_CFG = TrialConfig()
 
 
@@ -103,24 +137,35 @@ def make_batch(
 ) -> Batch:
     """All trials of an evaluation: objects x conditions x ``trials``, in that nesting order.
 
-    The same key gives the same trials for every method (paired comparison). ``trial_cfg``
-    (:class:`jaxvs.trials.TrialConfig`) sets the sampling ranges, e.g.
+    Trial ``t`` of object ``o`` in condition ``c`` is drawn from the key
+    ``trial_keys(key, [(crc32(o), crc32(c), t)])``: the same key gives the same trials for every
+    method (paired comparison), and the same trial whatever else the batch holds.
+    ``trial_cfg`` (:class:`jaxvs.trials.TrialConfig`) sets the sampling ranges, e.g.
     ``TrialConfig(max_rotation_deg=105)`` for the paper's grasping trials.
     """
+    if int(trials) < 1:
+        raise ValueError(f"trials must be at least 1, got {trials!r}")
     K = jnp.asarray(K, dtype)
     parts = []
     for i, name in enumerate(object_names):
         obj = objects.get(name)
         X = jnp.asarray(obj.keypoints, dtype)
         pts = jnp.asarray(_model_points(obj), dtype)
-        for j, cond in enumerate(conditions):
+        for cond in conditions:
             if cond not in scenarios.CONDITIONS:
                 raise ValueError(
                     f"conditions must be among {list(scenarios.CONDITIONS)}, got {cond!r}"
                 )
-            k = jax.random.fold_in(jax.random.fold_in(key, i), j)
+            ids = np.stack(
+                [
+                    np.full(trials, _name_id(name), np.uint32),
+                    np.full(trials, _name_id(cond), np.uint32),
+                    np.arange(trials, dtype=np.uint32),
+                ],
+                -1,
+            )
             adverse = cond == "adverse"
-            sc = _sample_batch(k, trials, X, K, adverse, trial_cfg)
+            sc = _sample_trials(trial_keys(key, ids), X, K, adverse, trial_cfg)
             parts.append(
                 Batch(
                     scenario=sc,
@@ -129,6 +174,7 @@ def make_batch(
                     points=jnp.broadcast_to(pts, (trials,) + pts.shape),
                     object_id=jnp.full((trials,), i, jnp.int32),
                     adverse=jnp.full((trials,), adverse),
+                    trial_id=jnp.asarray(ids),
                 )
             )
     return jax.tree.map(lambda *x: jnp.concatenate(x, 0), *parts)
@@ -271,7 +317,8 @@ def run_method(
     memory bounded; ``progress`` is called with the number of trials done after each chunk.
     ``detector``: a detector factory (see :func:`scene_detector`, the default), e.g.
     ``keypoint_net.closed_loop.NetworkDetector`` for rendered images; ``detector_args`` its
-    runtime arguments.
+    runtime arguments. Each trial's episode runs on its own key, ``trial_keys(key,
+    batch.trial_id)``, so a trial's noise is the same in any batch that holds it.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
@@ -291,7 +338,7 @@ def run_method(
     chunk = int(math.ceil(chunk / nd)) * nd
     mesh = jax.sharding.Mesh(np.array(devices), ("trials",)) if nd > 1 else None
 
-    keys = jax.random.split(key, B)
+    keys = trial_keys(key, batch.trial_id)
     out: dict[str, list] = {}
     examples = None
     for start in range(0, B, chunk):
@@ -339,9 +386,9 @@ def evaluate(
     for all objects instead (e.g. ``SceneDetector(persistent=1.0)``). Default: the synthetic
     scene detector for all.
 
-    ``run_objects`` (with ``detectors`` only): a shard of the evaluation. The trials of every
-    object in ``object_names`` are made, so each trial is the one the whole evaluation has, but
-    only those of ``run_objects`` are run; the summary covers them, and the other trials' scores
+    ``run_objects`` (with ``detectors`` only): a shard of the evaluation. The batch is the whole
+    evaluation's (every trial is the one it has in any batch: :func:`trial_keys`), but only the
+    trials of ``run_objects`` are run; the summary covers them, and the other trials' scores
     are zeros. :func:`summarize_scores` merges the per-trial scores of shards that together ran
     every object."""
     if detectors is not None and detector is not None:
@@ -378,6 +425,12 @@ def evaluate(
     reach = reachable(batch, world, cfg.dt)
     summary["reachable"] = {
         cond: float(np.mean(reach[ran & (adverse == (cond == "adverse"))])) for cond in conditions
+    }
+    # Trials whose sampler found no start with every keypoint in the image (TrialConfig's
+    # candidates all failed): they run from the first candidate, and are counted here.
+    in_view = np.asarray(batch.scenario.in_view, bool)
+    summary["start_not_in_view"] = {
+        cond: int(np.sum(ran & ~in_view & (adverse == (cond == "adverse")))) for cond in conditions
     }
     per_trial, examples = {}, {}
     for m in methods:
@@ -436,9 +489,7 @@ def _run_per_object(method, batch: Batch, key, object_names, detectors, kw, run_
             continue
         sub = jax.tree.map(lambda x, idx=idx: x[idx], batch)
         factory, args = detectors[name]
-        sc, ex = run_method(
-            method, sub, jax.random.fold_in(key, i), detector=factory, detector_args=args, **kw
-        )
+        sc, ex = run_method(method, sub, key, detector=factory, detector_args=args, **kw)
         for k, v in sc.items():
             if k not in out:
                 out[k] = np.zeros((len(obj_id),) + v.shape[1:], v.dtype)
@@ -465,6 +516,9 @@ def format_table(summary) -> str:
     for cond, res in summary["results"].items():
         r = reach.get(cond, 1.0)
         note = "" if r >= 1.0 else f" (arm reaches {100 * r:.1f} % of the initial poses)"
+        n_out = summary.get("start_not_in_view", {}).get(cond, 0)
+        if n_out:
+            note += f" ({n_out} trial{'s' * (n_out != 1)} start with keypoints out of view)"
         lines.append(f"{cond} conditions{note}")
         lines.append(
             f"  {'method':<12} {'SR % [95% CI]':<22} {'TE (mm)':<16} {'RE (deg)':<16} {'LR':<14}"

@@ -147,6 +147,63 @@ def test_batch_nests_objects_then_conditions_then_trials():
     assert bool(jnp.all(batch.scenario.in_view))
 
 
+def test_a_trial_is_the_same_in_any_batch_that_holds_it():
+    key = jax.random.PRNGKey(0)
+    whole = evaluation.make_batch(key, ["gear", "pipe"], ["normal", "adverse"], 3)
+    alone = evaluation.make_batch(key, ["pipe"], ["adverse"], 2)  # pipe adverse, trials 0-1
+    rows = jax.tree.map(lambda x: x[9:11], whole)
+    for name in ("scenario", "X_o", "trial_id", "adverse"):
+        leaves = jax.tree.leaves(getattr(rows, name)), jax.tree.leaves(getattr(alone, name))
+        for a, b in zip(*leaves, strict=True):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_trial_ids_name_object_condition_and_index():
+    import zlib
+
+    batch = evaluation.make_batch(jax.random.PRNGKey(0), ["gear"], ["adverse", "normal"], 2)
+    ids = np.asarray(batch.trial_id)
+    assert ids.dtype == np.uint32
+    np.testing.assert_array_equal(ids[:, 0], [zlib.crc32(b"gear")] * 4)
+    np.testing.assert_array_equal(
+        ids[:, 1], [zlib.crc32(b"adverse")] * 2 + [zlib.crc32(b"normal")] * 2
+    )
+    np.testing.assert_array_equal(ids[:, 2], [0, 1, 0, 1])
+
+
+def test_trials_of_one_condition_differ_from_each_other():
+    batch = evaluation.make_batch(jax.random.PRNGKey(0), ["gear"], ["normal"], 4)
+    T = np.asarray(batch.scenario.T_co).reshape(4, -1)
+    assert len({tuple(np.round(r, 6)) for r in T}) == 4
+
+
+def test_run_method_scores_a_trial_the_same_in_any_batch_that_holds_it():
+    key_b, key_r = jax.random.split(jax.random.PRNGKey(2))
+    whole = evaluation.make_batch(
+        key_b, **{k: SMALL[k] for k in ("conditions", "trials")}, object_names=SMALL["object_names"]
+    )
+    alone = evaluation.make_batch(key_b, SMALL["object_names"], ["adverse"], 2)
+    kw = dict(cfg=CFG, chunk=SMALL["chunk"])
+    a = evaluation.run_method("ekf", whole, key_r, **kw)[0]
+    b = evaluation.run_method("ekf", alone, key_r, **kw)[0]
+    # The same scene and noise: the same outcome, and figures equal to float32 rounding (XLA
+    # may round a trial differently at another lane of a vectorised chunk).
+    for k in ("success", "converged", "steps"):
+        np.testing.assert_array_equal(a[k][5:7], b[k], err_msg=k)
+    for k in ("te", "re", "add", "path"):
+        np.testing.assert_allclose(a[k][5:7], b[k], rtol=1e-3, atol=1e-6, err_msg=k)
+
+
+def test_trial_keys_rejects_ids_that_are_not_triples():
+    with pytest.raises(ValueError, match="trial_id"):
+        evaluation.trial_keys(jax.random.PRNGKey(0), np.zeros((4, 2), np.uint32))
+
+
+def test_make_batch_rejects_zero_trials():
+    with pytest.raises(ValueError, match="trials"):
+        evaluation.make_batch(jax.random.PRNGKey(0), ["gear"], ["normal"], 0)
+
+
 def test_unknown_world_and_method_raise():
     batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
     with pytest.raises(ValueError, match="world"):
@@ -267,6 +324,14 @@ def test_the_table_counts_trials_whose_teach_found_no_pose(shards):
     )
     assert "ekf 1 trial" in table
     assert "teach-by-showing" not in evaluation.format_table(whole)
+
+
+def test_the_summary_counts_trials_that_start_out_of_view(shards):
+    (whole, _, _, batch), _ = shards
+    assert whole["start_not_in_view"] == {"normal": 0, "adverse": 0}  # the sampler found all
+    assert "out of view" not in evaluation.format_table(whole)
+    table = evaluation.format_table({**whole, "start_not_in_view": {"normal": 0, "adverse": 2}})
+    assert "adverse conditions (2 trials start with keypoints out of view)" in table
 
 
 @pytest.mark.parametrize(

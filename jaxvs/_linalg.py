@@ -120,6 +120,16 @@ def det3(a):
     )
 
 
+def is_covariance2(q, rtol: float = 1e-5):
+    """(...,) bool: each 2x2 ``q`` (..., 2, 2) is a covariance: finite, symmetric (``|q_01 -
+    q_10| <= rtol (|q_00| + |q_11|)``, rounding allowed) and positive definite (``q_00 > 0``,
+    ``det q > 0``)."""
+    q00, q01, q10, q11 = q[..., 0, 0], q[..., 0, 1], q[..., 1, 0], q[..., 1, 1]
+    finite = jnp.all(jnp.isfinite(q), (-1, -2))
+    symmetric = jnp.abs(q01 - q10) <= rtol * (jnp.abs(q00) + jnp.abs(q11))
+    return finite & symmetric & (q00 > 0) & (q00 * q11 - q01 * q10 > 0)
+
+
 def inv2(a):
     """Closed-form inverse of 2x2 matrices (..., 2, 2) and their determinants."""
     a00, a01, a10, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]

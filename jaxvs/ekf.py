@@ -84,7 +84,8 @@ class UpdateInfo:
       n_used: keypoints that entered the update.
       n_masked: keypoints excluded by the caller's ``mask``.
       n_invalid: keypoints excluded for a non-finite pixel or covariance, a covariance that is not
-        positive definite, or a predicted point at or behind the camera (``Z <= min_depth``).
+        symmetric positive definite (``jaxvs._linalg.is_covariance2``: symmetric to 1e-5 of its
+        trace), or a predicted point at or behind the camera (``Z <= min_depth``).
       n_gated: valid keypoints rejected by the Mahalanobis gate.
       used: (N,) bool, which keypoints entered the update.
       mahalanobis: (N,) squared Mahalanobis distance of each innovation under ``S_i`` (0 where invalid).
@@ -273,11 +274,9 @@ def _quad(M, e):
 
 def _valid_keypoints(z, Q, p_c, mask, min_depth):
     """Keypoints that may enter an update, and why the others may not."""
-    finite = jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(Q), (-1, -2))
-    detQ = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] * Q[:, 1, 0]
-    spd = (Q[:, 0, 0] > 0) & (detQ > 0)
+    finite = jnp.all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
     in_front = p_c[:, 2] > min_depth
-    valid = finite & spd & in_front & jnp.all(jnp.isfinite(p_c), -1)
+    valid = finite & in_front & jnp.all(jnp.isfinite(p_c), -1)
     return mask & valid, jnp.sum(~mask), jnp.sum(mask & ~valid)
 
 

@@ -273,9 +273,7 @@ def solve(
     if init is not None:
         init = as_float(init, "init", (4, 4)).astype(dtype)
 
-    finite = jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(Q), (-1, -2))
-    detQ = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] * Q[:, 1, 0]
-    valid = mask & finite & (Q[:, 0, 0] > 0) & (detQ > 0)
+    valid = mask & jnp.all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
     z = jnp.where(valid[:, None], z, 0.0)
     Q = jnp.where(valid[:, None, None], Q, jnp.eye(2, dtype=dtype))
     W, _ = la.inv2(Q)

@@ -515,12 +515,14 @@ def _corrupt(kind, z, Q, X, j, C):
         Q[j, 1, 1] = np.inf
     elif kind == "non_pd_Q":
         Q[j] = [[1.0, 2.0], [2.0, 1.0]]
+    elif kind == "non_symmetric_Q":  # its determinant and diagonal positive, not a covariance
+        Q[j] = [[Q[j, 0, 0], Q[j, 0, 0]], [0.0, Q[j, 1, 1]]]
     elif kind == "behind_camera":
         X[j] = -0.5 * C[2]  # its camera-frame depth becomes t_z - 0.5 < 0
     return z, Q, X
 
 
-INVALID_KINDS = ["nan_z", "inf_z", "nan_Q", "inf_Q", "non_pd_Q", "behind_camera"]
+INVALID_KINDS = ["nan_z", "inf_z", "nan_Q", "inf_Q", "non_pd_Q", "non_symmetric_Q", "behind_camera"]
 
 
 @pytest.mark.parametrize("kind", INVALID_KINDS)

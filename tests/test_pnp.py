@@ -222,7 +222,9 @@ def test_fewer_than_four_keypoints_with_init_return_init():
     np.testing.assert_array_equal(np.asarray(T_est), init)
 
 
-@pytest.mark.parametrize("where", ["z_nan", "z_inf", "Q_nan", "Q_inf", "Q_not_spd"])
+@pytest.mark.parametrize(
+    "where", ["z_nan", "z_inf", "Q_nan", "Q_inf", "Q_not_spd", "Q_not_symmetric"]
+)
 def test_non_finite_or_invalid_keypoints_are_ignored_like_masked_ones(where):
     rng = np.random.default_rng(3)
     z = project(K, T_CO, X_O) + rng.normal(size=(N, 2))
@@ -237,6 +239,8 @@ def test_non_finite_or_invalid_keypoints_are_ignored_like_masked_ones(where):
         Q_bad[bad, 0, 1] = np.nan
     elif where == "Q_inf":
         Q_bad[bad, 1, 1] = np.inf
+    elif where == "Q_not_symmetric":  # positive definite, but not a covariance
+        Q_bad[bad] = [[1.0, 0.5], [0.0, 1.0]]
     else:
         Q_bad[bad] = np.diag([1.0, -1.0])
     m = np.ones(N, bool)

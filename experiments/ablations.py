@@ -64,8 +64,10 @@ def _by_condition(sc, adverse):
 def _nees_replay(batch: evaluation.Batch, T_co, v, active, key, dt):
     """(B, T) NEES of the consistent and the paper's filter (no gating) along recorded
     closed-loop trajectories, with fresh measurements of the same scene detector; the motion
-    prior is the recorded command, as in the loop. One program for both filters."""
+    prior is the recorded command after the free camera's limits, as in the loop. One program
+    for both filters."""
     K = evaluation.intrinsics().astype(batch.X_o.dtype)
+    limit = evaluation.make_world("free", dt).limit
 
     def one(k, b, T_seq, v_seq):
         det = detector.scene_detector(b.X_o, K)
@@ -86,7 +88,7 @@ def _nees_replay(batch: evaluation.Batch, T_co, v, active, key, dt):
             ds, meas = det.measure(ds, kk, T_true)
             out, nees = [], []
             for ctl, s in zip(ctrls, cs, strict=True):
-                s = dataclasses.replace(s, v_prev=vp)
+                s = ctl.applied(s, limit(vp))
                 s, _, _ = ctl.step(s, meas)
                 out.append(s)
                 nees.append(ekf.nees(T_true, s.filter))

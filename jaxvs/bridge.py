@@ -717,7 +717,8 @@ class _Compiled:
         def step(cs, z, Q, mask, p, dt, v_last):
             self.traces["step"] += 1
             meas = measurement(z, Q, mask)
-            cs, v, ex = controller(p, dt).step(cs, meas)
+            ctrl = controller(p, dt)
+            cs, v, ex = ctrl.step(cs, meas)
             finite = (
                 jnp.all(jnp.isfinite(v))
                 & jnp.all(jnp.isfinite(ex.T_co_est))
@@ -726,8 +727,8 @@ class _Compiled:
             )
             v_cmd = limit_velocity(v, v_last, p["v_max"], p["a_max"], dt)
             v_cmd = jnp.where(finite, v_cmd, 0.0).astype(v.dtype)
-            if hasattr(cs, "v_prev"):  # the motion prior is what the robot is told, after limits
-                cs = dataclasses.replace(cs, v_prev=v_cmd)
+            if ctrl.applied is not None:  # the motion prior is what the robot is told, after limits
+                cs = ctrl.applied(cs, v_cmd)
             # One flat vector: a single device-to-host transfer per frame (see _unpack).
             out = jnp.concatenate(
                 [

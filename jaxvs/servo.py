@@ -67,11 +67,17 @@ class Controller(NamedTuple):
     :class:`jaxvs.detector.Measurement` with a leading frame axis: ``z`` (F, N, 2)) and
     whether that estimate exists (``ok`` () bool: False when no frame gave a pose);
     teach-by-showing, used by :func:`episode` with ``EpisodeConfig(desired="taught")``.
+
+    ``applied`` (optional): ``applied(state, v_c) -> state``, told the twist (6,) the robot
+    executed for the command ``step`` just returned (after a world's or a robot's limits,
+    :attr:`jaxvs.worlds.World.limit`); :func:`ekf_controller` makes it the motion prior of its
+    next prediction. Strategies without a motion model have none.
     """
 
     init: Callable[[jax.Array, Measurement], Any]
     step: Callable[[Any, Measurement], tuple[Any, jax.Array, Extras]]
     teach: Callable[[Measurement], tuple[jax.Array, jax.Array]] | None = None
+    applied: Callable[[Any, jax.Array], Any] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -365,7 +371,10 @@ def ekf_controller(
         T = ekf.pose(f)
         return T, info.ok & jnp.all(jnp.isfinite(T))
 
-    return Controller(init=init, step=step, teach=teach)
+    def applied(cs: EKFControllerState, v_c):
+        return dataclasses.replace(cs, v_prev=jnp.asarray(v_c, cs.v_prev.dtype))
+
+    return Controller(init=init, step=step, teach=teach, applied=applied)
 
 
 # --------------------------------------------------------------------------------------------
@@ -703,6 +712,10 @@ def episode(
         else:  # told that a stopped episode's measurement is discarded (carry_n below)
             ds_n, meas = det.measure_active(ds, k, T_true, ~done)
         cs_n, v, ex = controller.step(cs, meas)
+        # The twist the world executes (its limits), which is the EKF's next motion prior.
+        v_exec = v if world.limit is None else world.limit(v)
+        if controller.applied is not None:
+            cs_n = controller.applied(cs_n, v_exec)
         buf_n = jnp.concatenate([buf[1:], v[None]], 0)
         v_mean = buf_n.mean(0)
         small = (jnp.linalg.norm(v_mean[:3]) < cfg.v_tol_lin) & (
@@ -710,7 +723,7 @@ def episode(
         )
         count_n = jnp.where(ex.ok, count + 1, 0)
         stop = done | ((count_n >= cfg.window) & small)
-        w_n = world.step(w, jnp.where(stop, zero6, v), cfg.dt)
+        w_n = world.step(w, jnp.where(stop, zero6, v_exec), cfg.dt)
         carry_n = (
             _tree_where(done, w, w_n),
             _tree_where(done, ds, ds_n),

@@ -4,6 +4,13 @@
 - ``step(state, v_c, dt) -> state``: apply a camera twist ``v_c = [v_p, w]`` (6,) (m/s, rad/s,
   camera frame) for ``dt`` seconds.
 - ``T_co(state) -> (4, 4)``: the true object pose in the camera frame (what a sensor sees).
+- ``limit(v_c) -> v_c`` (optional, None if the world has none): the twist the world executes for
+  a commanded one, where that is a function of the command alone (the free camera's per-axis
+  clamp). :func:`jaxvs.servo.episode` sends the limited twist and tells the controller
+  (``Controller.applied``), so the EKF's motion prior is the twist the camera moved with, as
+  ``jaxvs serve`` makes it the twist after its own limits. The Panda worlds have none: their
+  joint limits and actuation lag act on the joint state, and what they leave of the command is
+  the process noise's.
 
 ``free_camera`` is the kinematic free-flying camera of ViSP's ``vpSimulatorCamera``: the twist is
 integrated exactly on SE(3), ``T_wc <- T_wc exp(v_c dt)``, i.e. ``T_co <- exp(-v_c dt) T_co`` for a
@@ -30,6 +37,7 @@ class World(NamedTuple):
     reset: Callable[[Any], Any]
     step: Callable[[Any, jax.Array, Any], Any]
     T_co: Callable[[Any], jax.Array]
+    limit: Callable[[jax.Array], jax.Array] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -41,17 +49,22 @@ class FreeCameraState:
 
 
 def free_camera(max_linear: float | None = None, max_angular: float | None = None) -> World:
-    """Kinematic free-flying camera; optional per-axis limits (m/s, rad/s) clamp each command."""
+    """Kinematic free-flying camera; optional per-axis limits (m/s, rad/s) clamp each command
+    (``World.limit``; ``step`` applies them too, so a command may be given limited or not)."""
 
     def reset(trial):
         return FreeCameraState(T_co=trial.T_co)
 
-    def step(state, v_c, dt):
+    def limit(v_c):
         if max_linear is not None:
             v_c = v_c.at[:3].set(jnp.clip(v_c[:3], -max_linear, max_linear))
         if max_angular is not None:
             v_c = v_c.at[3:].set(jnp.clip(v_c[3:], -max_angular, max_angular))
-        T = se3.exp(-v_c * dt) @ state.T_co
+        return v_c
+
+    def step(state, v_c, dt):
+        T = se3.exp(-limit(v_c) * dt) @ state.T_co
         return FreeCameraState(T_co=T)
 
-    return World(reset=reset, step=step, T_co=lambda s: s.T_co)
+    has_limits = max_linear is not None or max_angular is not None
+    return World(reset=reset, step=step, T_co=lambda s: s.T_co, limit=limit if has_limits else None)

@@ -544,6 +544,65 @@ def test_free_camera_velocity_limits_clamp_each_axis():
     )
 
 
+def test_free_camera_limit_is_the_clamp_its_step_applies():
+    w = worlds.free_camera(max_linear=0.05, max_angular=0.1)
+    v = jnp.asarray([0.2, -0.3, 0.01, 0.5, -0.5, 0.05])
+    np.testing.assert_array_equal(np.asarray(w.limit(v)), [0.05, -0.05, 0.01, 0.1, -0.1, 0.05])
+    np.testing.assert_array_equal(_step(w, w.limit(v), 0.1), _step(w, v, 0.1))
+
+
+def test_free_camera_without_limits_has_no_limit():
+    assert worlds.free_camera().limit is None
+
+
+def _recording_controller(v_cmd):
+    """A stub strategy that commands ``v_cmd`` every step and records, in its ``Sigma_v``
+    diagonal, the executed twist it was told of after the previous step (``applied``)."""
+    v_cmd = jnp.asarray(v_cmd, F32)
+
+    def init(T_cdo, meas):
+        return jnp.zeros(6, F32)
+
+    def step(told, meas):
+        ex = servo.Extras(
+            Sigma_v=jnp.diag(told),
+            entropy=jnp.zeros((), F32),
+            scale=jnp.ones((), F32),
+            T_co_est=jnp.eye(4, dtype=F32),
+            ok=jnp.array(True),
+            n_used=jnp.zeros((), jnp.int32),
+        )
+        return told, v_cmd, ex
+
+    return servo.Controller(init=init, step=step, applied=lambda told, v: v)
+
+
+def test_episode_tells_the_controller_the_twist_the_world_executed():
+    T_co, T_cdo = _moderate_trial()
+    tr = trials.Trial(T_co=jnp.asarray(T_co, F32), T_cdo=jnp.asarray(T_cdo, F32), in_view=True)
+    world = worlds.free_camera(max_linear=0.01, max_angular=0.02)
+    v = [0.03, -0.005, 0.0, 0.05, 0.0, -0.01]
+    cfg = dataclasses.replace(CFG, steps=3)
+    ep = servo.episode(KEY, tr, world, detect, _recording_controller(v), cfg)
+    told = np.asarray(jnp.diagonal(ep.Sigma_v, axis1=-2, axis2=-1))
+    np.testing.assert_allclose(told[0], 0.0)  # nothing executed before the first step
+    np.testing.assert_allclose(told[1:], [[0.01, -0.005, 0.0, 0.02, 0.0, -0.01]] * 2, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ep.v), [v] * 3, rtol=1e-6)  # the command is recorded
+    # and the camera moved with the executed twist
+    T1 = np.asarray(world.T_co(world.step(world.reset(tr), jnp.asarray(v, F32), cfg.dt)))
+    np.testing.assert_allclose(np.asarray(ep.T_co[1]), T1, atol=1e-6)
+
+
+def test_ekf_controller_takes_the_executed_twist_as_its_motion_prior():
+    ctrl = servo.ekf_controller(X32, K32, 1 / 30)
+    T_co, T_cdo = _moderate_trial()
+    meas = detect(KEY, jnp.asarray(T_co, F32))
+    cs = ctrl.init(jnp.asarray(T_cdo, F32), meas)
+    told = ctrl.applied(cs, np.arange(6.0))  # float64 in, the state's float32 kept
+    assert told.v_prev.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(told.v_prev), np.arange(6.0))
+
+
 def test_free_camera_reset_and_accessor():
     w = worlds.free_camera()
     s = w.reset(_Tr(T0))

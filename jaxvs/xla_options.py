@@ -25,8 +25,9 @@ time (a real-time servo loop, ``jaxvs serve``): JAX's CPU client then runs each 
 calling thread instead of handing it to a worker thread and waking the caller when it is done.
 One perception-control step (``benchmarks/bench_step.py``, float32, one trial): 120 us with
 JAX's default asynchronous dispatch, 35 us with it off. It must be called before JAX's first
-computation (JAX reads it once, when it creates the CPU client); the environment variable
-``JAX_CPU_ENABLE_ASYNC_DISPATCH=false`` does the same from outside.
+computation (JAX reads it once, when it creates the CPU client). It sets the JAX option
+``jax_cpu_enable_async_dispatch`` to False; jax 0.10 does not read that option from the
+environment, so ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false`` has no effect.
 """
 
 from __future__ import annotations

@@ -274,9 +274,9 @@ def _quad(M, e):
 
 def _valid_keypoints(z, Q, p_c, mask, min_depth):
     """Keypoints that may enter an update, and why the others may not."""
-    finite = jnp.all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
+    measured = jnp.all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
     in_front = p_c[:, 2] > min_depth
-    valid = finite & in_front & jnp.all(jnp.isfinite(p_c), -1)
+    valid = measured & in_front & jnp.all(jnp.isfinite(p_c), -1)
     return mask & valid, jnp.sum(~mask), jnp.sum(mask & ~valid)
 
 

@@ -213,6 +213,11 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="override the episode length")
     p.add_argument("--render-workers", type=int, default=1, help="--detector network only")
     p.add_argument(
+        "--methods", nargs="+", choices=METHODS, default=list(METHODS), metavar="METHOD",
+        help=f"run these of {', '.join(METHODS)} only (default: all; shards to --merge must "
+        "run the same methods)",
+    )  # fmt: skip
+    p.add_argument(
         "--run-objects", nargs="+", default=None, metavar="PART",
         help="--detector network: run these parts' trials only (a shard, for --merge)",
     )  # fmt: skip
@@ -226,8 +231,15 @@ def main(argv=None) -> int:
     )  # fmt: skip
     args = p.parse_args(argv)
     if args.merge:
-        if args.run_objects or args.detector != "synthetic" or args.quick:
-            p.error("--merge takes shard files only (no --run-objects, --detector, --quick)")
+        if (
+            args.run_objects
+            or args.detector != "synthetic"
+            or args.quick
+            or (args.methods != list(METHODS))
+        ):
+            p.error(
+                "--merge takes shard files only (no --run-objects, --detector, --quick, --methods)"
+            )
         summary = merge(args.merge)
         name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
         _write(summary, args.out, f"{name}.json", "jaxvs (network)")
@@ -243,6 +255,9 @@ def main(argv=None) -> int:
     if args.steps is not None:
         sizes.cfg = dataclasses.replace(sizes.cfg, steps=args.steps)
     sizes.cfg = dataclasses.replace(sizes.cfg, desired=args.desired)
+    if len(set(args.methods)) < len(args.methods):
+        p.error(f"--methods must be distinct, got {args.methods}")
+    methods = [m for m in METHODS if m in args.methods]  # the table's order
     kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights
@@ -256,7 +271,7 @@ def main(argv=None) -> int:
     summary, scores, _, batch = evaluation.evaluate(
         jax.random.PRNGKey(args.seed),
         sizes.objects,
-        list(METHODS),
+        methods,
         list(c.CONDITIONS),
         sizes.trials,
         cfg=sizes.cfg,
@@ -270,7 +285,7 @@ def main(argv=None) -> int:
         desired=args.desired,
         detector=detector,
         world="free",
-        methods={m: evaluation.METHODS[m][1] for m in METHODS},  # the options each ran with
+        methods={m: evaluation.METHODS[m][1] for m in methods},  # the options each ran with
         seed=args.seed,
         sizes=sizes.as_dict(),
         paper=c.PAPER_TABLE1,

@@ -12,7 +12,10 @@ import time
 
 
 def enable_compilation_cache() -> None:
-    """Persistent XLA cache (``$JAXVS_CACHE`` or ~/.cache/jaxvs/xla): later runs skip compiling."""
+    """Persistent XLA cache (``$JAXVS_CACHE`` or ~/.cache/jaxvs/xla): later runs skip compiling.
+
+    Programs that compile in under a second are not kept, unless JAX's own
+    ``$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise (it is then left as set)."""
     import jax
 
     path = os.environ.get(
@@ -21,7 +24,8 @@ def enable_compilation_cache() -> None:
     try:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     except (OSError, AttributeError):  # read-only home or an old jax: compile every time
         pass
 

@@ -1,12 +1,18 @@
 """Test configuration: float64 available everywhere (float32 is tested with explicit dtypes), and
-one persistent XLA compilation cache for the whole run, so the workers, the notebook kernels and
-the subprocesses that compile the same programs compile them once. ``$JAXVS_CACHE`` (default: a
-folder in the system's temporary directory) names it, as for ``jaxvs evaluate``."""
+one persistent XLA compilation cache for the whole run, every program however fast it compiles,
+so the workers, the notebook kernels and the subprocesses that compile the same programs compile
+them once, and a second run compiles none. ``$JAXVS_CACHE`` (default: a folder in the system's
+temporary directory) names it, as for ``jaxvs evaluate``."""
 
 import os
 import tempfile
 
 os.environ.setdefault("JAXVS_CACHE", os.path.join(tempfile.gettempdir(), "jaxvs-test-xla-cache"))
+# Every program, however fast it compiles: on a 2-core machine the suite's thousands of small
+# programs (0.1-1 s each) are most of its compile time, and a second run then compiles none of
+# them (programs with host callbacks, the rendered loop's, are never cached). Read by jax at
+# import, left as set by jaxvs.cli.enable_compilation_cache (experiments call it in-process).
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 

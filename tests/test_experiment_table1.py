@@ -53,23 +53,34 @@ def test_table1_errors_are_millimetres_and_degrees_scale(table1):
     assert (table1[1] / "table1_sr.png").stat().st_size > 1000
 
 
-def test_table1_with_the_network_detector_runs_the_rendered_loop(tmp_path):
+def test_a_network_shard_from_main_merges_into_the_table(tmp_path):
+    """The rendered loop through main: one part's shard (``--run-objects``), one method (each
+    method's rendered episode is its own 20-s compile, and programs with host callbacks are
+    not kept by the persistent cache), merged by ``--merge`` into the quick table."""
     args = ["--detector", "network", "--quick", "--trials", "1", "--steps", "4"]
+    args += ["--run-objects", "gear", "--methods", "ekf"]
     assert table1_synthetic.main([*args, "--out", str(tmp_path)]) == 0
-    out = json.loads((tmp_path / "table1_network.json").read_text())
+    shard = tmp_path / "table1_network_gear.json"
+    out = json.loads(shard.read_text())
     assert out["detector"].startswith("network")
     assert out["sizes"]["steps"] == 4 and out["sizes"]["trials_per_object_and_condition"] == 1
+    assert out["run_objects"] == ["gear"] and set(out["weights_sha256"]) == {"gear"}
+    assert list(out["methods"]) == ["ekf"]
     for cond in ("normal", "adverse"):
-        assert set(out["results"][cond]) == {"ibvs", "pbvs", "ekf"}
+        assert set(out["results"][cond]) == {"ekf"}
+    merged_dir = tmp_path / "merged"
+    assert table1_synthetic.main(["--merge", str(shard), "--out", str(merged_dir)]) == 0
+    merged = json.loads((merged_dir / "table1_network.json").read_text())
+    assert merged["results"] == out["results"]
 
 
 # Shards of the network table: --run-objects and --merge
 
 
 def _shard_files(tmp_path, split):
-    """Shard JSON files with the keys ``main --run-objects`` writes (built here, since main's
-    shards need the network detector: too slow for the suite), of one two-part table run with
-    the synthetic detector per part (the network's path through ``evaluate``, but fast)."""
+    """Shard JSON files with the keys ``main --run-objects`` writes, of one two-part table run
+    with the synthetic detector per part (the network's path through ``evaluate``, but fast:
+    main's shards need the network detector, whose one-method run is the test above)."""
     import jax
 
     from jaxvs import evaluation, servo
@@ -166,6 +177,8 @@ def test_merge_refuses_a_shard_whose_trials_are_not_its_objects(tmp_path):
         (["--detector", "network", "--quick", "--run-objects", "cat"], "must be distinct parts"),
         (["--detector", "network", "--quick", "--run-objects", "gear", "gear"], "distinct"),
         (["--merge", "a.json", "--run-objects", "gear"], "--merge takes shard files only"),
+        (["--merge", "a.json", "--methods", "ekf"], "--merge takes shard files only"),
+        (["--quick", "--methods", "ekf", "ekf"], "--methods must be distinct"),
     ],
 )
 def test_shard_options_are_checked(tmp_path, capsys, argv, message):

@@ -1,10 +1,10 @@
 """The notebooks run top to bottom (nbclient), at small sizes: a cell overriding the size
 parameters is injected after the cell tagged ``parameters``."""
 
-import os
 import pathlib
 
 import pytest
+from helpers import subprocess_env
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -26,16 +26,7 @@ OVERRIDES = {
 
 
 def _kernel_env():
-    cache = os.environ.get(
-        "JAXVS_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "jaxvs", "xla")
-    )
-    return dict(
-        os.environ,
-        MPLBACKEND="Agg",
-        JAX_ENABLE_X64="1",
-        JAX_COMPILATION_CACHE_DIR=cache,
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
-    )
+    return subprocess_env(MPLBACKEND="Agg", JAX_ENABLE_X64="1")
 
 
 def _run(name, tmp_path):

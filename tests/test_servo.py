@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from helpers import X_O, K, pose, prior_covariance, rot, rotvec
+from helpers import X_O, K, pose, prior_covariance, rot, rotvec, subprocess_env
 
 from jaxvs import camera, control, detector, ekf, ibvs, metrics, se3, servo, trials, worlds
 
@@ -645,7 +645,11 @@ def test_episodes_split_over_two_cpu_devices_finish_and_match_one_device():
 
     try:
         r = subprocess.run(
-            [sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True, timeout=240
+            [sys.executable, "-c", _TWO_DEVICES],
+            env=subprocess_env(),
+            capture_output=True,
+            text=True,
+            timeout=240,
         )
     except subprocess.TimeoutExpired:
         pytest.fail("episodes on two CPU devices hung (batched LAPACK calls on both devices)")

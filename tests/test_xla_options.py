@@ -1,8 +1,13 @@
 """Specification of jaxvs.xla_options: compiler options for jaxvs's programs."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers import X_O, K
 
 from jaxvs import detector, servo, trials, worlds, xla_options
@@ -67,3 +72,30 @@ def test_sync_dispatch_applies_before_the_first_computation_and_refuses_after():
     r = subprocess.run([sys.executable, "-c", _SYNC_SCRIPT], capture_output=True, text=True,
                        timeout=120)  # fmt: skip
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+_CACHE_SCRIPT = """
+import os, sys
+import os
+import subprocess
+import sys
+
+import jax
+from jaxvs.cli import enable_compilation_cache
+enable_compilation_cache()
+print(jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+"""
+
+
+@pytest.mark.parametrize("min_s, expected", [(None, "1.0"), ("0", "0.0")])
+def test_the_compilation_cache_keeps_jaxs_own_minimum_compile_time_if_set(
+    tmp_path, min_s, expected
+):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
+    env["JAXVS_CACHE"] = str(tmp_path / "xla")
+    if min_s is not None:
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = min_s
+    r = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT], env=env, capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == [str(tmp_path / "xla"), expected]

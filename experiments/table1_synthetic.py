@@ -235,7 +235,7 @@ def main(argv=None) -> int:
             args.run_objects
             or args.detector != "synthetic"
             or args.quick
-            or (args.methods != list(METHODS))
+            or args.methods != list(METHODS)
         ):
             p.error(
                 "--merge takes shard files only (no --run-objects, --detector, --quick, --methods)"

@@ -213,7 +213,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="override the episode length")
     p.add_argument("--render-workers", type=int, default=1, help="--detector network only")
     p.add_argument(
-        "--methods", nargs="+", choices=METHODS, default=list(METHODS), metavar="METHOD",
+        "--methods", nargs="+", choices=METHODS, default=None, metavar="METHOD",
         help=f"run these of {', '.join(METHODS)} only (default: all; shards to --merge must "
         "run the same methods)",
     )  # fmt: skip
@@ -235,7 +235,7 @@ def main(argv=None) -> int:
             args.run_objects
             or args.detector != "synthetic"
             or args.quick
-            or args.methods != list(METHODS)
+            or args.methods is not None
         ):
             p.error(
                 "--merge takes shard files only (no --run-objects, --detector, --quick, --methods)"
@@ -255,9 +255,9 @@ def main(argv=None) -> int:
     if args.steps is not None:
         sizes.cfg = dataclasses.replace(sizes.cfg, steps=args.steps)
     sizes.cfg = dataclasses.replace(sizes.cfg, desired=args.desired)
-    if len(set(args.methods)) < len(args.methods):
+    if args.methods is not None and len(set(args.methods)) < len(args.methods):
         p.error(f"--methods must be distinct, got {args.methods}")
-    methods = [m for m in METHODS if m in args.methods]  # the table's order
+    methods = [m for m in METHODS if args.methods is None or m in args.methods]  # table order
     kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights

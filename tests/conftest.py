@@ -13,6 +13,9 @@ os.environ.setdefault("JAXVS_CACHE", os.path.join(tempfile.gettempdir(), "jaxvs-
 # them (programs with host callbacks, the rendered loop's, are never cached). Read by jax at
 # import, left as set by jaxvs.cli.enable_compilation_cache (experiments call it in-process).
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The same cache for every subprocess a test starts (episodes on several devices, benchmarks,
+# notebook kernels, servers): they inherit this environment.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXVS_CACHE"])
 
 import jax  # noqa: E402
 

@@ -124,20 +124,3 @@ def run_experiment(module, tmp_path_factory, name: str, result: str):
     out = tmp_path_factory.mktemp(name)
     rc = module.main(["--quick", "--out", str(out)])
     return rc, out, json.loads((out / result).read_text())
-
-
-def subprocess_env(**extra: str) -> dict:
-    """The environment for a Python subprocess of a test: this run's persistent XLA cache
-    (``$JAXVS_CACHE``, set by conftest.py) through JAX's own variables, for every program
-    however fast it compiles, so a second run of the suite compiles nothing twice."""
-    import os
-
-    cache = os.environ.get(
-        "JAXVS_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "jaxvs", "xla")
-    )
-    return dict(
-        os.environ,
-        JAX_COMPILATION_CACHE_DIR=cache,
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        **extra,
-    )

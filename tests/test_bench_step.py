@@ -3,12 +3,12 @@ pre-timing check (the jitted step against ``benchmarks/numpy_reference.py`` in f
 relative, an assertion) passes. A smoke test of the benchmark, not a timing: nothing here reads
 the figures it prints."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from helpers import subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--quick", "--batches", "64", "--chunk", "0", "--scan-trials", "8", "--scan-steps", "5"]
@@ -18,7 +18,7 @@ TINY += ["--numpy-trials", "10"]
 @pytest.mark.parametrize("jacobian", ["jacfwd", "analytic"])
 def test_bench_step_agrees_with_numpy_in_float64_and_runs(jacobian):
     cmd = [sys.executable, "-m", "benchmarks.bench_step", *TINY, "--dtypes", "float64"]
-    env = subprocess_env(PYTHONPATH=str(ROOT))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run(
         [*cmd, "--jacobian", jacobian], cwd=ROOT, env=env, capture_output=True, text=True,
         timeout=300,

@@ -5,6 +5,7 @@ Sizes are tiny (a few trials, short episodes); each configuration compiles once 
 """
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -13,7 +14,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import subprocess_env
 
 from jaxvs import cli, evaluation, servo
 
@@ -237,7 +237,7 @@ _SHARDED = textwrap.dedent(
 
 
 def test_sharded_over_four_cpu_devices_equals_one_device():
-    env = subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env.pop("JAX_PLATFORMS", None)
     r = subprocess.run(
         [sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=600

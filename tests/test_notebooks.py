@@ -1,10 +1,10 @@
 """The notebooks run top to bottom (nbclient), at small sizes: a cell overriding the size
 parameters is injected after the cell tagged ``parameters``."""
 
+import os
 import pathlib
 
 import pytest
-from helpers import subprocess_env
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -26,7 +26,8 @@ OVERRIDES = {
 
 
 def _kernel_env():
-    return subprocess_env(MPLBACKEND="Agg", JAX_ENABLE_X64="1")
+    # The persistent cache comes with the environment (conftest.py).
+    return dict(os.environ, MPLBACKEND="Agg", JAX_ENABLE_X64="1")
 
 
 def _run(name, tmp_path):

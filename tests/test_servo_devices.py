@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import pytest
-from helpers import subprocess_env
 
 _TWO_DEVICES = """
 import jax
@@ -40,7 +39,6 @@ def test_episodes_split_over_two_cpu_devices_finish_and_match_one_device():
     try:
         r = subprocess.run(
             [sys.executable, "-c", _TWO_DEVICES],
-            env=subprocess_env(),
             capture_output=True,
             text=True,
             timeout=240,

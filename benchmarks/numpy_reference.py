@@ -43,6 +43,11 @@ def so3_exp(phi):
     return eye + (math.sin(t) / t) * W + ((1.0 - math.cos(t)) / t**2) * (W @ W)
 
 
+def so3_renormalize(C):
+    """``C (3 I - C^T C) / 2``: one Newton step of the polar decomposition (jaxvs.so3.renormalize)."""
+    return C @ (1.5 * np.eye(3, dtype=C.dtype) - 0.5 * (C.T @ C))
+
+
 def so3_left_jacobian(phi):
     """``J_l(phi) = I + (1 - cos t)/t^2 phi^ + (t - sin t)/t^3 phi^2``."""
     t = np.linalg.norm(phi)
@@ -81,7 +86,7 @@ def predict(t, C, P, v_c, dt, sigma_v, sigma_w):
     Jl = so3_left_jacobian(w_dt)
     Rt = R @ t
     t_new = Rt - v_c[:3] * dt
-    C_new = R @ C
+    C_new = so3_renormalize(R @ C)
     Z = np.zeros((3, 3), t.dtype)
     eye = np.eye(3, dtype=t.dtype)
     F = np.block([[R, Z], [Z, R]])
@@ -116,7 +121,7 @@ def update(t, C, P, z, Q, X_o, K):
     P_post = np.linalg.inv(np.linalg.inv(P) + A)
     P_post = 0.5 * (P_post + P_post.T)
     dx = P_post @ b
-    return t + dx[:3], so3_exp(dx[3:]) @ C, P_post
+    return t + dx[:3], so3_renormalize(so3_exp(dx[3:]) @ C), P_post
 
 
 def pbvs_velocity(t, C, T_cdo, gain):

@@ -232,6 +232,9 @@ def predict(
       sigma_v: standard deviation of the translational velocity noise, m/s (squared here).
       sigma_w: standard deviation of the angular velocity noise, rad/s (squared here).
       propagation: ``"consistent"`` (exact Jacobians, default) or ``"paper"`` (Eqs. 7-11).
+
+    The predicted ``C`` is pulled back onto SO(3) (:func:`jaxvs.so3.renormalize`), as is the
+    corrected one in :func:`update`: a filter that runs without end keeps an orthonormal ``C``.
     """
     state = _check_state(state)
     dtype = state.t.dtype
@@ -241,6 +244,7 @@ def predict(
     sw2 = jnp.square(jnp.asarray(sigma_w, dtype))
     F, G = transition_jacobians(state.t, state.C, v_c, dt, propagation)
     t, C = motion_model(state.t, state.C, v_c, dt)
+    C = so3.renormalize(C)
     noise_var = jnp.concatenate([jnp.full((3,), sv2, dtype), jnp.full((3,), sw2, dtype)])
     if propagation == "consistent":
         Qd = la.matmul(G * noise_var[None, :], G.T)
@@ -317,7 +321,8 @@ def update(
 
     Returns:
       ``(state, info)``; with no usable keypoint the state is returned unchanged (predict-only)
-      and ``info.applied`` is False. Non-finite inputs never reach the state.
+      and ``info.applied`` is False. Non-finite inputs never reach the state. The corrected
+      ``C`` is pulled back onto SO(3) (:func:`jaxvs.so3.renormalize`).
     """
     state = _check_state(state)
     dtype = state.t.dtype
@@ -395,6 +400,7 @@ def update(
         step = la.matvec(P_post, b_j - la.matvec(JtP, e_prior))
         t_new, C_new = retract(t_new, C_new, step)
 
+    C_new = so3.renormalize(C_new)  # onto SO(3) again (float32 drifts off it in ~1e4 cycles)
     n_used = jnp.sum(used)
     finite = (
         jnp.all(jnp.isfinite(P_post)) & jnp.all(jnp.isfinite(t_new)) & jnp.all(jnp.isfinite(C_new))

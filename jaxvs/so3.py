@@ -22,6 +22,7 @@ import math
 
 import jax.numpy as jnp
 
+from jaxvs import _linalg as la
 from jaxvs._checks import as_float
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "left_jacobian_inv",
     "right_jacobian",
     "right_jacobian_inv",
+    "renormalize",
 ]
 
 
@@ -218,3 +220,18 @@ def log(C):
     r = n2 / (w_safe * w_safe)
     series = 2.0 / w_safe * (1.0 + r * (-1 / 3 + r * (1 / 5 - r / 7)))
     return jnp.where(small, series, exact)[..., None] * v
+
+
+def renormalize(C):
+    """Pull a nearly orthonormal ``C`` (..., 3, 3) back onto SO(3): ``C (3 I - C^T C) / 2``.
+
+    One Newton step of the polar decomposition (Bjorck and Bowie's first-order iteration): if
+    ``|C^T C - I| = e``, the result's is ``O(e^2)``, and a rotation is returned unchanged to
+    rounding. Use it where rotations are composed without end (a filter's ``exp(dx^) C``, a
+    long-running servo loop), where float32 rounding otherwise drifts off SO(3) by about
+    ``1e-5`` in ``10^4`` compositions. Meant for drift (``e << 1``), not as a projection of
+    arbitrary matrices.
+    """
+    C = la.materialize(as_float(C, "C", (3, 3), batch=True))  # read 9 times per entry below
+    CtC = la.matmul(jnp.swapaxes(C, -1, -2), C)
+    return la.matmul(C, 1.5 * _eye_like(C[..., 0]) - 0.5 * CtC)

@@ -4,6 +4,8 @@ Error state ``dx = [dt, dphi]`` injected as a left perturbation ``(t + dt, exp(d
 Reference computations use NumPy/SciPy in float64 unless a test is about float32.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -595,9 +597,10 @@ def _closed_loop_truth(key):
 def _long_float32_run(state, v, z):
     Q = jnp.broadcast_to(jnp.eye(2, dtype=jnp.float32), (N_KP, 2, 2))
     X, K32 = jnp.asarray(X_O, jnp.float32), jnp.asarray(K, jnp.float32)
+    eye3 = jnp.eye(3, dtype=jnp.float32)
 
     def step(carry, xs):
-        s, all_finite, all_applied, min_eig, max_asym = carry
+        s, all_finite, all_applied, min_eig, max_asym, max_orth = carry
         s = ekf.predict(s, xs[0], LONG_DT, 0.01, 0.02)
         s, info = ekf.update(s, xs[1], Q, X, K32)
         eig = jnp.linalg.eigvalsh(s.P)
@@ -605,26 +608,33 @@ def _long_float32_run(state, v, z):
             jnp.all(jnp.isfinite(s.t)) & jnp.all(jnp.isfinite(s.C)) & jnp.all(jnp.isfinite(s.P))
         )
         asym = jnp.max(jnp.abs(s.P - s.P.T)) / jnp.max(jnp.abs(s.P))
+        orth = jnp.max(jnp.abs(s.C.T @ s.C - eye3))
         carry = (
             s,
             all_finite & finite,
             all_applied & info.applied,
             jnp.minimum(min_eig, eig[0] / eig[-1]),
             jnp.maximum(max_asym, asym),
+            jnp.maximum(max_orth, orth),
         )
         return carry, None
 
-    init = (state, jnp.bool_(True), jnp.bool_(True), jnp.float32(jnp.inf), jnp.float32(0.0))
+    f32 = jnp.float32
+    init = (state, jnp.bool_(True), jnp.bool_(True), f32(jnp.inf), f32(0.0), f32(0.0))
     carry, _ = jax.lax.scan(step, init, (v, z))
     return carry
 
 
-def test_P_stays_symmetric_positive_definite_over_1e5_float32_cycles():
+@functools.cache
+def _long_run():
+    """The 1e5-cycle float32 filter on a closed-loop truth (computed once for its tests)."""
     v, z = _closed_loop_truth(jax.random.PRNGKey(0))
     s0 = state_of(T_CO, prior_covariance(0.005, 0.03), np.float32)
-    s, all_finite, all_applied, min_rel_eig, max_asym = _long_float32_run(
-        s0, jnp.asarray(v, jnp.float32), jnp.asarray(z, jnp.float32)
-    )
+    return _long_float32_run(s0, jnp.asarray(v, jnp.float32), jnp.asarray(z, jnp.float32))
+
+
+def test_P_stays_symmetric_positive_definite_over_1e5_float32_cycles():
+    s, all_finite, all_applied, min_rel_eig, max_asym, _ = _long_run()
     assert s.P.dtype == jnp.float32
     assert bool(all_finite) and bool(all_applied)
     assert float(min_rel_eig) > 0.0  # the smallest eigenvalue stayed positive at every step
@@ -632,6 +642,29 @@ def test_P_stays_symmetric_positive_definite_over_1e5_float32_cycles():
     P = np.asarray(s.P, np.float64)
     np.linalg.cholesky(P)
     assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_C_stays_orthonormal_over_1e5_float32_cycles():
+    # Without re-orthonormalisation, exp(dx^) C and R C drift off SO(3) by float32 rounding
+    # at every cycle (about 1e-5 in 1e4 compositions); with it the error stays at rounding.
+    *_, max_orth = _long_run()
+    assert float(max_orth) < 2e-6
+
+
+def test_C_stays_orthonormal_over_1e4_float32_predictions_without_updates():
+    # The part out of view: the filter only predicts, composing exp(-w dt) C every cycle.
+    v = jax.random.normal(jax.random.PRNGKey(1), (10_000, 6), jnp.float32) * 0.3
+    s0 = state_of(T_CO, prior_covariance(0.005, 0.03), np.float32)
+
+    @jax.jit
+    def run(s, v):
+        def step(s, v_k):
+            s = ekf.predict(s, v_k, LONG_DT, 0.01, 0.02)
+            return s, jnp.max(jnp.abs(s.C.T @ s.C - jnp.eye(3, dtype=s.C.dtype)))
+
+        return jax.lax.scan(step, s, v)[1].max()
+
+    assert float(run(s0, v)) < 2e-6
 
 
 NEES_RUNS, NEES_STEPS, NEES_DT = 200, 50, 0.05

@@ -483,12 +483,75 @@ def test_left_jacobian_inv_is_finite_at_pi():
 # jit, vmap, batch dimensions, dtypes
 # ---------------------------------------------------------------------------------------------
 
+# ---------------------------------------------------------------------------------------------
+# renormalize
+# ---------------------------------------------------------------------------------------------
+
+
+def _orthonormality_error(C):
+    C = np.asarray(C, np.float64)
+    return np.abs(np.swapaxes(C, -1, -2) @ C - np.eye(3)).max()
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 0.5, 2.0, PI - 1e-6, PI])
+def test_renormalize_leaves_a_rotation_unchanged(dtype, angle):
+    C = rodrigues_ref(np.array([0.6, -0.8, 0.0]) * angle).astype(dtype)
+    assert_close(jax.jit(so3.renormalize)(C), C, 4 * np.finfo(dtype).eps)
+
+
+@pytest.mark.parametrize("size", [1e-2, 1e-3, 1e-4])
+def test_renormalize_squares_the_distance_from_so3(size):
+    C = np.stack([_drifted(i, size) for i in range(20)])
+    e_in = _orthonormality_error(C)
+    e_out = _orthonormality_error(so3.renormalize(C))
+    assert e_in > size / 2
+    assert e_out < 10 * e_in**2
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_renormalize_keeps_the_rotation_nearest_the_drifted_matrix(dtype):
+    # The polar factor of C is the nearest rotation (Frobenius); one Newton step lands on it to
+    # second order in the drift.
+    C = _drifted(3, 1e-3)
+    U, _, Vt = np.linalg.svd(C)
+    out = np.asarray(so3.renormalize(C.astype(dtype)), np.float64)
+    assert_close(out, U @ Vt, {np.float64: 1e-5, np.float32: 1e-5}[dtype])
+
+
+def test_renormalize_holds_a_float32_product_of_1e4_rotations_on_so3():
+    phis = jax.random.normal(jax.random.PRNGKey(0), (10_000, 3), jnp.float32) * 0.05
+
+    @jax.jit
+    def compose(phis, renormalize):
+        def step(C, phi):
+            C = so3.exp(phi) @ C
+            C = jnp.where(renormalize, so3.renormalize(C), C)
+            return C, jnp.max(jnp.abs(C.T @ C - jnp.eye(3, dtype=C.dtype)))
+
+        return jax.lax.scan(step, jnp.eye(3, dtype=jnp.float32), phis)[1].max()
+
+    assert float(compose(phis, True)) < 1e-6
+    assert float(compose(phis, False)) > 1e-6  # the drift it removes is there without it
+
+
+def test_renormalize_of_wrong_shape_raises_naming_C():
+    with pytest.raises(ValueError, match=r"^C must have shape"):
+        so3.renormalize(np.zeros((3, 4)))
+
+
 BATCH_ANGLES = [0.0, 1e-9, 0.1, 0.5, 1.5, 3.0, PI - 1e-6]  # a batch mixing every branch
 
 
 def _phi(i):
     u = np.random.default_rng(i).normal(size=3)
     return u / np.linalg.norm(u) * BATCH_ANGLES[i % len(BATCH_ANGLES)]
+
+
+def _drifted(i, size=1e-4):
+    """A rotation ``_phi(i)`` moved off SO(3) by a random matrix of entries ``size``."""
+    E = np.random.default_rng(100 + i).uniform(-size, size, (3, 3))
+    return rodrigues_ref(_phi(i)) + E
 
 
 # Each public function with a factory for its i-th argument tuple.
@@ -501,6 +564,7 @@ CASES = {
     "left_jacobian_inv": (so3.left_jacobian_inv, lambda i: (_phi(i),)),
     "right_jacobian": (so3.right_jacobian, lambda i: (_phi(i),)),
     "right_jacobian_inv": (so3.right_jacobian_inv, lambda i: (_phi(i),)),
+    "renormalize": (so3.renormalize, lambda i: (_drifted(i),)),
 }
 
 

@@ -15,10 +15,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3
-from jaxvs._checks import as_float, bool_mask
+from jaxvs._checks import as_float, bool_mask, real_number
 
 __all__ = [
     "Measurement",
@@ -73,6 +74,12 @@ class SyntheticNoise:
       p_frame_drop: probability that the whole frame is dropped.
       width, height: image size, px; keypoints projecting outside are not reported.
       min_depth: keypoints closer than this (m) are not reported.
+
+    Raises:
+      ValueError: ``sigma_px`` not a finite number > 0 (the reported covariance is
+        ``sigma_px^2 I``, and a zero covariance marks every keypoint invalid: use a small value
+        for near-exact keypoints), a probability outside [0, 1], ``width`` or ``height`` not an
+        int >= 1, ``min_depth`` not a finite number.
     """
 
     sigma_px: float = 1.0
@@ -82,6 +89,30 @@ class SyntheticNoise:
     width: int = 640
     height: int = 480
     min_depth: float = 0.02
+
+    def __post_init__(self):
+        def concrete(name):  # traced rates (built inside a jitted function) pass through
+            x = getattr(self, name)
+            return None if isinstance(x, jax.core.Tracer) else real_number(x, name)
+
+        sigma = concrete("sigma_px")
+        if sigma is not None and not (math.isfinite(sigma) and sigma > 0.0):
+            raise ValueError(
+                f"sigma_px must be a finite number > 0, got {self.sigma_px!r}: the reported "
+                "covariance is sigma_px^2 I, and a zero one marks every keypoint invalid "
+                "(use a small value, e.g. 1e-6, for near-exact keypoints)"
+            )
+        for name in ("p_outlier", "p_dropout", "p_frame_drop"):
+            p = concrete(name)
+            if p is not None and not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+        for name in ("width", "height"):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+        d = concrete("min_depth")
+        if d is not None and not math.isfinite(d):
+            raise ValueError(f"min_depth must be a finite number, got {d!r}")
 
 
 def project_model(T_co, X_o, K):

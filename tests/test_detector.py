@@ -29,7 +29,8 @@ def _binomial_ok(count, n, p, n_sigma=5.0):
     return abs(count - n * p) <= n_sigma * np.sqrt(n * p * (1 - p))
 
 
-NOISELESS = SyntheticNoise(sigma_px=0.0)
+# Near-exact keypoints (sigma_px must be > 0: the reported covariance is sigma_px^2 I).
+NOISELESS = SyntheticNoise(sigma_px=1e-9)
 # One noisy configuration for all the statistics (one compile): frame drops, then dropouts among
 # the kept frames, then outliers among the reported keypoints, then Gaussian noise on the rest.
 NOISY = SyntheticNoise(sigma_px=1.5, p_outlier=0.2, p_dropout=0.3, p_frame_drop=0.25)
@@ -51,12 +52,12 @@ def _outliers(m, e):
 def test_noiseless_detector_returns_the_true_projection():
     m = _synthetic(KEYS[0], T_CO, X_O, K, NOISELESS)
     uv, depth = jax.jit(detector.project_model)(T_CO, X_O, K)
-    # Equal to rounding (the two compiled programs may fuse the projection differently).
-    np.testing.assert_allclose(np.asarray(m.z), np.asarray(uv), rtol=1e-15, atol=1e-12)
+    # Equal to the noise (1e-9 px; 100 sigma here).
+    np.testing.assert_allclose(np.asarray(m.z), np.asarray(uv), rtol=0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(uv), project(K, T_CO, X_O), rtol=0, atol=1e-10)
     np.testing.assert_allclose(np.asarray(depth), (X_O @ T_CO[:3, :3].T + T_CO[:3, 3])[:, 2])
     assert np.all(np.asarray(m.mask)) and bool(m.frame_ok)
-    np.testing.assert_array_equal(np.asarray(m.Q), 0.0)
+    np.testing.assert_allclose(np.asarray(m.Q), np.broadcast_to(1e-18 * np.eye(2), (N, 2, 2)))
 
 
 def test_pixel_noise_has_the_configured_standard_deviation():
@@ -155,7 +156,7 @@ def test_image_size_is_respected():
     # A smaller image crops keypoints the 640x480 image sees.
     T = pose(np.eye(3), [0.03, 0.0, 0.15])
     full = _synthetic(KEYS[2], T, X_O, K, NOISELESS)
-    small = _synthetic(KEYS[2], T, X_O, K, SyntheticNoise(sigma_px=0.0, width=420))
+    small = _synthetic(KEYS[2], T, X_O, K, SyntheticNoise(sigma_px=1e-9, width=420))
     uv = project(K, T, X_O)
     assert np.all(np.asarray(full.mask))
     np.testing.assert_array_equal(np.asarray(small.mask), uv[:, 0] < 420)
@@ -222,3 +223,27 @@ def test_measurement_create_validates_and_derives_frame_ok():
 def test_measurement_create_rejects_bad_shapes_naming_the_argument(args, name):
     with pytest.raises(ValueError, match=rf"\b{re.escape(name)}\b"):
         Measurement.create(*args)
+
+
+@pytest.mark.parametrize("sigma", [0.0, -1.0, float("nan"), float("inf")])
+def test_synthetic_noise_refuses_a_sigma_that_is_not_positive_and_finite(sigma):
+    # A zero covariance marks every keypoint invalid: PnP and the EKF would never start.
+    with pytest.raises(ValueError, match=r"sigma_px.*> 0.*covariance"):
+        SyntheticNoise(sigma_px=sigma)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"p_outlier": 1.5}, "p_outlier"),
+        ({"p_dropout": -0.1}, "p_dropout"),
+        ({"p_frame_drop": float("nan")}, "p_frame_drop"),
+        ({"width": 0}, "width"),
+        ({"height": 480.0}, "height"),
+        ({"min_depth": float("nan")}, "min_depth"),
+        ({"sigma_px": "1"}, "sigma_px"),
+    ],
+)
+def test_synthetic_noise_refuses_bad_rates_and_sizes_naming_the_field(kw, name):
+    with pytest.raises(ValueError, match=rf"^{name}\b"):
+        SyntheticNoise(**kw)

@@ -22,6 +22,7 @@ noise, exactly as on a real robot.) Optional per-axis velocity limits clamp the 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import se3
+from jaxvs._checks import real_number
 
 __all__ = ["World", "FreeCameraState", "free_camera"]
 
@@ -50,7 +52,14 @@ class FreeCameraState:
 
 def free_camera(max_linear: float | None = None, max_angular: float | None = None) -> World:
     """Kinematic free-flying camera; optional per-axis limits (m/s, rad/s) clamp each command
-    (``World.limit``; ``step`` applies them too, so a command may be given limited or not)."""
+    (``World.limit``; ``step`` applies them too, so a command may be given limited or not).
+
+    Raises:
+      ValueError: a limit that is neither None nor a finite number > 0.
+    """
+    for name, lim in (("max_linear", max_linear), ("max_angular", max_angular)):
+        if lim is not None and not (math.isfinite(x := real_number(lim, name)) and x > 0.0):
+            raise ValueError(f"{name} must be None or a finite number > 0, got {lim!r}")
 
     def reset(trial):
         return FreeCameraState(T_co=trial.T_co)

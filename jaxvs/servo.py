@@ -24,11 +24,13 @@ which cancels a detector's error that repeats at the same view.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
@@ -236,6 +238,12 @@ def ekf_controller(
     ``vmap`` only in the steps in which some trial needs one (:func:`_only_where`).
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
+    # As ekf.predict and ekf.update check them when the step is traced: here, at once.
+    choice(propagation, "propagation", get_args(ekf.Propagation))
+    if gate is not None:
+        ekf.chi2_2dof(real_number(gate, "gate"))
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
     if not isinstance(init_retry, bool):
         raise ValueError(f"init_retry must be a bool, got {init_retry!r}")
     if reinit_after is not None and (
@@ -535,6 +543,7 @@ def ibvs_controller(
     ``s*`` projects the model keypoints with ``T_cdo``; the current depths (modes ``"current"``
     and ``"mean"``) come from the per-frame PnP pose, the desired ones from ``T_cdo``.
     """
+    choice(mode, "mode", ibvs.MODES)
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     first = _pnp_init(X_o, K, robust)
@@ -609,6 +618,10 @@ class EpisodeConfig:
         does not move, ``Episode.teach_ok`` is False and the trial is not converged.
       teach_frames: images at the desired pose for ``desired="taught"`` (a robot held still
         there for a third of a second at 30 Hz by default).
+
+    Raises:
+      ValueError: ``steps``, ``window`` or ``teach_frames`` not an int >= 1, ``dt`` not a
+        finite number > 0, a tolerance not a number > 0, an unknown ``desired``.
     """
 
     steps: int = 300
@@ -620,6 +633,15 @@ class EpisodeConfig:
     teach_frames: int = 10
 
     def __post_init__(self):
+        for name in ("steps", "window"):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+        if not (math.isfinite(dt := real_number(self.dt, "dt")) and dt > 0.0):
+            raise ValueError(f"dt must be a finite number > 0, got {self.dt!r}")
+        for name in ("v_tol_lin", "v_tol_ang"):
+            if not real_number(getattr(self, name), name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.desired not in DESIRED:
             raise ValueError(f"desired must be one of {DESIRED}, got {self.desired!r}")
         if not (isinstance(self.teach_frames, int) and self.teach_frames >= 1):

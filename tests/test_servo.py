@@ -472,6 +472,22 @@ def test_make_controller_rejects_unknown_methods():
         servo.make_controller("nope", X32, K32, CFG.dt)
 
 
+@pytest.mark.parametrize(
+    "method, kw, match",
+    [
+        ("ekf", {"gate": 1.5}, "gate"),
+        ("ekf", {"gate": 0.0}, "gate"),
+        ("ekf", {"propagation": "foo"}, "propagation"),
+        ("ekf", {"iterations": 0}, "iterations"),
+        ("ekf", {"iterations": 2.0}, "iterations"),
+        ("ibvs", {"mode": "foo"}, "mode"),
+    ],
+)
+def test_controller_factories_refuse_bad_options_when_built_not_when_traced(method, kw, match):
+    with pytest.raises(ValueError, match=match):
+        servo.make_controller(method, X32, K32, CFG.dt, **kw)
+
+
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_make_controller_returns_a_controller(method):
     c = servo.make_controller(method, X32, K32, CFG.dt, gain=0.5)
@@ -720,6 +736,32 @@ def test_taught_desired_needs_a_controller_that_can_teach():
 def test_episode_config_refuses_unknown_desired_and_teach_frames(kw, match):
     with pytest.raises(ValueError, match=match):
         servo.EpisodeConfig(**kw)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"steps": 0}, r"^steps must be an int >= 1"),
+        ({"steps": -5}, r"^steps must be an int >= 1"),
+        ({"steps": 2.5}, r"^steps must be an int >= 1"),
+        ({"window": 0}, r"^window must be an int >= 1"),
+        ({"dt": -1.0}, r"^dt must be a finite number > 0"),
+        ({"dt": 0.0}, r"^dt must be a finite number > 0"),
+        ({"dt": float("inf")}, r"^dt must be a finite number > 0"),
+        ({"v_tol_lin": -0.005}, r"^v_tol_lin must be > 0"),
+        ({"v_tol_ang": 0.0}, r"^v_tol_ang must be > 0"),
+        ({"v_tol_ang": float("nan")}, r"^v_tol_ang must be > 0"),
+    ],
+)
+def test_episode_config_refuses_bad_steps_window_period_and_tolerances(kw, match):
+    # window=0 averaged an empty buffer (v_final NaN, converged True); steps < 1 failed in XLA.
+    with pytest.raises(ValueError, match=match):
+        servo.EpisodeConfig(**kw)
+
+
+def test_episode_config_accepts_numpy_integers_and_reals():
+    cfg = servo.EpisodeConfig(steps=np.int64(20), window=np.int32(5), dt=np.float32(0.05))
+    assert cfg.steps == 20 and cfg.window == 5
 
 
 def _first_frames_dropped(n):

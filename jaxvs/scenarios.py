@@ -19,8 +19,10 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import detector, raycast, so3, trials
+from jaxvs._checks import as_float
 
 __all__ = ["Scenario", "CONDITIONS", "sample", "sample_batch"]
 
@@ -77,6 +79,7 @@ def _occluders(key, dtype):
 
 def sample(key, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAULT) -> Scenario:
     """One scenario; ``adverse`` is a bool (traced is fine: both scenes are drawn and selected)."""
+    X_o = as_float(X_o, "X_o", ("N", 3))
     dtype = X_o.dtype
     k_trial, k_occ, k_d = jax.random.split(key, 3)
     tr = trials.sample(k_trial, X_o, K, cfg)
@@ -103,4 +106,6 @@ def sample(key, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAULT) -> Scenario
 
 def sample_batch(key, n: int, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAULT):
     """``n`` scenarios of one object and condition (one key each from ``key``)."""
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ValueError(f"n must be an int >= 0, got {n!r}")
     return jax.vmap(lambda k: sample(k, X_o, K, adverse, cfg))(jax.random.split(key, n))

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import camera, se3, so3
+from jaxvs._checks import as_float
 
 __all__ = ["TrialConfig", "Trial", "sample", "sample_batch", "camera_above"]
 
@@ -41,6 +42,11 @@ class TrialConfig:
     height: int = 480
     margin_px: float = 10.0
     candidates: int = 512
+
+    def __post_init__(self):
+        n = self.candidates
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"candidates must be an int >= 1, got {n!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -71,6 +77,7 @@ def _visible(T_co, X_o, K, cfg: TrialConfig):
 
 def sample(key, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial:
     """One trial for an object with keypoints ``X_o`` (N, 3) seen through intrinsics ``K``."""
+    X_o = as_float(X_o, "X_o", ("N", 3))
     dtype = X_o.dtype
     k_d, k_o, k_r = jax.random.split(key, 3)
     d_off = jax.random.uniform(k_d, (3,), dtype, -cfg.desired_offset, cfg.desired_offset)
@@ -95,4 +102,6 @@ def sample(key, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial:
 
 def sample_batch(key, n: int, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial:
     """``n`` independent trials (a batched :class:`Trial`), one key each from ``key``."""
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ValueError(f"n must be an int >= 0, got {n!r}")
     return jax.vmap(lambda k: sample(k, X_o, K, cfg))(jax.random.split(key, n))

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvs import camera, detector, objects, raycast, scenarios, se3
+from jaxvs import camera, detector, objects, raycast, scenarios, se3, trials
 
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)
 X_O = jnp.asarray(objects.get("gear").keypoints)
@@ -82,6 +82,20 @@ def test_sampling_is_deterministic_by_seed():
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
     assert not np.allclose(a.T_co, c.T_co)
+
+
+def test_model_keypoints_may_be_a_list_and_give_the_scenario_of_the_array():
+    cfg = trials.TrialConfig(candidates=8)
+    a = scenarios.sample(jax.random.PRNGKey(1), X_O, K, True, cfg)
+    b = scenarios.sample(jax.random.PRNGKey(1), np.asarray(X_O).tolist(), K, True, cfg)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("n", [-1, 2.0, None])
+def test_batch_size_must_be_an_int_of_at_least_zero(n):
+    with pytest.raises(ValueError, match=r"^n must be an int >= 0"):
+        scenarios.sample_batch(jax.random.PRNGKey(0), n, X_O, K, False)
 
 
 def test_normal_scene_reports_every_visible_keypoint_but_the_dropouts(batches):

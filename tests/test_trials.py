@@ -11,6 +11,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers import HEIGHT, WIDTH, X_O, K
 from scipy.spatial.transform import Rotation
 
@@ -171,3 +172,35 @@ def test_camera_above():
     T_oc = np.asarray(trials.camera_above([0.01, -0.02, 0.03], 0.15, jnp.float64))
     np.testing.assert_allclose(T_oc[:3, :3], DOWN)
     np.testing.assert_allclose(T_oc[:3, 3], [0.01, -0.02, 0.18])
+
+
+def test_model_keypoints_may_be_a_list_and_give_the_trial_of_the_array():
+    key = jax.random.PRNGKey(4)
+    cfg = trials.TrialConfig(candidates=8)
+    a = trials.sample(key, jnp.asarray(X_O), K, cfg)
+    b = trials.sample(key, X_O.tolist(), K, cfg)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("X_o", [X32.T, np.zeros((8, 3), int)])
+def test_bad_model_keypoints_are_an_error_naming_X_o(X_o):
+    with pytest.raises(ValueError, match=r"^X_o must"):
+        trials.sample(jax.random.PRNGKey(0), X_o, K32)
+
+
+@pytest.mark.parametrize("candidates", [0, -1, 2.0, True])
+def test_candidates_must_be_a_positive_int(candidates):
+    with pytest.raises(ValueError, match=r"^candidates must be an int >= 1"):
+        trials.TrialConfig(candidates=candidates)
+
+
+@pytest.mark.parametrize("n", [-1, 2.0, None])
+def test_batch_size_must_be_an_int_of_at_least_zero(n):
+    with pytest.raises(ValueError, match=r"^n must be an int >= 0"):
+        trials.sample_batch(jax.random.PRNGKey(0), n, X32, K32)
+
+
+def test_empty_batch_is_an_empty_trial():
+    tr = trials.sample_batch(jax.random.PRNGKey(0), 0, X32, K32, trials.TrialConfig(candidates=8))
+    assert tr.T_co.shape == (0, 4, 4) and tr.in_view.shape == (0,)

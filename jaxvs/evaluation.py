@@ -99,6 +99,21 @@ def _name_id(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
+def _part_names(object_names) -> list[str]:
+    """The built-in part names as :func:`jaxvs.objects.get` reads them (case-insensitive, so
+    ``"Gear"`` is ``"gear"``, its trials and its id), checked non-empty and without repeats."""
+    return _distinct([str(name).lower() for name in object_names], object_names, "object_names")
+
+
+def _distinct(names: list, given, arg: str) -> list:
+    if not names:
+        raise ValueError(f"{arg} must name at least one, got {list(given)}")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"{arg} must not repeat a name, got {list(given)} ({twice} repeated)")
+    return names
+
+
 def trial_keys(key, trial_id):
     """(B,) PRNG keys, one per trial: ``key`` folded with each of the trial's three ids.
 
@@ -145,9 +160,11 @@ def make_batch(
     """
     if int(trials) < 1:
         raise ValueError(f"trials must be at least 1, got {trials!r}")
+    names = _part_names(object_names)
+    conditions = _distinct(list(conditions), conditions, "conditions")
     K = jnp.asarray(K, dtype)
     parts = []
-    for i, name in enumerate(object_names):
+    for i, name in enumerate(names):
         obj = objects.get(name)
         X = jnp.asarray(obj.keypoints, dtype)
         pts = jnp.asarray(_model_points(obj), dtype)
@@ -293,6 +310,23 @@ def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep, f
     return jax.jit(run, compiler_options=xla_options.compiler_options())
 
 
+def _option_key(name: str, value):
+    """``value`` as part of the compile cache's key: a list or an array (e.g. ``P0_floor``)
+    becomes the tuple of its elements, which the controller factories read alike."""
+    if isinstance(value, np.ndarray | jax.Array):
+        value = np.asarray(value).tolist()
+    if isinstance(value, list):
+        return tuple(_option_key(name, v) for v in value)
+    try:
+        hash(value)
+    except TypeError:
+        raise ValueError(
+            f"options[{name!r}] must be hashable (a number, a string, a tuple, a list or an "
+            f"array), got {type(value).__name__}"
+        ) from None
+    return value
+
+
 def run_method(
     method: str,
     batch: Batch,
@@ -326,7 +360,7 @@ def run_method(
         raise ValueError(f"world must be one of {list(WORLDS)}, got {world!r}")
     dtype = jnp.dtype(batch.X_o.dtype)
     K_key = tuple(tuple(float(x) for x in row) for row in np.asarray(K))
-    opts_key = tuple(sorted((options or {}).items()))
+    opts_key = tuple(sorted((k, _option_key(k, v)) for k, v in (options or {}).items()))
     factory = scene_detector if detector is None else detector
     run_chunk = _chunk_runner(
         method, world, cfg, K_key, dtype.name, float(gain), opts_key, max(int(keep), 0), factory
@@ -393,6 +427,8 @@ def evaluate(
     every object."""
     if detectors is not None and detector is not None:
         raise ValueError("give detectors (one per object) or detector (one for all), not both")
+    _part_names(object_names)  # as make_batch checks them, before run_objects is derived
+    _distinct(list(conditions), conditions, "conditions")
     run_objects = list(object_names) if run_objects is None else list(run_objects)
     unknown = [o for o in run_objects if o not in object_names]
     if unknown or not run_objects or len(set(run_objects)) != len(run_objects):

@@ -204,6 +204,56 @@ def test_make_batch_rejects_zero_trials():
         evaluation.make_batch(jax.random.PRNGKey(0), ["gear"], ["normal"], 0)
 
 
+def test_part_names_are_case_insensitive_as_objects_get_reads_them():
+    key = jax.random.PRNGKey(0)
+    upper = evaluation.make_batch(key, ["Gear"], ["normal"], 2)
+    lower = evaluation.make_batch(key, ["gear"], ["normal"], 2)
+    np.testing.assert_array_equal(upper.trial_id, lower.trial_id)
+    for a, b in zip(jax.tree.leaves(upper), jax.tree.leaves(lower), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+    "names, conditions, match",
+    [
+        (["gear", "gear"], ["normal"], r"^object_names must not repeat a name"),
+        (["Gear", "gear"], ["normal"], r"^object_names must not repeat a name"),
+        (["gear"], ["normal", "normal"], r"^conditions must not repeat a name"),
+        ([], ["normal"], r"^object_names must name at least one"),
+        (["gear"], [], r"^conditions must name at least one"),
+    ],
+)
+def test_make_batch_refuses_empty_or_repeated_names_naming_the_argument(names, conditions, match):
+    with pytest.raises(ValueError, match=match):
+        evaluation.make_batch(jax.random.PRNGKey(0), names, conditions, 1)
+
+
+def test_evaluate_refuses_repeated_objects_naming_object_names():
+    with pytest.raises(ValueError, match=r"^object_names must not repeat a name"):
+        evaluation.evaluate(jax.random.PRNGKey(0), ["gear", "gear"], ["ekf"], ["normal"], 1)
+
+
+def test_list_and_array_options_run_as_the_tuple_they_hold():
+    batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
+    floor = (2e-3, 2e-3, 2e-3, 0.03, 0.03, 0.03)
+    kw = dict(cfg=servo.EpisodeConfig(steps=20), keep=0)
+    ref = evaluation.run_method(
+        "ekf", batch, jax.random.PRNGKey(0), options={"P0_floor": floor}, **kw
+    )
+    for value in (list(floor), np.array(floor)):
+        sc = evaluation.run_method(
+            "ekf", batch, jax.random.PRNGKey(0), options={"P0_floor": value}, **kw
+        )
+        for k in ref[0]:
+            np.testing.assert_array_equal(sc[0][k], ref[0][k], err_msg=k)
+
+
+def test_an_unhashable_option_is_an_error_naming_it():
+    batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
+    with pytest.raises(ValueError, match=r"options\['slowdown'\] must be hashable"):
+        evaluation.run_method("ekf", batch, jax.random.PRNGKey(0), options={"slowdown": {}})
+
+
 def test_unknown_world_and_method_raise():
     batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
     with pytest.raises(ValueError, match="world"):

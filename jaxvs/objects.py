@@ -169,14 +169,9 @@ class UserPart:
 
     def __post_init__(self):
         object.__setattr__(self, "path", os.fspath(self.path))
-        choice(self.units, "units", _UNITS)
-        n = self.n_keypoints
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-            raise ValueError(f"n_keypoints must be an int >= 1, got {n!r}")
-        object.__setattr__(self, "n_keypoints", int(n))
-        if not isinstance(self.symmetric, bool | np.bool_):
-            raise ValueError(f"symmetric must be a bool, got {self.symmetric!r}")
-        object.__setattr__(self, "symmetric", bool(self.symmetric))
+        n, sym = _load_options(self.units, self.n_keypoints, self.symmetric)
+        object.__setattr__(self, "n_keypoints", n)
+        object.__setattr__(self, "symmetric", sym)
 
     def load(self, name: str | None = None) -> ObjectModel:
         """The part as an :class:`ObjectModel` (:func:`load` with these options)."""
@@ -247,13 +242,13 @@ def load(
 
     Raises:
       FileNotFoundError: no file at ``path``.
-      ValueError: unsupported format, unreadable or empty file, open (non-watertight) mesh, zero
-        volume, or a size outside [5 mm, 1 m] in the given units.
+      ValueError: an unknown ``units``, ``n_keypoints`` not an int >= 1 (a NumPy integer is one,
+        a bool is not), ``symmetric`` not a bool (as :class:`UserPart`); unsupported format,
+        unreadable or empty file, open (non-watertight) mesh, zero volume, or a size outside
+        [5 mm, 1 m] in the given units.
     """
     path = Path(path)
-    choice(units, "units", _UNITS)
-    if not (isinstance(n_keypoints, int) and n_keypoints >= 1):
-        raise ValueError(f"n_keypoints must be an int >= 1, got {n_keypoints!r}")
+    n_keypoints, symmetric = _load_options(units, n_keypoints, symmetric)
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
     if path.suffix.lower() not in _FORMATS:
@@ -297,6 +292,19 @@ def load(
 
 # ---------------------------------------------------------------------------------------------
 # Checks, frame, keypoints, diameter
+
+
+def _load_options(units, n_keypoints, symmetric) -> tuple[int, bool]:
+    """The options of :func:`load` and :class:`UserPart`, checked in one place: ``units`` one of
+    ``_UNITS``, ``n_keypoints`` an int >= 1 (NumPy integers too, booleans not), ``symmetric`` a
+    bool (or ``np.bool_``); return ``(int(n_keypoints), bool(symmetric))``."""
+    choice(units, "units", _UNITS)
+    n = n_keypoints
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"n_keypoints must be an int >= 1, got {n!r}")
+    if not isinstance(symmetric, bool | np.bool_):
+        raise ValueError(f"symmetric must be a bool, got {symmetric!r}")
+    return int(n), bool(symmetric)
 
 
 def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:

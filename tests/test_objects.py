@@ -350,3 +350,36 @@ def test_load_rejects_unknown_units(tmp_path):
 def test_load_derives_the_requested_number_of_keypoints(tmp_path):
     path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
     assert objects.load(path, n_keypoints=12).keypoints.shape == (13, 3)
+
+
+def test_load_accepts_a_numpy_integer_keypoint_count(tmp_path):
+    path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
+    assert objects.load(path, n_keypoints=np.int64(12)).keypoints.shape == (13, 3)
+
+
+def test_load_rejects_a_boolean_keypoint_count(tmp_path):
+    path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
+    with pytest.raises(ValueError, match="n_keypoints must be an int"):
+        objects.load(path, n_keypoints=True)
+
+
+@pytest.mark.parametrize("symmetric", ["no", 1, None])
+def test_load_rejects_a_symmetric_that_is_not_a_bool(symmetric, tmp_path):
+    path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
+    with pytest.raises(ValueError, match="symmetric must be a bool"):
+        objects.load(path, symmetric=symmetric)
+
+
+def test_load_stores_a_numpy_bool_symmetric_as_a_bool(tmp_path):
+    path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
+    assert objects.load(path, symmetric=np.bool_(True)).symmetric is True
+
+
+@pytest.mark.parametrize("options", [{"n_keypoints": True}, {"symmetric": "no"}])
+def test_load_and_user_part_refuse_the_same_options(options, tmp_path):
+    path = _export(objects.get("pipe").mesh, tmp_path / "pipe.stl")
+    with pytest.raises(ValueError) as by_load:
+        objects.load(path, **options)
+    with pytest.raises(ValueError) as by_part:
+        objects.UserPart(str(path), **options)
+    assert str(by_load.value) == str(by_part.value)

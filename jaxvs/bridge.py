@@ -7,7 +7,8 @@ the full protocol and an example session):
 
 - ``ping``: liveness, the configuration, the object's model keypoints;
 - ``configure``: intrinsics, image size, desired pose ``T_cdo``, gain, noise, entropy limits,
-  velocity and acceleration limits, staleness and loss rules (object and method recompile);
+  velocity and acceleration limits, staleness and loss rules (a new object, method, gate or
+  ``init_robust`` recompiles, and so does a ``teach_frames`` count not used before);
 - ``reset``: forget the pose (optionally start from a guess ``T_co``);
 - ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net``;
 - ``teach``: teach-by-showing, one frame per request taken with the robot held at the desired
@@ -21,9 +22,11 @@ request was malformed: zero velocity and a message naming the field). Bad data n
 filter and never changes the servo state, except that the server then assumes the robot stopped.
 
 The per-frame work is one jitted call of the :mod:`jaxvs.servo` controller's ``step`` followed by
-the limits; it is compiled when the server is configured (one program per object and method: the
-intrinsics, gains, noise, limits and ``dt`` are traced arguments, so ``configure`` with the same
-object and method does not recompile).
+the limits; it is compiled when the server is configured: one set of programs per object (with
+its ``mesh``), method, ``gate`` and ``init_robust``, and in each a teach program per
+``teach_frames`` count. The intrinsics, gains, noise, limits and ``dt`` are traced arguments, so
+a ``configure`` that keeps the object, method, ``gate`` and ``init_robust`` and sets no new
+``teach_frames`` count does not recompile.
 
 Conventions are CONVENTIONS.md's: twists ``[v_p, w]`` in the camera frame (m/s, rad/s), ViSP's
 ``vpColVector`` order; ``T_co`` maps object points into the camera frame; pixels ``(u, v)``.
@@ -125,8 +128,9 @@ class ServoConfig:
         inliers (robust weight >= 1/2): at least ``min_keypoints`` of them, with an RMS error of at
         most ``max_reinit_rmse_px``, so one gross outlier does not hold the start back;
         changing it recompiles. The defaults (0.99 and ``"cauchy"``) are ``jaxvs evaluate``'s
-        ``ekf``: without them, adverse simulated trials succeed in 39 % (no gate) and 62 %
-        (plain initialisation) against 92 % (``experiments/ablations.py``).
+        ``ekf``: without them, adverse simulated trials succeed in 45.3 % (no gate) and 65.3 %
+        (plain initialisation) against 91.3 % (``experiments/ablations.py``,
+        ``experiments/results/ablations/ablations.json``).
       K: intrinsics (3, 3), px. width, height: image size, px (keypoints must lie inside).
       T_cdo: desired object pose in the desired camera frame (4, 4), m.
       gain: control gain lambda, 1/s.
@@ -922,7 +926,8 @@ def is_local_endpoint(endpoint: str) -> bool:
         return False
 
 
-# Compiled programs are pure functions of (object, method): servers in one process share them.
+# Compiled programs are pure functions of (object, mesh, method, gate, init_robust): servers in
+# one process share them.
 _COMPILED: dict[tuple, _Compiled] = {}
 
 

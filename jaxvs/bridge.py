@@ -1073,7 +1073,7 @@ class _Servo:
         zs, Qs, masks = (np.stack(a) for a in zip(*self.teach_buffer, strict=True))
         self.teach_buffer = []
         out = self.c.teach(zs, Qs, masks, self.params, cfg.dt)
-        counts["n_keypoints"] = out["n_keypoints"]
+        counts["n_keypoints_total"] = out["n_keypoints"]  # over all F frames; n_keypoints: this one
         med = out["median_px"]
         if not out["ok"] or med > cfg.max_reinit_rmse_px:
             why = (
@@ -1176,6 +1176,10 @@ class Server:
       image_detector: ``detect(image) -> (z, Q, mask)`` for image frames; None tries
         :func:`load_image_detector` (with ``keypoint_weights``) and otherwise answers image frames
         with the reason.
+      keypoint_weights: the weights file of that detector; None: the object's shipped weights.
+        Named weights must load: otherwise the server raises :class:`ImageDetectorUnavailable`
+        rather than start, and a ``configure`` of another object that they do not fit is an
+        ``object`` error that changes nothing.
       max_header_bytes, max_message_bytes: larger requests are answered with an error; ten times
         ``max_message_bytes`` in one frame disconnects the peer (ZMQ_MAXMSGSIZE).
       clock: seconds, the clock that frame ``stamp`` values are compared with.
@@ -1209,6 +1213,8 @@ class Server:
             try:
                 image_detector = load_image_detector(config.object, keypoint_weights, config.mesh)
             except ImageDetectorUnavailable as err:
+                if keypoint_weights is not None:  # named weights that do not load: do not start
+                    raise
                 image_detector = str(err)
         self.servo = _Servo(config, image_detector, clock)
         self.requests = 0
@@ -1282,13 +1288,20 @@ class Server:
     def _on_configure(self, h, payloads):
         _no_payload(payloads)
         cfg = parse_configure(h, self.servo.cfg)
-        old = self.servo.cfg.object
-        self.servo.apply_config(cfg)
-        if not self._detector_injected and cfg.object != old:
+        detector = self.servo.image_detector
+        if not self._detector_injected and cfg.object != self.servo.cfg.object:
             try:
-                self.servo.image_detector = load_image_detector(cfg.object, self._weights, cfg.mesh)
+                detector = load_image_detector(cfg.object, self._weights, cfg.mesh)
             except ImageDetectorUnavailable as err:
-                self.servo.image_detector = str(err)
+                if self._weights is not None:  # the server's named weights: refuse, change nothing
+                    raise ProtocolError(
+                        "object",
+                        f"{err} (the server's keypoint weights {self._weights!r}); "
+                        "configuration unchanged",
+                    ) from None
+                detector = str(err)
+        self.servo.apply_config(cfg)
+        self.servo.image_detector = detector
         return _reply("configure", "ok", config=cfg.to_json())
 
     def _on_reset(self, h, payloads):
@@ -1549,7 +1562,9 @@ class Client:
         """One teach-by-showing frame (the robot held at the desired pose): ``keypoints``
         (N, 2) px, ``covariances`` (N, 2, 2) px^2 or None, ``mask`` (N,). ``status`` is
         ``collecting`` until the ``teach_frames``-th, then ``ok`` (``raw["T_cdo"]``, now the
-        servo's desired pose) or ``lost``; ``restart`` drops the frames collected so far."""
+        servo's desired pose) or ``lost``; ``restart`` drops the frames collected so far.
+        ``raw["n_keypoints"]`` is this frame's keypoint count in every reply; the last adds
+        ``raw["n_keypoints_total"]``, the count over all the frames taught from."""
         h = {"type": "teach", "restart": bool(restart)}
         return self.request({**h, **_keypoint_fields(keypoints, covariances, mask)})
 
@@ -1597,7 +1612,8 @@ def _keypoint_fields(keypoints, covariances, mask) -> dict:
 
 
 def _jsonable(d: dict) -> dict:
+    """Arrays, tuples and NumPy scalars (``np.float32(0.5)``) as JSON lists and numbers."""
     return {
-        k: (np.asarray(v).tolist() if isinstance(v, (np.ndarray, tuple)) else v)
+        k: (np.asarray(v).tolist() if isinstance(v, (np.ndarray, np.generic, tuple)) else v)
         for k, v in d.items()
     }

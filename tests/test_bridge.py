@@ -283,6 +283,36 @@ def test_a_second_server_in_the_process_reuses_the_compiled_controller(image_ser
     assert other.servo.c is server.servo.c
 
 
+def test_named_keypoint_weights_that_do_not_load_stop_the_server_starting(tmp_path):
+    missing = str(tmp_path / "typo.npz")
+    with pytest.raises(bridge.ImageDetectorUnavailable, match="typo.npz"):
+        bridge.Server(CFG, keypoint_weights=missing)
+
+
+def test_serve_with_keypoint_weights_that_do_not_load_exits_with_an_error(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(bridge.Server, "serve_forever", lambda self: None)  # never block
+    missing = str(tmp_path / "typo.npz")
+    rc = cli.main(["serve", "--bind", "tcp://127.0.0.1:*", "--keypoint-weights", missing,
+                   "--quiet"])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "typo.npz" in err
+
+
+def test_configure_to_an_object_the_named_weights_do_not_fit_is_an_error_that_changes_nothing():
+    keypoint_net = pytest.importorskip("keypoint_net")
+    gear = os.path.join(os.path.dirname(keypoint_net.__file__), "weights", "gear.npz")
+    server = bridge.Server(CFG, keypoint_weights=gear)
+    detector = server.servo.image_detector
+    assert callable(detector)
+    r = handle(server, {"type": "configure", "object": "pipe", "gain": 0.5})
+    assert r["status"] == "error" and r["error"].startswith("object: "), r
+    assert "gear.npz" in r["error"]
+    assert server.servo.cfg == CFG and server.servo.image_detector is detector
+
+
 # --------------------------------------------------------------------------------------------
 # CURVE on a non-loopback bind (clients connect over loopback)
 
@@ -431,6 +461,42 @@ def test_a_vanishing_gain_stops_the_robot_rather_than_reply_an_infinite_entropy(
         bridge._encode_reply(r)  # strict JSON as it is
     finally:
         handle(server, {"type": "configure", "gain": 1.0})
+
+
+def test_every_teach_reply_counts_its_own_frames_keypoints_and_the_last_adds_the_total(
+    keypoint_server,
+):
+    server = keypoint_server
+    det = FakeDetector(bridge.ServoConfig())
+    counts = [9, 7, 8]
+    assert handle(server, {"type": "configure", "teach_frames": 3})["status"] == "ok"
+    try:
+        replies = []
+        for n in counts:
+            h = {"type": "teach", "keypoints": [p if i < n else None
+                                                for i, p in enumerate(det.z.tolist())]}  # fmt: skip
+            replies.append(handle(server, h))
+        assert [r["status"] for r in replies] == ["collecting", "collecting", "ok"], replies
+        assert [r["n_keypoints"] for r in replies] == counts
+        assert "n_keypoints_total" not in replies[0] and "n_keypoints_total" not in replies[1]
+        assert replies[-1]["n_keypoints_total"] == sum(counts)
+    finally:
+        handle(server, {"type": "configure", "teach_frames": 10, "T_cdo": CFG.T_cdo})
+
+
+def test_the_client_sends_numpy_scalars_as_json_numbers():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = bridge.Server(CFG, bind=f"tcp://127.0.0.1:{port}", image_detector=lambda im: None)
+    server.serve_in_thread()
+    try:
+        with bridge.Client(f"tcp://127.0.0.1:{port}", timeout=5.0) as c:
+            r = c.configure(gain=np.float32(0.5), min_keypoints=np.int64(5))
+        assert r.ok, r.error
+        assert r.raw["config"]["gain"] == 0.5 and r.raw["config"]["min_keypoints"] == 5
+    finally:
+        server.stop()
 
 
 def test_the_server_logs_requests_and_frame_status_changes_only(keypoint_server, caplog):

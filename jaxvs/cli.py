@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -90,7 +91,9 @@ def part_from_args(args):
 def demo_keypoints():
     """Nine keypoints (N, 3), m, of an asymmetric 6 x 4 x 3 cm L-shaped part (8 corners-ish + centre).
 
-    A stand-in until the object library lands; the EKF needs only 2D-3D correspondences.
+    The part ``jaxvs demo`` servoes on, also used by the README's example, benchmarks and tests:
+    keypoints only, with no mesh, so not one of the :mod:`jaxvs.objects` parts (the servo needs
+    only 2D-3D correspondences).
     """
     import numpy as np
 
@@ -109,7 +112,20 @@ def demo_keypoints():
     )
 
 
+def _gain_error(gain: float) -> str | None:
+    """Why ``--gain`` is refused (it must be a finite number > 0, 1/s), or None."""
+    if not (math.isfinite(gain) and gain > 0):
+        return f"--gain must be a finite number > 0 (1/s), got {gain}"
+    return None
+
+
 def cmd_demo(args) -> int:
+    if args.steps < 1:
+        print(f"error: --steps must be >= 1, got {args.steps}", file=sys.stderr)
+        return 2
+    if (why := _gain_error(args.gain)) is not None:
+        print(f"error: {why}", file=sys.stderr)
+        return 2
     enable_compilation_cache()
     import jax
     import jax.numpy as jnp
@@ -228,6 +244,9 @@ def cmd_evaluate(args) -> int:
         if value < 1:
             print(f"error: {flag} must be >= 1, got {value}", file=sys.stderr)
             return 2
+    if (why := _gain_error(args.gain)) is not None:
+        print(f"error: {why}", file=sys.stderr)
+        return 2
     world = args.world or evaluation.default_world()
     if args.v_tol_lin is not None and not args.v_tol_lin > 0:
         print(f"error: --v-tol-lin must be > 0 m/s, got {args.v_tol_lin}", file=sys.stderr)
@@ -242,6 +261,9 @@ def cmd_evaluate(args) -> int:
     if args.persistent and args.detector != "synthetic":
         print("error: --persistent applies to --detector synthetic only", file=sys.stderr)
         return 2
+    if args.render_workers is not None and args.detector != "network":
+        print("error: --render-workers applies to --detector network only", file=sys.stderr)
+        return 2
     if args.persistent:
         detector = evaluation.SceneDetector(persistent=args.persistent)
     if args.detector == "network":
@@ -252,7 +274,8 @@ def cmd_evaluate(args) -> int:
             print(f"error: --detector network needs keypoint_net ({err})", file=sys.stderr)
             return 2
         try:
-            detectors, K = closed_loop.detectors(objects_, workers=args.render_workers)
+            workers = 1 if args.render_workers is None else args.render_workers
+            detectors, K = closed_loop.detectors(objects_, workers=workers)
         except (WeightsNotFoundError, ValueError) as err:
             print(f"error: --detector network: {err}", file=sys.stderr)
             return 2
@@ -378,8 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--render-workers",
         type=int,
-        default=1,
-        help="render processes for --detector network (1: a thread of this process)",
+        default=None,
+        help="render processes for --detector network (default 1: a thread of this process)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(

@@ -1,0 +1,41 @@
+"""``jaxvs demo`` and ``jaxvs evaluate`` refuse bad options with ``error: ...`` and exit code 2.
+
+Each command is given a tiny run (a few steps, one trial), so a check that is missing shows as a
+run that finishes (or a traceback) rather than as a long wait.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from jaxvs import cli
+
+
+def _evaluate(tmp_path, *argv):
+    small = ["--objects", "gear", "--methods", "ekf", "--conditions", "normal", "--trials", "1",
+             "--steps", "2", "--world", "free", "--out", str(tmp_path), "--no-plots", "--quiet"]  # fmt: skip
+    return cli.main(["evaluate", *small, *argv])
+
+
+@pytest.mark.parametrize("gain", ["0", "-1", "nan", "inf"])
+def test_demo_refuses_a_gain_that_is_not_a_finite_positive_number(gain, capsys):
+    assert cli.main(["demo", "--steps", "2", "--gain", gain]) == 2
+    assert capsys.readouterr().err.startswith("error: --gain must be a finite number > 0")
+
+
+@pytest.mark.parametrize("steps", ["0", "-1"])
+def test_demo_refuses_steps_below_one(steps, capsys):
+    assert cli.main(["demo", "--steps", steps]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --steps must be >= 1, got {steps}")
+
+
+@pytest.mark.parametrize("gain", ["0", "-1", "nan", "inf"])
+def test_evaluate_refuses_a_gain_that_is_not_a_finite_positive_number(gain, tmp_path, capsys):
+    assert _evaluate(tmp_path, "--gain", gain) == 2
+    assert capsys.readouterr().err.startswith("error: --gain must be a finite number > 0")
+
+
+@pytest.mark.parametrize("workers", ["1", "4"])
+def test_evaluate_refuses_render_workers_without_the_network_detector(workers, tmp_path, capsys):
+    assert _evaluate(tmp_path, "--render-workers", workers) == 2
+    assert "error: --render-workers applies to --detector network only" in capsys.readouterr().err

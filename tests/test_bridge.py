@@ -297,8 +297,8 @@ def test_serve_with_keypoint_weights_that_do_not_load_exits_with_an_error(
     rc = cli.main(["serve", "--bind", "tcp://127.0.0.1:*", "--keypoint-weights", missing,
                    "--quiet"])  # fmt: skip
     assert rc == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and "typo.npz" in err
+    last = capsys.readouterr().err.splitlines()[-1]  # after a --dispatch warning, if any
+    assert last.startswith("error: ") and "typo.npz" in last
 
 
 def test_configure_to_an_object_the_named_weights_do_not_fit_is_an_error_that_changes_nothing():

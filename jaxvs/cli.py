@@ -135,9 +135,20 @@ def cmd_demo(args) -> int:
 
     X_o = jnp.asarray(demo_keypoints(), jnp.float32)
     K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)  # RealSense D435 colour, 640x480
-    noise = detector.SyntheticNoise(
-        sigma_px=args.noise_px, p_outlier=args.outlier_rate, p_dropout=args.dropout_rate
-    )
+    try:
+        noise = detector.SyntheticNoise(
+            sigma_px=args.noise_px, p_outlier=args.outlier_rate, p_dropout=args.dropout_rate
+        )
+    except ValueError as err:  # the message names the field: name the flag
+        flags = {
+            "sigma_px": "--noise-px",
+            "p_outlier": "--outlier-rate",
+            "p_dropout": "--dropout-rate",
+        }
+        msg = str(err)
+        field = msg.split(" ", 1)[0]
+        print(f"error: {flags.get(field, field)}{msg[len(field) :]}", file=sys.stderr)
+        return 2
     cfg = servo.EpisodeConfig(steps=args.steps)
     key_trial, key_run = jax.random.split(jax.random.PRNGKey(args.seed))
     trial = trials.sample(key_trial, X_o, K)

@@ -39,3 +39,17 @@ def test_evaluate_refuses_a_gain_that_is_not_a_finite_positive_number(gain, tmp_
 def test_evaluate_refuses_render_workers_without_the_network_detector(workers, tmp_path, capsys):
     assert _evaluate(tmp_path, "--render-workers", workers) == 2
     assert "error: --render-workers applies to --detector network only" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--noise-px", "0"),
+        ("--noise-px", "-1"),
+        ("--outlier-rate", "1.5"),
+        ("--dropout-rate", "-0.1"),
+    ],
+)
+def test_demo_refuses_bad_keypoint_noise_naming_the_flag(flag, value, capsys):
+    assert cli.main(["demo", "--steps", "2", flag, value]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {flag} must be")

@@ -137,6 +137,7 @@ def test_install_copies_a_runs_weights_and_records_them_in_the_manifest(tmp_path
 
     run = tmp_path / "run"
     info = {**gear.info, "steps": 1234, "device": "gpu:Some GPU", "train_seconds": 99.0}
+    info.update(init_from=None, steps_total=1234)  # a fresh run, whatever the shipped file was
     weights.save(run / "gear.npz", gear.params, gear.model_cfg, gear.vote_cfg, 1.7, gear.K,
                  gear.image_size, info)  # fmt: skip
     cond = {"n_images": 150, "add_01d": 0.5, "proj2d_5px": 0.25, "kp_err_px": 3.0,

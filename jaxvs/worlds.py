@@ -16,7 +16,11 @@
 integrated exactly on SE(3), ``T_wc <- T_wc exp(v_c dt)``, i.e. ``T_co <- exp(-v_c dt) T_co`` for a
 static object. (The EKF's motion model is the first-order version of this, ``t' = R t - v_p dt``;
 the difference, ``(J_l(-w dt) - I) v_p dt``, is second order in ``dt`` and is left to the process
-noise, exactly as on a real robot.) Optional per-axis velocity limits clamp the command.
+noise, exactly as on a real robot.) Optional per-axis velocity limits clamp the command, each
+axis on its own: unlike ViSP's ``vpRobot::saturateVelocities`` and ``jaxvs serve``
+(:func:`jaxvs.bridge.limit_velocity`), which scale the whole twist by one factor and so keep its
+direction, a clamped twist turns towards the box's corner. The committed results were made with
+the clamp (it acts in about 1 % of Table I's EKF-PBVS steps).
 """
 
 from __future__ import annotations

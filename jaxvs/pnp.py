@@ -19,6 +19,8 @@ With ``init`` given (e.g. the previous frame's pose), it is one more start.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import Literal
 
 import jax
@@ -41,7 +43,9 @@ class PnPInfo:
     """Result details (a pytree).
 
     Attributes:
-      ok: a pose was found: at least 4 valid keypoints, finite result, all used points in front.
+      ok: a pose was found: at least 4 valid keypoints, a well-posed fit (the Gauss-Newton
+        Hessian numerically positive definite, see :func:`solve`), finite result, all used
+        points in front.
       n_valid: keypoints used (mask, finite pixel and covariance, SPD covariance).
       cost: final robust cost ``sum rho(d_i^2)`` (unitless, Mahalanobis).
       rmse_px: root-mean-square reprojection error over the valid keypoints, pixels.
@@ -79,7 +83,23 @@ def _robust_weight(d2, robust: str, scale):
 
 
 def reprojection_cost(t, C, z, W, X_o, K, valid, robust: str = "none", scale=2.0, min_depth=1e-3):
-    """Robust cost, residuals and Jacobians of a pose; points behind the camera cost ``inf``."""
+    """Robust cost, residuals and Jacobians of a pose; points behind the camera cost ``inf``.
+
+    ``t`` (3,), ``C`` (3, 3), pixels ``z`` (N, 2), information matrices ``W`` (N, 2, 2) (inverse
+    pixel covariances), model points ``X_o`` (N, 3), ``K`` (3, 3), ``valid`` (N,) bool (None: all).
+    Returns ``(cost, e (N, 2), H (N, 2, 6), w (N,))``.
+    """
+    t = as_float(t, "t", (3,))
+    C = as_float(C, "C", (3, 3))
+    z = as_float(z, "z", ("N", 2))
+    W = as_float(W, "W", ("N", 2, 2))
+    X_o = as_float(X_o, "X_o", ("N", 3))
+    K = as_float(K, "K", (3, 3))
+    n = z.shape[0]
+    same_dim("z", n, "W", W.shape[0])
+    same_dim("z", n, "X_o", X_o.shape[0])
+    valid = bool_mask(valid, n, "valid")
+    choice(robust, "robust", ROBUST_KERNELS)
     uv, p_c, H = ekf.measurement_jacobian(t, C, X_o, K)
     e = jnp.where(valid[:, None], z - uv, 0.0)
     d2 = (e[:, :, None] * W * e[:, None, :]).sum((1, 2))
@@ -90,14 +110,23 @@ def reprojection_cost(t, C, z, W, X_o, K, valid, robust: str = "none", scale=2.0
     return cost, e, H, w
 
 
+def _check_points(xy, X_o, valid):
+    """``(xy (N, 2), X_o (N, 3), valid (N,) bool)`` checked, for the closed-form starts."""
+    xy = as_float(xy, "xy", ("N", 2))
+    X_o = as_float(X_o, "X_o", ("N", 3))
+    same_dim("xy", xy.shape[0], "X_o", X_o.shape[0])
+    return xy, X_o, bool_mask(valid, xy.shape[0], "valid")
+
+
 def dlt(xy, X_o, valid):
     """Closed-form pose from normalised image points ``xy`` (N, 2) and model points ``X_o`` (N, 3).
 
     Normalised DLT (Hartley): centre and scale the model points, take the smallest eigenvector of
     ``A^T A`` (12x12, rows of invalid points zeroed), fix the sign so the points lie in front,
     project the 3x3 block onto SO(3) by SVD. Needs >= 6 valid non-coplanar points to be exact.
-    Returns ``(t (3,), C (3, 3))``.
+    ``valid`` (N,) bool (None: all). Returns ``(t (3,), C (3, 3))``.
     """
+    xy, X_o, valid = _check_points(xy, X_o, valid)
     dtype = X_o.dtype
     wv = valid.astype(dtype)
     nv = jnp.maximum(wv.sum(), 1.0)
@@ -133,8 +162,10 @@ def homography_start(xy, X_o, valid):
     in-plane coordinates to normalised image points (smallest eigenvector of the 9x9 normal
     matrix), and decomposes it: ``r1, r2`` scaled to unit length, ``r3 = r1 x r2``, projected onto
     SO(3), sign chosen so the points lie in front. Exact for >= 4 coplanar points, where the
-    12-parameter DLT is rank-deficient; a rough start otherwise. Returns ``(t (3,), C (3, 3))``.
+    12-parameter DLT is rank-deficient; a rough start otherwise. ``xy`` (N, 2), ``X_o`` (N, 3) and
+    ``valid`` (N,) bool (None: all) as in :func:`dlt`. Returns ``(t (3,), C (3, 3))``.
     """
+    xy, X_o, valid = _check_points(xy, X_o, valid)
     dtype = X_o.dtype
     wv = valid.astype(dtype)
     nv = jnp.maximum(wv.sum(), 1.0)
@@ -227,6 +258,32 @@ def _lm(t, C, z, W, X_o, K, valid, robust, scale, iterations, min_depth):
     return t, C, cost, A
 
 
+def _is_well_posed(A, low):
+    """Whether the Gauss-Newton Hessian ``A`` (6, 6) is numerically positive definite.
+
+    ``low`` is the Cholesky factor of ``A + 1e-12 I``. The test is on the Jacobi-scaled matrix
+    ``D^-1/2 A D^-1/2`` (``D = diag(A)``), so it does not depend on units (metres against
+    radians, the pixel covariances): every pivot ``low_jj^2`` (the part of column ``j`` of ``A``
+    not explained by the columns before it) must exceed ``sqrt(eps) A_jj``, and every ``A_jj``
+    must exceed ``eps^1.5 max(diag(A))`` (a column of ``H`` that is zero but for rounding, e.g.
+    the rotation about the optical axis when all keypoints lie on it, has ``A_jj ~ eps^2 max``
+    and a pivot set by the ``1e-12`` alone). A NaN pivot (not positive definite) fails.
+
+    ``sqrt(eps)`` (1.5e-8 in float64, 3.5e-4 in float32) is the usual numerical-rank cut (the
+    variances ``(A^-1)_jj`` keep at least half their digits) and lies well apart from both
+    sides measured on synthetic scenes: for exactly collinear keypoints, noiseless or with 1 px
+    noise, the rounding leaves scaled pivots up to 2.5e-11 (float64) and 6.7e-6 (float32), often
+    NaN; for the shipped objects' keypoints (4-9 visible, 0.5-5 px noise, 12-45 cm, tilts up to
+    105 deg) the smallest was 3.7e-3 (4 keypoints of ``pipe``) and the smallest ``A_jj / max``
+    7.6e-6. (A threshold on ``max(diag(A))`` instead would mix units: the same scenes have
+    pivots down to 7e-7 of the largest diagonal.)
+    """
+    eps = jnp.finfo(A.dtype).eps
+    diag = jnp.diagonal(A)
+    pivots = jnp.square(jnp.diagonal(low))
+    return jnp.all(pivots > jnp.sqrt(eps) * diag) & jnp.all(diag > eps**1.5 * jnp.max(diag))
+
+
 def solve(
     z,
     Q,
@@ -251,14 +308,19 @@ def solve(
       init: optional initial pose (4, 4) (e.g. the previous frame's), an extra LM start.
       mask: (N,) bool, False for missing keypoints.
       robust: ``"none"``, ``"huber"`` or ``"cauchy"`` on the Mahalanobis distance.
-      robust_scale: the kernel's scale in Mahalanobis units (2.0 ~ a 2-sigma inlier band).
-      iterations: LM iterations per start (static).
+      robust_scale: the kernel's scale in Mahalanobis units (2.0 ~ a 2-sigma inlier band);
+        finite and > 0 (checked when it is a Python or NumPy number and a kernel is used).
+      iterations: LM iterations per start, an int >= 0 (static).
       min_depth: a start whose valid points fall at ``Z <= min_depth`` (m) is rejected.
       canonical_starts: also start from the identity and three half-turns (needed for 4-5
         points without ``init``); a tracker with a good ``init`` may turn them off (static).
 
     With fewer than 4 valid keypoints or a failed solve, ``info.ok`` is False and the pose is
-    ``init`` if given, else the identity: never NaN.
+    ``init`` if given, else the identity: never NaN. A fit that leaves some direction of the pose
+    unobservable (e.g. collinear keypoints: the rotation about their line) fails too: ``ok``
+    requires the Gauss-Newton Hessian ``A`` to be numerically positive definite (every Cholesky
+    pivot of the Jacobi-scaled ``A`` above ``sqrt(eps)`` of the dtype), and ``info.cov`` is
+    ``A^-1`` from that factor.
     """
     z = as_float(z, "z", ("N", 2))
     dtype = z.dtype
@@ -269,6 +331,13 @@ def solve(
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
     choice(robust, "robust", ROBUST_KERNELS)
+    if robust != "none" and isinstance(robust_scale, numbers.Real):
+        if not (math.isfinite(robust_scale) and robust_scale > 0):
+            raise ValueError(
+                f"robust_scale must be finite and > 0 with robust={robust!r}, got {robust_scale!r}"
+            )
+    if not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
     mask = bool_mask(mask, n)
     if init is not None:
         init = as_float(init, "init", (4, 4)).astype(dtype)
@@ -301,7 +370,9 @@ def solve(
     # Re-orthonormalise (LM composes many small rotations).
     C = so3.exp(so3.log(C))
 
-    cov = la.spd_inverse(A + 1e-12 * jnp.eye(6, dtype=dtype))
+    low = la.cholesky(A + 1e-12 * jnp.eye(6, dtype=dtype))
+    li = la.tril_inverse(low)
+    cov = la.matmul(jnp.swapaxes(li, -1, -2), li)  # la.spd_inverse, keeping the factor
     n_valid = jnp.sum(valid)
     _, e, _, w = reprojection_cost(t, C, z, W, X_o, K, valid, robust, robust_scale, min_depth)
     rmse = jnp.sqrt(jnp.sum(e * e) / jnp.maximum(n_valid, 1))
@@ -310,6 +381,7 @@ def solve(
     rmse_in = jnp.sqrt(jnp.sum(jnp.where(inlier[:, None], e * e, 0.0)) / jnp.maximum(n_inliers, 1))
     ok = (
         (n_valid >= 4)
+        & _is_well_posed(A, low)
         & jnp.isfinite(cost)
         & jnp.all(jnp.isfinite(t))
         & jnp.all(jnp.isfinite(C))

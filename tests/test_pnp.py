@@ -292,6 +292,118 @@ def test_without_a_kernel_every_valid_keypoint_is_an_inlier():
     np.testing.assert_allclose(info.rmse_inliers_px, info.rmse_px, rtol=1e-6)
 
 
+# Six keypoints on one line (the rotation about it is unobservable) and six on the optical axis
+# (the columns of H for t_z and the rotation about z are zero but for rounding).
+COLLINEAR = np.stack([np.linspace(-0.03, 0.03, 6), np.zeros(6), np.zeros(6)], axis=1)
+ON_THE_AXIS = np.stack([np.zeros(6), np.zeros(6), np.linspace(-0.03, 0.03, 6)], axis=1)
+DEGENERATE = {
+    "collinear": (COLLINEAR, T_CO),
+    "on the optical axis": (ON_THE_AXIS, pose(np.eye(3), [0.0, 0.0, 0.3])),
+}
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("noise_px", [0.0, 1.0])
+@pytest.mark.parametrize("name", list(DEGENERATE))
+def test_solve_is_not_ok_for_unobservable_geometry_in_either_dtype(name, noise_px, dtype):
+    # Seen before: float64 reported ok for collinear keypoints with a pose 27 deg / 137 mm off
+    # and a covariance with a negative eigenvalue; float32 ok or not by the rounding.
+    X, T = DEGENERATE[name]
+    z = project(K, T, X) + noise_px * np.random.default_rng(3).normal(size=(6, 2))
+    args = (np.asarray(a, dtype) for a in (z, np.broadcast_to(np.eye(2), (6, 2, 2)), X, K))
+    T_est, info = _solve(*args)
+    assert not bool(info.ok)
+    np.testing.assert_array_equal(np.asarray(T_est), np.eye(4))
+    np.testing.assert_array_equal(np.asarray(info.cov), np.eye(6))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_solve_is_ok_with_a_positive_definite_covariance_for_noisy_general_keypoints(dtype):
+    # 4, 5 and 6 of the box keypoints (no three collinear) and all 9, 1 px noise, 12 poses each.
+    rng = np.random.default_rng(21)
+    subsets = {
+        4: SUBSETS_4_SOLID + SUBSETS_4_PLANAR,
+        5: SUBSETS_5,
+        6: [s for s in itertools.combinations(range(N), 6) if not _has_collinear_triple(s)],
+        N: [tuple(range(N))],
+    }
+    for n_points, choices in subsets.items():
+        for _ in range(12):
+            mask = np.isin(np.arange(N), choices[rng.integers(len(choices))])
+            T = _random_pose(rng, 1.8)
+            z = project(K, T, X_O) + rng.normal(size=(N, 2))
+            _, info = _solve(*(np.asarray(a, dtype) for a in (z, I2, X_O, K)), mask=mask)
+            assert bool(info.ok), (n_points, T)
+            assert np.linalg.eigvalsh(np.asarray(info.cov, np.float64)).min() > 0
+
+
+@pytest.mark.parametrize("robust", ["huber", "cauchy"])
+@pytest.mark.parametrize(
+    "scale", [0.0, -2.0, np.nan, np.inf, np.float32(0.0)], ids=["0", "-2", "nan", "inf", "f32 0"]
+)
+def test_robust_scale_must_be_finite_and_positive_with_a_kernel(robust, scale):
+    # Seen before: huber with scale 0 gave all weights 0, cost 0 and ok True.
+    with pytest.raises(ValueError, match=r"\brobust_scale\b"):
+        pnp.solve(project(K, T_CO, X_O), I2, X_O, K, robust=robust, robust_scale=scale)
+
+
+@pytest.mark.parametrize("iterations", [-1, 2.0, None])
+def test_iterations_must_be_an_int_of_at_least_zero(iterations):
+    with pytest.raises(ValueError, match=r"\biterations\b"):
+        pnp.solve(project(K, T_CO, X_O), I2, X_O, K, iterations=iterations)
+
+
+_XY = (project(K, T_CO, X_O) - K[:2, 2]) / np.diag(K)[:2]  # normalised image points
+_VALID = np.ones(N, bool)
+
+
+@pytest.mark.parametrize("start", [pnp.dlt, pnp.homography_start], ids=["dlt", "homography"])
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        ((_XY[:, :1], X_O, _VALID), "xy"),
+        ((np.zeros((N, 3)), X_O, _VALID), "xy"),
+        ((_XY, X_O[:, :2], _VALID), "X_o"),
+        ((_XY, X_O[:-1], _VALID), "X_o"),
+        ((_XY, (100 * X_O).astype(np.int32), _VALID), "X_o"),
+        ((_XY, X_O, _VALID[:-1]), "valid"),
+    ],
+    ids=["xy (N,1)", "xy (N,3)", "X_o (N,2)", "X_o N-1", "X_o int", "valid N-1"],
+)
+def test_closed_form_starts_reject_bad_arguments_naming_them(start, args, name):
+    with pytest.raises(ValueError, match=rf"\b{name}\b"):
+        start(*args)
+
+
+@pytest.mark.parametrize("start", [pnp.dlt, pnp.homography_start], ids=["dlt", "homography"])
+def test_closed_form_starts_take_valid_none_as_all_valid(start):
+    t_none, C_none = start(_XY, X_O.tolist(), None)
+    t_all, C_all = start(_XY, X_O, _VALID)
+    np.testing.assert_array_equal(np.asarray(t_none), np.asarray(t_all))
+    np.testing.assert_array_equal(np.asarray(C_none), np.asarray(C_all))
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(t=np.zeros(4)), "t"),
+        (dict(C=np.eye(4)), "C"),
+        (dict(z=np.zeros((N, 3))), "z"),
+        (dict(W=np.ones((N, 2))), "W"),
+        (dict(X_o=X_O[:-1]), "X_o"),
+        (dict(K=np.eye(2)), "K"),
+        (dict(valid=np.ones(N + 1, bool)), "valid"),
+        (dict(robust="tukey"), "robust"),
+    ],
+)
+def test_reprojection_cost_rejects_bad_arguments_naming_them(kwargs, name):
+    args = dict(t=T_CO[:3, 3], C=T_CO[:3, :3], z=project(K, T_CO, X_O), W=I2, X_o=X_O, K=K)
+    args.update(valid=_VALID)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=rf"\b{re.escape(name)}\b"):
+        pnp.reprojection_cost(**args)
+
+
 # --------------------------------------------------------------------------------------------
 # Uncertainty
 # --------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ rounding and about 4x cheaper; :func:`velocity_jacobian`). Its differential entr
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Literal, get_args
 
 import jax
@@ -125,6 +126,7 @@ def velocity_jacobian(state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJac
 def velocity_covariance(state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJacobian = "jacfwd"):
     """Velocity covariance ``Sigma_v = J P J^T`` (6, 6), (m/s, rad/s)^2; ``jacobian`` as in
     :func:`velocity_jacobian`."""
+    state = ekf._check_state(state)
     J = velocity_jacobian(state, T_cdo, gain, jacobian=jacobian)
     return la.sandwich(J, state.P)
 
@@ -137,6 +139,7 @@ def velocity_and_covariance(
     evaluated once). Either ``jacobian`` gives the same twist and ``Sigma_v`` to rounding (about 1e-7
     relative in float32), not bit for bit: a chaotic episode (PBVS on per-frame PnP under
     occlusion) may then take another path."""
+    state = ekf._check_state(state)
     J, v = _jacobian_fn(jacobian)(state, T_cdo, gain)
     return v, la.sandwich(J, state.P)
 
@@ -165,12 +168,20 @@ def entropy_scale(h, threshold, slow_factor=0.1):
     return jnp.where(h > threshold, slow, jnp.ones_like(slow))
 
 
+def _check_width(width, name: str) -> None:
+    """Reject a concrete (Python or NumPy) width that is not finite and > 0; traced ones pass."""
+    if isinstance(width, numbers.Real) and not (math.isfinite(width) and width > 0):
+        raise ValueError(f"{name} must be finite and > 0 (nats), got {width!r}")
+
+
 def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):
     """Smooth variant: ``slow + (1 - slow) sigmoid((threshold - h) / width)``; ``width`` in nats.
 
     Continuous in ``h`` (no velocity jumps when the entropy hovers at the threshold); tends to
-    the hard rule as ``width -> 0``.
+    the hard rule as ``width -> 0``. ``width`` must be finite and > 0 (a ValueError otherwise,
+    when it is a Python or NumPy number).
     """
+    _check_width(width, "width")
     s = jax.nn.sigmoid((threshold - h) / width)
     return slow_factor + (1.0 - slow_factor) * s
 
@@ -178,12 +189,14 @@ def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):
 def scale_velocity(v_c, h, threshold, slow_factor=0.1, smooth_width=None):
     """Uncertainty-aware velocity: ``(v_c * s, s)`` with ``s`` from the entropy ``h``.
 
-    ``smooth_width=None`` uses the paper's hard threshold, a number (nats) the smooth variant.
+    ``smooth_width=None`` uses the paper's hard threshold, a number (nats, finite and > 0) the
+    smooth variant.
     """
     v_c = as_float(v_c, "v_c", (6,), batch=True)
     if smooth_width is None:
         s = entropy_scale(h, threshold, slow_factor)
     else:
+        _check_width(smooth_width, "smooth_width")
         s = smooth_entropy_scale(h, threshold, smooth_width, slow_factor)
     s = jnp.asarray(s, v_c.dtype)
     return v_c * s[..., None], s

@@ -140,7 +140,7 @@ def velocity(
     """IBVS camera twist ``v_c = -gain L^+ (s - s*)`` (6,) and an :class:`IBVSInfo`.
 
     Args:
-      s: current normalised point coordinates (N, 2).
+      s: current normalised point coordinates (N, 2), ``N >= 1``.
       s_star: desired normalised coordinates (N, 2).
       Z: current depths (N,), m (from the true scene, or from a pose estimate: :func:`depths`).
       Z_star: desired depths (N,), m.
@@ -163,6 +163,8 @@ def velocity(
     Z = as_float(Z, "Z", ("N",))
     Z_star = as_float(Z_star, "Z_star", ("N",))
     n = s.shape[0]
+    if n == 0:
+        raise ValueError("s must have at least one row (N >= 1), got shape (0, 2)")
     same_dim("s", n, "s_star", s_star.shape[0])
     same_dim("s", n, "Z", Z.shape[0])
     same_dim("s", n, "Z_star", Z_star.shape[0])
@@ -241,6 +243,8 @@ def velocity_pixels(
     The error is therefore in normalised units, exactly as ViSP's ``vpFeaturePoint``.
     """
     uv = as_float(uv, "uv", ("N", 2))
+    if uv.shape[0] == 0:
+        raise ValueError("uv must have at least one row (N >= 1), got shape (0, 2)")
     uv_star = as_float(uv_star, "uv_star", ("N", 2))
     K = as_float(K, "K", (3, 3))
     s = camera.normalize(K.astype(uv.dtype), uv)

@@ -4,7 +4,7 @@ Pose metrics take object poses in camera frames, ``T_co`` (..., 4, 4), and broad
 batch dimensions; lengths are in metres, angles in radians, velocities in m/s and rad/s.
 
 - ``ADD = mean_i |T_est X_i - T_gt X_i|`` and ``ADD-S = mean_i min_j |T_est X_i - T_gt X_j|``
-  (Hinterstoisser et al. 2012; BOP) over model points ``X`` (N, 3).
+  (Hinterstoisser et al. 2012; BOP) over model points ``X`` (N, 3), ``N >= 1``.
 - ``T_cdc = T_cdo T_co^-1`` (current camera to desired camera): ``TE = |t_cdc|``,
   ``RE = |log(C_cdc)|``.
 - ``LR`` = camera-centre path length over the straight-line distance from start to desired
@@ -66,6 +66,8 @@ def _model_points(T_est, T_gt, points):
     T_est = as_float(T_est, "T_est", (4, 4), batch=True)
     T_gt = as_float(T_gt, "T_gt", (4, 4), batch=True)
     points = as_float(points, "points", ("N", 3))
+    if points.shape[0] == 0:
+        raise ValueError("points must have at least one row (N >= 1), got shape (0, 3)")
     dtype = jnp.result_type(T_est, T_gt, points)
     points = points.astype(dtype)
     p_est = se3.transform(T_est.astype(dtype)[..., None, :, :], points)  # (..., N, 3)
@@ -74,7 +76,8 @@ def _model_points(T_est, T_gt, points):
 
 
 def add(T_est, T_gt, points):
-    """ADD (...,), m: ``mean_i |T_est X_i - T_gt X_i|`` over model points ``points`` (N, 3)."""
+    """ADD (...,), m: ``mean_i |T_est X_i - T_gt X_i|`` over model points ``points`` (N, 3),
+    ``N >= 1``."""
     p_est, p_gt = _model_points(T_est, T_gt, points)
     return jnp.mean(_norm(p_est - p_gt), axis=-1)
 

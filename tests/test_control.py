@@ -235,6 +235,23 @@ def test_scale_velocity_with_a_width_uses_the_smooth_rule():
     np.testing.assert_allclose(np.asarray(out), expected * v, rtol=1e-14)
 
 
+BAD_WIDTHS = [0.0, -1.0, math.inf, math.nan, np.float32(0.0)]
+BAD_WIDTH_IDS = ["0", "-1", "inf", "nan", "f32 0"]
+
+
+@pytest.mark.parametrize("width", BAD_WIDTHS, ids=BAD_WIDTH_IDS)
+def test_smooth_entropy_scale_rejects_a_width_that_is_not_finite_and_positive(width):
+    # Seen before: width 0 gave NaN at the threshold, a negative width reversed the rule.
+    with pytest.raises(ValueError, match=r"\bwidth\b"):
+        control.smooth_entropy_scale(1.0, 1.0, width)
+
+
+@pytest.mark.parametrize("width", BAD_WIDTHS, ids=BAD_WIDTH_IDS)
+def test_scale_velocity_rejects_a_smooth_width_that_is_not_finite_and_positive(width):
+    with pytest.raises(ValueError, match=r"\bsmooth_width\b"):
+        control.scale_velocity(np.ones(6), 1.0, 1.0, smooth_width=width)
+
+
 def test_scale_velocity_scales_each_row_of_a_batch_by_its_own_entropy():
     v = np.arange(18.0).reshape(3, 6)
     out, s = control.scale_velocity(v, np.array([0.0, 5.0, 1.0]), 2.0, 0.5)
@@ -343,6 +360,18 @@ def test_float32_inputs_give_float32_outputs(name):
 def test_bad_input_raises_value_error_naming_the_argument(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize(
+    "fn",
+    [control.velocity_covariance, lambda *a: control.velocity_and_covariance(*a)[1]],
+    ids=["velocity_covariance", "velocity_and_covariance"],
+)
+def test_velocity_covariance_accepts_a_nested_list_P(fn):
+    P = random_spd(np.random.default_rng(6), 6, scale=1e-4)
+    s = state_of(T_CO, P)
+    s_list = ekf.EKFState(t=s.t, C=s.C, P=P.tolist())
+    np.testing.assert_array_equal(np.asarray(fn(s_list, T_CDO, 0.5)), np.asarray(fn(s, T_CDO, 0.5)))
 
 
 def test_velocity_and_covariance_equal_the_separate_functions():

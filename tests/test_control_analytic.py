@@ -109,6 +109,19 @@ def test_either_jacobian_computes_in_the_filters_precision_whatever_the_targets(
     assert control.pbvs_velocity_from_state(s32, T_cdo64, 0.7).dtype == jnp.float32
 
 
+@pytest.mark.parametrize("jacobian", ["jacfwd", "analytic"])
+def test_velocity_covariance_is_in_the_filters_precision_whatever_the_dtype_of_P(jacobian):
+    s32, T_cdo = _with_rotation_error(0.3, np.float32)
+    s = ekf.EKFState(t=s32.t, C=s32.C, P=np.asarray(s32.P, np.float64))  # float64 P
+    Sigma = control.velocity_covariance(s, T_cdo, 0.7, jacobian=jacobian)
+    v, Sigma_vc = control.velocity_and_covariance(s, T_cdo, 0.7, jacobian=jacobian)
+    assert Sigma.dtype == Sigma_vc.dtype == v.dtype == jnp.float32
+    np.testing.assert_array_equal(
+        np.asarray(Sigma),
+        np.asarray(control.velocity_covariance(s32, T_cdo, 0.7, jacobian=jacobian)),
+    )
+
+
 def test_analytic_velocity_covariance_is_J_P_Jt():
     s = state_of(T_CO, random_spd(np.random.default_rng(2), 6, scale=1e-4))
     J = np.asarray(ANALYTIC(s, T_CDO, 0.5))

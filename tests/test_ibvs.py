@@ -335,6 +335,15 @@ def test_bad_shapes_raise_naming_the_argument():
     _raises_naming("Z", ibvs.interaction_matrices, s, Z[:3])
 
 
+def test_velocity_needs_at_least_one_point():
+    # Seen before: N = 0 raised an IndexError from inside the SVD's singular values.
+    e2, e1 = np.zeros((0, 2)), np.zeros(0)
+    with pytest.raises(ValueError, match=r"\bs\b.*at least one row"):
+        ibvs.velocity(e2, e2, e1, e1, 0.5)
+    with pytest.raises(ValueError, match=r"\buv\b.*at least one row"):
+        ibvs.velocity_pixels(e2, e2, e1, e1, K, 0.5)
+
+
 def test_rotation_about_the_optical_axis_is_commanded_about_z():
     # Desired features rotated about the optical axis: the law commands mostly wz.
     s_star, Z_star = _features(T_CDO, X_O)

@@ -279,3 +279,16 @@ def test_bad_shapes_raise_naming_the_argument():
     _raises_naming("v_final", metrics.success, np.zeros(5), T, T, POINTS, 0.1)
     _raises_naming("b", metrics.pearson, np.ones(4), np.ones(5))
     _raises_naming("te", metrics.summarize, np.ones(3, bool), np.ones(2), np.ones(3), np.ones(3))
+
+
+@pytest.mark.parametrize(
+    "fn, extra",
+    [(metrics.add, ()), (metrics.add_s, ()), (metrics.success, (0.1,))],
+    ids=["add", "add_s", "success"],
+)
+def test_pose_metrics_need_at_least_one_model_point(fn, extra):
+    # Seen before: add gave NaN, add_s a NumPy error about a zero-size reduction.
+    T = _pose(0)
+    args = (np.zeros(6), T, T) if fn is metrics.success else (T, T)
+    with pytest.raises(ValueError, match=r"\bpoints\b.*at least one row"):
+        fn(*args, np.zeros((0, 3)), *extra)

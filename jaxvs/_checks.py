@@ -2,15 +2,20 @@
 
 Shapes are static under ``jax.jit``, so these checks run at trace time as well as in eager calls:
 a wrong shape or a non-floating dtype raises ``ValueError`` naming the argument and what was
-expected. Values (NaN, inf, points behind the camera) are never checked here: inside jit they are
-handled by masks and reported in status fields.
+expected. Values of arrays (NaN, inf, points behind the camera) are never checked here: inside jit
+they are handled by masks and reported in status fields. Options given as Python or NumPy numbers
+(a count, a period, a scale) are checked when they are concrete (:func:`int_at_least`,
+:func:`finite_positive`); traced ones pass through.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def _fmt(shape: Sequence[int | str | None]) -> str:
@@ -61,6 +66,25 @@ def real_number(x, name: str) -> float:
         return float(x)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a real number, got {x!r}") from None
+
+
+def int_at_least(x, name: str, low: int) -> int:
+    """``int(x)`` of a Python or NumPy integer ``>= low`` (a bool is not one), or a ValueError
+    naming the argument."""
+    if isinstance(x, bool) or not isinstance(x, int | np.integer) or x < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {x!r}")
+    return int(x)
+
+
+def finite_positive(x, name: str, why: str = "") -> float | None:
+    """``float(x)`` of a concrete real number that is finite and > 0, or a ValueError naming the
+    argument (``why`` is appended to the message); None for a traced value (not checked)."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    v = real_number(x, name)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0, got {x!r}{why}")
+    return v
 
 
 def bool_mask(mask, n: int, name: str = "mask"):

@@ -15,7 +15,6 @@ rounding and about 4x cheaper; :func:`velocity_jacobian`). Its differential entr
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Literal, get_args
 
 import jax
@@ -23,7 +22,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import ekf, se3, so3
-from jaxvs._checks import as_float, choice
+from jaxvs._checks import as_float, choice, finite_positive
 
 __all__ = [
     "pbvs_velocity",
@@ -168,12 +167,6 @@ def entropy_scale(h, threshold, slow_factor=0.1):
     return jnp.where(h > threshold, slow, jnp.ones_like(slow))
 
 
-def _check_width(width, name: str) -> None:
-    """Reject a concrete (Python or NumPy) width that is not finite and > 0; traced ones pass."""
-    if isinstance(width, numbers.Real) and not (math.isfinite(width) and width > 0):
-        raise ValueError(f"{name} must be finite and > 0 (nats), got {width!r}")
-
-
 def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):
     """Smooth variant: ``slow + (1 - slow) sigmoid((threshold - h) / width)``; ``width`` in nats.
 
@@ -181,7 +174,7 @@ def smooth_entropy_scale(h, threshold, width=1.0, slow_factor=0.1):
     the hard rule as ``width -> 0``. ``width`` must be finite and > 0 (a ValueError otherwise,
     when it is a Python or NumPy number).
     """
-    _check_width(width, "width")
+    finite_positive(width, "width", " (nats)")
     s = jax.nn.sigmoid((threshold - h) / width)
     return slow_factor + (1.0 - slow_factor) * s
 
@@ -196,7 +189,7 @@ def scale_velocity(v_c, h, threshold, slow_factor=0.1, smooth_width=None):
     if smooth_width is None:
         s = entropy_scale(h, threshold, slow_factor)
     else:
-        _check_width(smooth_width, "smooth_width")
+        finite_positive(smooth_width, "smooth_width", " (nats)")
         s = smooth_entropy_scale(h, threshold, smooth_width, slow_factor)
     s = jnp.asarray(s, v_c.dtype)
     return v_c * s[..., None], s

@@ -15,11 +15,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import camera, se3
-from jaxvs._checks import as_float, bool_mask, real_number
+from jaxvs._checks import as_float, bool_mask, finite_positive, int_at_least, real_number
 
 __all__ = [
     "Measurement",
@@ -95,21 +94,18 @@ class SyntheticNoise:
             x = getattr(self, name)
             return None if isinstance(x, jax.core.Tracer) else real_number(x, name)
 
-        sigma = concrete("sigma_px")
-        if sigma is not None and not (math.isfinite(sigma) and sigma > 0.0):
-            raise ValueError(
-                f"sigma_px must be a finite number > 0, got {self.sigma_px!r}: the reported "
-                "covariance is sigma_px^2 I, and a zero one marks every keypoint invalid "
-                "(use a small value, e.g. 1e-6, for near-exact keypoints)"
-            )
+        finite_positive(
+            self.sigma_px,
+            "sigma_px",
+            ": the reported covariance is sigma_px^2 I, and a zero one marks every keypoint "
+            "invalid (use a small value, e.g. 1e-6, for near-exact keypoints)",
+        )
         for name in ("p_outlier", "p_dropout", "p_frame_drop"):
             p = concrete(name)
             if p is not None and not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
         for name in ("width", "height"):
-            n = getattr(self, name)
-            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+            int_at_least(getattr(self, name), name, 1)
         d = concrete("min_depth")
         if d is not None and not math.isfinite(d):
             raise ValueError(f"min_depth must be a finite number, got {d!r}")

@@ -53,7 +53,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import trimesh
 
-from jaxvs._checks import choice
+from jaxvs._checks import choice, int_at_least
 
 __all__ = ["ObjectModel", "UserPart", "get", "load", "names", "user_part"]
 
@@ -299,12 +299,10 @@ def _load_options(units, n_keypoints, symmetric) -> tuple[int, bool]:
     ``_UNITS``, ``n_keypoints`` an int >= 1 (NumPy integers too, booleans not), ``symmetric`` a
     bool (or ``np.bool_``); return ``(int(n_keypoints), bool(symmetric))``."""
     choice(units, "units", _UNITS)
-    n = n_keypoints
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-        raise ValueError(f"n_keypoints must be an int >= 1, got {n!r}")
+    n = int_at_least(n_keypoints, "n_keypoints", 1)
     if not isinstance(symmetric, bool | np.bool_):
         raise ValueError(f"symmetric must be a bool, got {symmetric!r}")
-    return int(n), bool(symmetric)
+    return n, bool(symmetric)
 
 
 def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:

@@ -19,8 +19,6 @@ With ``init`` given (e.g. the previous frame's pose), it is one more start.
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from typing import Literal
 
 import jax
@@ -28,7 +26,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import camera, ekf, se3, so3
-from jaxvs._checks import as_float, bool_mask, choice, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, finite_positive, same_dim
 
 __all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost", "ROBUST_KERNELS"]
 
@@ -331,11 +329,8 @@ def solve(
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
     choice(robust, "robust", ROBUST_KERNELS)
-    if robust != "none" and isinstance(robust_scale, numbers.Real):
-        if not (math.isfinite(robust_scale) and robust_scale > 0):
-            raise ValueError(
-                f"robust_scale must be finite and > 0 with robust={robust!r}, got {robust_scale!r}"
-            )
+    if robust != "none":
+        finite_positive(robust_scale, "robust_scale", f" (with robust={robust!r})")
     if not isinstance(iterations, int) or iterations < 0:
         raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
     mask = bool_mask(mask, n)

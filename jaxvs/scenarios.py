@@ -19,10 +19,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxvs import detector, raycast, so3, trials
-from jaxvs._checks import as_float
+from jaxvs._checks import as_float, int_at_least
 
 __all__ = ["Scenario", "CONDITIONS", "sample", "sample_batch"]
 
@@ -106,6 +105,5 @@ def sample(key, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAULT) -> Scenario
 
 def sample_batch(key, n: int, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAULT):
     """``n`` scenarios of one object and condition (one key each from ``key``)."""
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-        raise ValueError(f"n must be an int >= 0, got {n!r}")
+    int_at_least(n, "n", 0)
     return jax.vmap(lambda k: sample(k, X_o, K, adverse, cfg))(jax.random.split(key, n))

@@ -24,17 +24,15 @@ which cancels a detector's error that repeats at the same view.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
-from jaxvs._checks import choice, real_number
+from jaxvs._checks import choice, finite_positive, int_at_least, real_number
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
 
@@ -634,11 +632,8 @@ class EpisodeConfig:
 
     def __post_init__(self):
         for name in ("steps", "window"):
-            n = getattr(self, name)
-            if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {n!r}")
-        if not (math.isfinite(dt := real_number(self.dt, "dt")) and dt > 0.0):
-            raise ValueError(f"dt must be a finite number > 0, got {self.dt!r}")
+            int_at_least(getattr(self, name), name, 1)
+        finite_positive(self.dt, "dt")
         for name in ("v_tol_lin", "v_tol_ang"):
             if not real_number(getattr(self, name), name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

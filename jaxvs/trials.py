@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import camera, se3, so3
-from jaxvs._checks import as_float
+from jaxvs._checks import as_float, int_at_least
 
 __all__ = ["TrialConfig", "Trial", "sample", "sample_batch", "camera_above"]
 
@@ -44,9 +44,7 @@ class TrialConfig:
     candidates: int = 512
 
     def __post_init__(self):
-        n = self.candidates
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-            raise ValueError(f"candidates must be an int >= 1, got {n!r}")
+        int_at_least(self.candidates, "candidates", 1)
 
 
 @jax.tree_util.register_dataclass
@@ -102,6 +100,5 @@ def sample(key, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial:
 
 def sample_batch(key, n: int, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial:
     """``n`` independent trials (a batched :class:`Trial`), one key each from ``key``."""
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-        raise ValueError(f"n must be an int >= 0, got {n!r}")
+    int_at_least(n, "n", 0)
     return jax.vmap(lambda k: sample(k, X_o, K, cfg))(jax.random.split(key, n))

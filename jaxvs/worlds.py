@@ -26,7 +26,6 @@ the clamp (it acts in about 1 % of Table I's EKF-PBVS steps).
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -34,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import se3
-from jaxvs._checks import real_number
+from jaxvs._checks import finite_positive
 
 __all__ = ["World", "FreeCameraState", "free_camera"]
 
@@ -62,8 +61,8 @@ def free_camera(max_linear: float | None = None, max_angular: float | None = Non
       ValueError: a limit that is neither None nor a finite number > 0.
     """
     for name, lim in (("max_linear", max_linear), ("max_angular", max_angular)):
-        if lim is not None and not (math.isfinite(x := real_number(lim, name)) and x > 0.0):
-            raise ValueError(f"{name} must be None or a finite number > 0, got {lim!r}")
+        if lim is not None:
+            finite_positive(lim, name, " (or None: no limit)")
 
     def reset(trial):
         return FreeCameraState(T_co=trial.T_co)

@@ -19,6 +19,10 @@
 #                                                while BUDGET (default 540) lasts; merge the
 #                                                shards with table1_synthetic --merge;
 #                                                DESIRED=taught: the teach-by-showing table
+#   bash benchmarks/gpu_session.sh precision zigzag  # eval-keypoints on the shipped weights twice,
+#                                                XLA's default matmul precision (TF32 on the
+#                                                GPU) and JAX_DEFAULT_MATMUL_PRECISION=highest,
+#                                                to compare with the CPU's figures
 #
 # Needs the MuJoCo/MJX wheels and pyzmq (for bench_bridge; the device has none) in .whl/ and the
 # GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
@@ -131,6 +135,24 @@ case "$phase" in
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     tail -40 "$OUT/logs.txt"
+    ;;
+  precision)
+    shift
+    (( $# )) || { echo "precision: name at least one part"; exit 2; }
+    {
+      cat "$OUT/gpu.txt"
+      for part in "$@"; do
+        for prec in default highest; do
+          echo "== $part, matmul precision $prec"
+          if [[ $prec == highest ]]; then export JAX_DEFAULT_MATMUL_PRECISION=highest; fi
+          timeout "${PREC_TIMEOUT:-120}" python3 -m jaxvs.cli eval-keypoints --object "$part" \
+            --count "${COUNT:-150}" --workers 16 | grep -v '^ \|^{\|^}'
+          unset JAX_DEFAULT_MATMUL_PRECISION
+        done
+      done
+    } 2>&1 | clean > "$OUT/precision.txt"
+    rm -f "$OUT/gpu.txt"
+    cat "$OUT/precision.txt"
     ;;
   *) echo "unknown phase $phase"; exit 2 ;;
 esac

@@ -10,7 +10,7 @@ of :meth:`keypoint_net.render.Renderer.sample` for ``seed``:
   float32, occlusion (S,) float32.
 
 Each shard is written to a temporary file and renamed, so an interrupted run resumes by skipping
-the shards already there. Shards are rendered by a pool of processes (one OpenGL context each).
+the shards already there, and two runs rendering the same dataset at once do not collide. Shards are rendered by a pool of processes (one OpenGL context each).
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+from keypoint_net._io import atomic_write
 
 __all__ = ["generate", "generate_many", "load", "mesh_of", "part", "Dataset", "Spec"]
 
@@ -95,9 +97,7 @@ def _render_shard(job: tuple) -> int:
         "T_co": np.stack([s.T_co for s in samples]).astype(np.float32),
         "occlusion": np.array([s.occlusion for s in samples], np.float32),
     }
-    tmp = Path(str(path) + ".tmp.npz")
-    np.savez_compressed(tmp, **out)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: np.savez_compressed(tmp, **out))
     return stop - start
 
 
@@ -152,7 +152,7 @@ def _jobs(spec: Spec) -> list[tuple]:
         if old != meta:
             raise ValueError(f"out={out} holds a dataset made with other settings: {old}")
     else:
-        meta_path.write_text(json.dumps(meta, indent=1))
+        atomic_write(meta_path, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
     jobs = []
     for k, start in enumerate(range(0, spec.count, spec.shard_size)):
         path = out / f"shard_{k:05d}.npz"

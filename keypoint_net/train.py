@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from keypoint_net import model as _model
+from keypoint_net._io import atomic_write
 
 __all__ = [
     "TrainConfig",
@@ -254,9 +255,8 @@ def _load(path: Path, like: TrainState) -> TrainState:
 
 
 def _save(path: Path, state: TrainState) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(flax.serialization.to_bytes(jax.device_get(state)))
-    tmp.replace(path)
+    data = flax.serialization.to_bytes(jax.device_get(state))
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))
 
 
 def train(

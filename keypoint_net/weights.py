@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from keypoint_net._io import atomic_write
 from keypoint_net.model import ModelConfig
 from keypoint_net.voting import VotingConfig
 
@@ -88,10 +89,9 @@ def save(path, params, model_cfg: ModelConfig, vote_cfg: VotingConfig, cov_scale
         "image_size": [int(image_size[0]), int(image_size[1])],
         "info": info,
     }
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, config=np.array(json.dumps(config)), **flat)
-    tmp.replace(path)
-    return path
+    return atomic_write(
+        path, lambda tmp: np.savez_compressed(tmp, config=np.array(json.dumps(config)), **flat)
+    )
 
 
 def resolve(object_or_path: str | Path) -> Path:
@@ -191,5 +191,5 @@ def update_manifest(name: str, entry: dict, directory: str | Path = WEIGHTS_DIR)
     man = manifest(directory)
     man[name] = {**man.get(name, {}), **entry}
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
-    return path
+    text = json.dumps(man, indent=1, sort_keys=True) + "\n"
+    return atomic_write(path, lambda tmp: tmp.write_text(text))

@@ -260,6 +260,15 @@ def finish(out: str, name: str, data: dict, timer) -> int:
     return 0
 
 
+def weights_sha256(name: str) -> str:
+    """SHA-256 of part ``name``'s shipped weights file (which file a result was made with)."""
+    import hashlib
+
+    from keypoint_net import weights
+
+    return hashlib.sha256(weights.resolve(name).read_bytes()).hexdigest()
+
+
 def write_json(out: str, name: str, data: dict) -> str:
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, name)

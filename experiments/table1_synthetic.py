@@ -16,13 +16,14 @@ the shards are of one table and together ran every object once, and writes
 ``--desired taught`` runs the same table with teach-by-showing (``jaxvs.servo.EpisodeConfig``:
 each controller servos to its own estimate of the desired pose from 10 images taken there)
 instead of the paper's given ``T_cdo``; its files are named ``..._taught`` and shards of the
-two protocols do not merge.
+two protocols do not merge. ``--covariance isotropic`` gives the network's keypoints one
+covariance per frame (:func:`jaxvs.detector.isotropic`) instead of the voting's; its files are
+named ``..._isotropic``, and shards of the two do not merge either.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import sys
@@ -91,6 +92,7 @@ SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc", "teach_ok
 shards written before ``teach_ok`` existed lack it."""
 _SAME = (
     "desired",
+    "covariance",
     "experiment",
     "objects",
     "conditions",
@@ -101,11 +103,6 @@ _SAME = (
     "paper",
     "methods",
 )
-
-
-def _sha256(path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
 
 
 def _shard_scores(scores, batch, run_objects, objects) -> dict:
@@ -138,6 +135,7 @@ def merge(paths) -> dict:
     for path in paths:
         with open(path) as f:
             shards.append(json.load(f))
+        shards[-1].setdefault("covariance", "network")  # shards made before the option
     first = shards[0]
     for path, sh in zip(paths, shards, strict=True):
         if "per_trial" not in sh:
@@ -226,6 +224,10 @@ def main(argv=None) -> int:
         help="write table1_network.json from shards (no episodes run)",
     )  # fmt: skip
     p.add_argument(
+        "--covariance", choices=["network", "isotropic"], default="network",
+        help="--detector network: the voting's covariances (the paper's) or one per frame",
+    )  # fmt: skip
+    p.add_argument(
         "--desired", choices=servo.DESIRED, default="given",
         help="the trial's desired pose (given, the paper's) or teach-by-showing (taught)",
     )  # fmt: skip
@@ -242,12 +244,15 @@ def main(argv=None) -> int:
             )
         summary = merge(args.merge)
         name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
+        name += "_isotropic" if summary.get("covariance") == "isotropic" else ""
         _write(summary, args.out, f"{name}.json", "jaxvs (network)")
         return 0
     sizes, timer = c.start(args)
     run = None if args.run_objects is None else list(args.run_objects)
     if run is not None and args.detector != "network":
         p.error("--run-objects is for --detector network")
+    if args.covariance != "network" and args.detector != "network":
+        p.error("--covariance is for --detector network")
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:
@@ -263,7 +268,9 @@ def main(argv=None) -> int:
         from keypoint_net import closed_loop, weights
 
         names = sizes.objects if run is None else run
-        dets, K = closed_loop.detectors(names, workers=args.render_workers)
+        dets, K = closed_loop.detectors(
+            names, workers=args.render_workers, covariance=args.covariance
+        )
         kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
             ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in names) + ")"
@@ -280,6 +287,8 @@ def main(argv=None) -> int:
     )
     if args.detector == "network":
         closed_loop.close_pools()
+    if args.detector == "network":
+        summary["covariance"] = args.covariance
     summary.update(
         experiment=NAME,
         desired=args.desired,
@@ -294,12 +303,13 @@ def main(argv=None) -> int:
         "successful trials only. The paper's numbers are real-robot runs with PVNet keypoints.",
     )
     taught = "_taught" if args.desired == "taught" else ""
+    taught += "_isotropic" if args.covariance == "isotropic" else ""
     name = (
         f"table1{taught}.json" if args.detector == "synthetic" else f"table1_network{taught}.json"
     )
     if run is not None:
         summary["run_objects"] = run  # also when it is every part (evaluate omits it then)
-        summary["weights_sha256"] = {o: _sha256(weights.WEIGHTS_DIR / f"{o}.npz") for o in run}
+        summary["weights_sha256"] = {o: c.weights_sha256(o) for o in run}
         summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects))
         name = f"table1_network{taught}_{'_'.join(run)}.json"
     _write(summary, args.out, name, f"jaxvs ({args.detector})")

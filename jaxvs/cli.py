@@ -275,6 +275,9 @@ def cmd_evaluate(args) -> int:
     if args.render_workers is not None and args.detector != "network":
         print("error: --render-workers applies to --detector network only", file=sys.stderr)
         return 2
+    if args.covariance is not None and args.detector != "network":
+        print("error: --covariance applies to --detector network only", file=sys.stderr)
+        return 2
     if args.persistent:
         detector = evaluation.SceneDetector(persistent=args.persistent)
     if args.detector == "network":
@@ -286,7 +289,8 @@ def cmd_evaluate(args) -> int:
             return 2
         try:
             workers = 1 if args.render_workers is None else args.render_workers
-            detectors, K = closed_loop.detectors(objects_, workers=workers)
+            cov = "network" if args.covariance is None else args.covariance
+            detectors, K = closed_loop.detectors(objects_, workers=workers, covariance=cov)
         except (WeightsNotFoundError, ValueError) as err:
             print(f"error: --detector network: {err}", file=sys.stderr)
             return 2
@@ -414,6 +418,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="render processes for --detector network (default 1: a thread of this process)",
+    )
+    e.add_argument(
+        "--covariance",
+        choices=["network", "isotropic"],
+        default=None,
+        help="--detector network: the keypoints' covariances, the voting's (default, the "
+        "paper's) or one per frame (jaxvs.detector.isotropic)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(

@@ -27,6 +27,8 @@ __all__ = [
     "project_model",
     "Detector",
     "stateless",
+    "isotropic",
+    "map_measurements",
     "Conditions",
     "NORMAL",
     "ADVERSE",
@@ -165,6 +167,47 @@ class Detector(NamedTuple):
 def stateless(fn: Callable[[jax.Array, jax.Array], Measurement]) -> Detector:
     """Wrap ``fn(key, T_co) -> Measurement`` as a :class:`Detector` with no state."""
     return Detector(init=lambda key, scenario: (), measure=lambda s, key, T_co: (s, fn(key, T_co)))
+
+
+def isotropic(meas: Measurement) -> Measurement:
+    """The frame's keypoints with one covariance each: ``s^2 I``, ``s^2`` the mean eigenvalue
+    ``mean_i tr(Q_i) / 2`` over the reported keypoints (``mask``).
+
+    The frame keeps its overall uncertainty and loses the per-keypoint weights. For the shipped
+    networks that is the better pose: their voting spread ranks keypoints weakly (Spearman 0.3-0.4
+    with the actual error), and weighting by it lets a few confidently wrong keypoints steer the
+    fit (``experiments/pnp_weighting.py``: median ADD of the PnP pose roughly halved on all five
+    parts). ``z``, ``mask`` and ``frame_ok`` are unchanged; a frame with no keypoint gets ``I``.
+    Jittable and vmappable; compose it onto a detector with :func:`map_measurements`.
+    """
+    m = meas.mask
+    half_trace = 0.5 * (meas.Q[..., 0, 0] + meas.Q[..., 1, 1])  # (N,)
+    n = jnp.sum(m, -1)
+    s2 = jnp.sum(jnp.where(m, half_trace, 0.0), -1) / jnp.maximum(n, 1)
+    s2 = jnp.where(n > 0, s2, 1.0).astype(meas.Q.dtype)
+    eye = jnp.eye(2, dtype=meas.Q.dtype)
+    return dataclasses.replace(
+        meas, Q=jnp.broadcast_to(s2[..., None, None, None] * eye, meas.Q.shape)
+    )
+
+
+def map_measurements(det: Detector, fn: Callable[[Measurement], Measurement]) -> Detector:
+    """``det`` with ``fn`` applied to every :class:`Measurement` it returns (``measure`` and
+    ``measure_active`` alike; its state is untouched): e.g. ``map_measurements(det, isotropic)``.
+    """
+
+    def measure(state, key, T_co):
+        state, meas = det.measure(state, key, T_co)
+        return state, fn(meas)
+
+    active = None
+    if det.measure_active is not None:
+
+        def active(state, key, T_co, on):
+            state, meas = det.measure_active(state, key, T_co, on)
+            return state, fn(meas)
+
+    return Detector(init=det.init, measure=measure, measure_active=active)
 
 
 @jax.tree_util.register_dataclass

@@ -187,6 +187,9 @@ class NetworkDetector:
       render_cfg: the weights' :class:`keypoint_net.render.RenderConfig` (image size, fovy).
       workers: render processes (1: render in the calling process).
       width, height: the controller image, px.
+      covariance: the keypoints' covariances: ``"network"`` (the voting's, scaled; the
+        paper's) or ``"isotropic"`` (:func:`jaxvs.detector.isotropic`: the frame's mean, no
+        per-keypoint weights).
     """
 
     name: str
@@ -196,6 +199,10 @@ class NetworkDetector:
     workers: int = 1
     width: int = 640
     height: int = 480
+    covariance: str = "network"
+
+    def __post_init__(self):
+        _check_covariance(self.covariance)
 
     def __call__(self, batch, K, args) -> detector.Detector:
         """Raises ``ValueError`` when a concrete ``K`` is not the controller camera the keypoints
@@ -214,7 +221,17 @@ class NetworkDetector:
         return network_detector(
             self.name, params, cov_scale, self.model_cfg, self.vote_cfg, self.render_cfg,
             workers=self.workers, width=self.width, height=self.height,
+            covariance=self.covariance,
         )  # fmt: skip
+
+
+COVARIANCES = ("network", "isotropic")
+"""The values of ``covariance`` (:func:`network_detector`, :func:`detectors`)."""
+
+
+def _check_covariance(covariance) -> None:
+    if covariance not in COVARIANCES:
+        raise ValueError(f"covariance must be one of {COVARIANCES}, got {covariance!r}")
 
 
 def network_detector(
@@ -228,6 +245,7 @@ def network_detector(
     workers: int = 1,
     width: int = 640,
     height: int = 480,
+    covariance: str = "network",
 ) -> detector.Detector:
     """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`).
 
@@ -236,7 +254,9 @@ def network_detector(
     detects, and returns keypoints ``z`` (N, 2) and ``Q`` (N, 2, 2) in the controller image
     (``width`` x ``height``, intrinsics :func:`controller_K`), ``mask`` the keypoints the voting
     accepted that land in the image. A frame where none does has ``frame_ok`` False.
+    ``covariance="isotropic"`` replaces each frame's ``Q`` by :func:`jaxvs.detector.isotropic`.
     """
+    _check_covariance(covariance)
     H, W = render_cfg.height, render_cfg.width
     s = float(width) / W
     if abs(s * H - height) > 1e-6:
@@ -274,22 +294,25 @@ def network_detector(
     def measure(st: NetworkDetectorState, key, T_co):
         return measure_active(st, key, T_co, True)
 
-    return detector.Detector(init=init, measure=measure, measure_active=measure_active)
+    det = detector.Detector(init=init, measure=measure, measure_active=measure_active)
+    return detector.map_measurements(det, detector.isotropic) if covariance == "isotropic" else det
 
 
 def detectors(
-    object_names, workers: int = 1, weights: dict | None = None
+    object_names, workers: int = 1, weights: dict | None = None, covariance: str = "network"
 ) -> tuple[dict, np.ndarray]:
     """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, and
     the controller intrinsics ``K`` (3, 3) they report in.
 
     ``weights`` maps a part to a weights file (default: the shipped weights). All parts' weights
     must share one camera (``K`` and image size), since one controller image serves them all.
+    ``covariance``: ``"network"`` or ``"isotropic"`` (:class:`NetworkDetector`).
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: a part has no weights.
-      ValueError: the weights disagree on the camera.
+      ValueError: the weights disagree on the camera, or an unknown ``covariance``.
     """
+    _check_covariance(covariance)
     weights = weights or {}
     out, K_r, size = {}, None, None
     for name in object_names:
@@ -306,6 +329,6 @@ def detectors(
                 f"{object_names[0]!r}'s {K_r.tolist()} at {size}"
             )
         factory = NetworkDetector(name, w.model_cfg, w.vote_cfg, cfg, int(workers),
-                                  SCALE * size[1], SCALE * size[0])  # fmt: skip
+                                  SCALE * size[1], SCALE * size[0], covariance)  # fmt: skip
         out[name] = (factory, (w.params, jnp.float32(w.cov_scale)))
     return out, controller_K(K_r)

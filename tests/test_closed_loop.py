@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -237,3 +238,23 @@ def test_network_detector_refuses_a_camera_its_keypoints_are_not_in(gear_detecto
     (factory, args), K = gear_detector
     with pytest.raises(ValueError, match="K must be the controller camera"):
         factory(None, jnp.asarray(evaluation.D435_K, jnp.float32) * 1.1, args)
+
+
+def test_isotropic_network_detector_reports_the_same_keypoints_with_one_covariance(gear_detector):
+    (factory, args), K = gear_detector
+    K = jnp.asarray(K, jnp.float32)
+    sc = _scenario(False)
+    iso = dataclasses.replace(factory, covariance="isotropic")(None, K, args)
+    det = factory(None, K, args)
+    key = jax.random.PRNGKey(2)
+    _, m = jax.jit(lambda k: det.measure(det.init(k, sc), k, sc.T_cdo))(key)
+    _, mi = jax.jit(lambda k: iso.measure(iso.init(k, sc), k, sc.T_cdo))(key)
+    np.testing.assert_array_equal(np.asarray(mi.z), np.asarray(m.z))
+    np.testing.assert_array_equal(np.asarray(mi.mask), np.asarray(m.mask))
+    np.testing.assert_allclose(np.asarray(mi.Q), np.asarray(detector.isotropic(m).Q), rtol=1e-6)
+    assert iso.measure_active is not None
+
+
+def test_an_unknown_covariance_is_refused_naming_it():
+    with pytest.raises(ValueError, match="covariance must be one of"):
+        closed_loop.detectors(["gear"], covariance="diagonal")

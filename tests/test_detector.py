@@ -247,3 +247,52 @@ def test_synthetic_noise_refuses_a_sigma_that_is_not_positive_and_finite(sigma):
 def test_synthetic_noise_refuses_bad_rates_and_sizes_naming_the_field(kw, name):
     with pytest.raises(ValueError, match=rf"^{name}\b"):
         SyntheticNoise(**kw)
+
+
+def _frame(variances, mask):
+    Q = jnp.stack([jnp.diag(jnp.asarray(v, jnp.float32)) for v in variances])
+    z = jnp.arange(2.0 * len(variances), dtype=jnp.float32).reshape(-1, 2)
+    return Measurement.create(z, Q, jnp.asarray(mask))
+
+
+def test_isotropic_gives_every_keypoint_the_frames_mean_eigenvalue():
+    m = _frame([[1.0, 3.0], [5.0, 7.0], [1e6, 1e6]], [True, True, False])
+    iso = jax.jit(detector.isotropic)(m)
+    np.testing.assert_allclose(np.asarray(iso.Q), np.broadcast_to(4.0 * np.eye(2), (3, 2, 2)))
+    for f in ("z", "mask", "frame_ok"):
+        np.testing.assert_array_equal(np.asarray(getattr(iso, f)), np.asarray(getattr(m, f)))
+
+
+def test_isotropic_of_a_frame_without_keypoints_is_finite():
+    iso = detector.isotropic(_frame([[2.0, 2.0], [3.0, 3.0]], [False, False]))
+    np.testing.assert_array_equal(np.asarray(iso.Q), np.broadcast_to(np.eye(2), (2, 2, 2)))
+
+
+def test_isotropic_vmaps_over_frames():
+    a = _frame([[1.0, 1.0], [3.0, 3.0]], [True, True])
+    b = _frame([[8.0, 8.0], [0.5, 0.5]], [True, False])
+    both = jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)
+    Q = np.asarray(jax.vmap(detector.isotropic)(both).Q)
+    np.testing.assert_allclose(Q[:, 0, 0, 0], [2.0, 8.0])
+
+
+def test_map_measurements_applies_to_measure_and_measure_active():
+    base = detector.Detector(
+        init=lambda key, scenario: jnp.zeros((), jnp.int32),
+        measure=lambda s, key, T: (s + 1, _frame([[1.0, 1.0], [3.0, 3.0]], [True, True])),
+        measure_active=lambda s, key, T, on: (
+            s + 2,
+            _frame([[5.0, 5.0], [7.0, 7.0]], [True, True]),
+        ),
+    )
+    det = detector.map_measurements(base, detector.isotropic)
+    s0 = det.init(None, None)
+    s1, m1 = det.measure(s0, None, None)
+    s2, m2 = det.measure_active(s0, None, None, True)
+    assert int(s1) == 1 and int(s2) == 2
+    np.testing.assert_allclose(np.asarray(m1.Q)[:, 0, 0], [2.0, 2.0])
+    np.testing.assert_allclose(np.asarray(m2.Q)[:, 0, 0], [6.0, 6.0])
+    plain = detector.map_measurements(
+        detector.stateless(lambda k, T: base.measure(0, k, T)[1]), detector.isotropic
+    )
+    assert plain.measure_active is None

@@ -41,6 +41,12 @@ def test_evaluate_refuses_render_workers_without_the_network_detector(workers, t
     assert "error: --render-workers applies to --detector network only" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("covariance", ["network", "isotropic"])
+def test_evaluate_refuses_a_covariance_without_the_network_detector(covariance, tmp_path, capsys):
+    assert _evaluate(tmp_path, "--covariance", covariance) == 2
+    assert "error: --covariance applies to --detector network only" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "flag, value",
     [

@@ -134,6 +134,15 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     with pytest.raises(ValueError, match="another table: desired"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
     del other["desired"]
+    other["covariance"] = "isotropic"  # the network's keypoints with one covariance per frame
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: covariance"):
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    other["covariance"] = "network"  # what a shard without the key was made with
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="every object"):  # the covariances agree
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    del other["covariance"]
     other["trials"] = 3
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: trials"):
@@ -179,6 +188,7 @@ def test_merge_refuses_a_shard_whose_trials_are_not_its_objects(tmp_path):
         (["--merge", "a.json", "--run-objects", "gear"], "--merge takes shard files only"),
         (["--merge", "a.json", "--methods", "ekf"], "--merge takes shard files only"),
         (["--quick", "--methods", "ekf", "ekf"], "--methods must be distinct"),
+        (["--quick", "--covariance", "isotropic"], "--covariance is for --detector network"),
     ],
 )
 def test_shard_options_are_checked(tmp_path, capsys, argv, message):

@@ -87,7 +87,7 @@ def part_result(name: str, count: int, ransac_px: float, oracle_px: float, worke
     w = weights.load(name)
     obj = weights.object_model(w, name)
     rc = w.info["render"]
-    cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])})
+    cfg = render.RenderConfig.from_dict(rc)
     seed = int(w.info.get("data_seed", 0)) + pipeline.EVAL_OFFSET
     ds = pipeline.dataset(name, seed, count, cfg, occlude=False, workers=workers, progress=False)
     kps = evaluate.predict(w, ds.rgb)

@@ -318,7 +318,7 @@ def detectors(
     for name in object_names:
         w = _weights.load(weights.get(name, name))
         rc = w.info.get("render")
-        cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])}) if rc else None
+        cfg = render.RenderConfig.from_dict(rc) if rc else None
         cfg = cfg or render.RenderConfig(height=w.image_size[0], width=w.image_size[1])
         Kw = np.asarray(w.K, np.float64)
         if K_r is None:

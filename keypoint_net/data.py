@@ -81,7 +81,7 @@ def _renderer(name: str, cfg_dict: dict, mesh=None):
         for r in _WORKER.values():  # one OpenGL context per process at a time
             r.close()
         _WORKER.clear()
-        cfg = render.RenderConfig(**{**cfg_dict, "distance": tuple(cfg_dict["distance"])})
+        cfg = render.RenderConfig.from_dict(cfg_dict)
         _WORKER[key] = render.Renderer(part(name, mesh), cfg)
     return _WORKER[key]
 

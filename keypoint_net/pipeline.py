@@ -138,7 +138,7 @@ def train_object(
         part = recorded
         seed = int(ds.meta["seed"])
         rc = ds.meta["render"]
-        render_cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])})
+        render_cfg = render.RenderConfig.from_dict(rc)
     else:
         ds = dataset(name, seed, count, render_cfg, workers=workers, progress=progress,
                      mesh=part)  # fmt: skip
@@ -258,7 +258,7 @@ def eval_object(
     mesh = data.mesh_of(w.info)
     obj = weights.object_model(w, name)
     rc = w.info.get("render")
-    cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])}) if rc else None
+    cfg = render.RenderConfig.from_dict(rc) if rc else None
     cfg = cfg or render.RenderConfig()
     seed = int(w.info.get("data_seed", 0)) + EVAL_OFFSET if seed is None else int(seed)
     out = {"eval_seed": seed, "count": count}

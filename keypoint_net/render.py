@@ -70,6 +70,12 @@ class RenderConfig:
     max_distractors: int = 6
     augment: bool = True
 
+    @classmethod
+    def from_dict(cls, d: dict) -> RenderConfig:
+        """The configuration a dataset's ``meta["render"]`` or a weights file's
+        ``info["render"]`` records (JSON: ``distance`` a list)."""
+        return cls(**{**d, "distance": tuple(d["distance"])})
+
 
 DEFAULT = RenderConfig()
 

@@ -35,7 +35,7 @@ def test_the_network_variant_is_eval_keypoints_own_pose(quick):
     gear = res["parts"]["gear"]
     w = weights.load("gear")
     rc = w.info["render"]
-    cfg = render.RenderConfig(**{**rc, "distance": tuple(rc["distance"])})
+    cfg = render.RenderConfig.from_dict(rc)
     ds = pipeline.dataset("gear", gear["eval_seed"], res["count"], cfg, occlude=False)
     ref = evaluate.evaluate(w, ds, weights.object_model(w, "gear"))
     for k in ("add_01d", "proj2d_5px", "pnp_ok_rate"):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 
 import numpy as np
@@ -105,3 +107,9 @@ def test_a_users_cad_part_renders_from_its_mesh_file(tmp_path):
     ds = data.load(out)
     assert ds.meta["object"] == "my_gear" and ds.meta["mesh"] == str(stl)
     assert ds.mask.any(axis=(1, 2)).all() and ds.keypoints.shape == (2, 9, 2)
+
+
+def test_render_config_from_its_json_record_is_the_same_config():
+    cfg = render.RenderConfig(height=120, width=160, distance=(0.2, 0.3), augment=False)
+    record = json.loads(json.dumps(dataclasses.asdict(cfg)))  # distance becomes a list
+    assert render.RenderConfig.from_dict(record) == cfg

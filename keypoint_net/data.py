@@ -10,7 +10,8 @@ of :meth:`keypoint_net.render.Renderer.sample` for ``seed``:
   float32, occlusion (S,) float32.
 
 Each shard is written to a temporary file and renamed, so an interrupted run resumes by skipping
-the shards already there, and two runs rendering the same dataset at once do not collide. Shards are rendered by a pool of processes (one OpenGL context each).
+the shards already there, and two runs rendering the same dataset at once do not collide. Shards
+are rendered by a pool of processes (one OpenGL context each).
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ the full protocol and an example session):
 
 - ``ping``: liveness, the configuration, the object's model keypoints;
 - ``configure``: intrinsics, image size, desired pose ``T_cdo``, gain, noise, entropy limits,
-  velocity and acceleration limits, staleness and loss rules (a new object, method, gate or
-  ``init_robust`` recompiles, and so does a ``teach_frames`` count not used before);
+  velocity and acceleration limits, staleness and loss rules (a new object, method, gate,
+  ``init_robust`` or ``covariance`` recompiles, and so does a ``teach_frames`` count not used
+  before);
 - ``reset``: forget the pose (optionally start from a guess ``T_co``);
 - ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net``;
 - ``teach``: teach-by-showing, one frame per request taken with the robot held at the desired
@@ -23,10 +24,10 @@ filter and never changes the servo state, except that the server then assumes th
 
 The per-frame work is one jitted call of the :mod:`jaxvs.servo` controller's ``step`` followed by
 the limits; it is compiled when the server is configured: one set of programs per object (with
-its ``mesh``), method, ``gate`` and ``init_robust``, and in each a teach program per
-``teach_frames`` count. The intrinsics, gains, noise, limits and ``dt`` are traced arguments, so
-a ``configure`` that keeps the object, method, ``gate`` and ``init_robust`` and sets no new
-``teach_frames`` count does not recompile.
+its ``mesh``), method, ``gate``, ``init_robust`` and ``covariance``, and in each a teach program
+per ``teach_frames`` count. The intrinsics, gains, noise, limits and ``dt`` are traced
+arguments, so a ``configure`` that keeps those five and sets no new ``teach_frames`` count does
+not recompile.
 
 Conventions are CONVENTIONS.md's: twists ``[v_p, w]`` in the camera frame (m/s, rad/s), ViSP's
 ``vpColVector`` order; ``T_co`` maps object points into the camera frame; pixels ``(u, v)``.
@@ -79,6 +80,8 @@ STATUSES = ("ok", "stale", "lost", "error")
 REQUEST_TYPES = ("ping", "configure", "reset", "frame", "teach")
 TEACH_STATUSES = ("collecting", "ok", "lost", "error")
 METHODS = ("ekf", "pbvs", "ibvs")
+COVARIANCES = ("reported", "isotropic")
+"""The values of :attr:`ServoConfig.covariance`."""
 MAX_PARTS = 4  # header + at most one image payload, with room for a routing envelope
 _DTYPE = np.float32  # the servo runs in float32 (the filter is SPD-stable there; see test_ekf)
 _ZERO6 = (0.0,) * 6
@@ -131,6 +134,12 @@ class ServoConfig:
         ``ekf``: without them, adverse simulated trials succeed in 45.3 % (no gate) and 65.3 %
         (plain initialisation) against 91.3 % (``experiments/ablations.py``,
         ``experiments/results/ablations/ablations.json``).
+      covariance: the keypoints' covariances the filter, the PnP and the teach use:
+        ``"reported"`` (the frame's ``covariances``, or the network's for an image frame) or
+        ``"isotropic"`` (one per frame, their mean eigenvalue, :func:`jaxvs.detector.isotropic`:
+        the frame's uncertainty without the per-keypoint weights; with the shipped networks it
+        halves the median ADD of the PnP pose, ``experiments/pnp_weighting.py``); changing it
+        recompiles.
       K: intrinsics (3, 3), px. width, height: image size, px (keypoints must lie inside).
       T_cdo: desired object pose in the desired camera frame (4, 4), m.
       gain: control gain lambda, 1/s.
@@ -158,6 +167,7 @@ class ServoConfig:
     method: str = "ekf"
     gate: float | None = 0.99
     init_robust: str = "cauchy"
+    covariance: str = "reported"
     K: tuple = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
     width: int = 640
     height: int = 480
@@ -355,6 +365,7 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "method": lambda x, f: _choice(x, f, METHODS),
     "gate": lambda x, f: _optional(x, _probability, f),
     "init_robust": lambda x, f: _choice(x, f, _robust_kernels()),
+    "covariance": lambda x, f: _choice(x, f, COVARIANCES),
     "K": _intrinsics,
     "width": lambda x, f: _integer(x, f, lo=1, hi=16384),
     "height": lambda x, f: _integer(x, f, lo=1, hi=16384),
@@ -670,7 +681,9 @@ _GUESS_SIGMA = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
 class _Compiled:
     """Jitted ``init`` and ``step`` for one object and method (fixed N), float32."""
 
-    def __init__(self, object_name: str, method: str, mesh, gate, init_robust: str):
+    def __init__(
+        self, object_name: str, method: str, mesh, gate, init_robust: str, covariance: str
+    ):
         import jax
         import jax.numpy as jnp
 
@@ -694,16 +707,17 @@ class _Compiled:
             return servo.make_controller(method, X_o, p["K"], dt, **kw)
 
         def measurement(z, Q, mask):
-            from jaxvs.detector import Measurement
+            from jaxvs import detector
 
-            return Measurement.create(z, Q, mask=mask)
+            meas = detector.Measurement.create(z, Q, mask=mask)
+            return detector.isotropic(meas) if covariance == "isotropic" else meas
 
         def init(T_cdo, z, Q, mask, p, dt, guess, use_guess):
             self.traces["init"] += 1  # runs only while tracing
             meas = measurement(z, Q, mask)
             cs = controller(p, dt).init(T_cdo, meas)
             robust = init_robust if method == "ekf" else "none"
-            T_fit, info = pnp.solve(z, Q, X_o, p["K"], mask=mask, robust=robust)
+            T_fit, info = pnp.solve(z, meas.Q, X_o, p["K"], mask=mask, robust=robust)
             # Over the fit's inliers (all valid keypoints for "none"): one gross outlier does
             # not hold a robust start back.
             n_fit, rmse, depth = info.n_inliers, info.rmse_inliers_px, T_fit[2, 3]
@@ -748,9 +762,11 @@ class _Compiled:
             """The taught ``T_cdo`` from F frames (F, N, 2) and its reprojection error: the
             median over the frames' keypoints (a few outliers do not refuse a good pose)."""
             self.traces["teach"] += 1
-            from jaxvs.detector import Measurement
+            from jaxvs import detector
 
-            meas = Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask, -1))
+            meas = detector.Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask, -1))
+            if covariance == "isotropic":  # one covariance per frame (F, N, 2, 2)
+                meas = detector.isotropic(meas)
             T, ok = controller(p, dt).teach(meas)
             p_c = X_o @ T[:3, :3].T + T[:3, 3]
             r = jnp.linalg.norm(camera.project(p["K"], p_c)[None] - z, axis=-1)  # (F, N)
@@ -926,7 +942,7 @@ def is_local_endpoint(endpoint: str) -> bool:
         return False
 
 
-# Compiled programs are pure functions of (object, mesh, method, gate, init_robust): servers in
+# Compiled programs are pure functions of (object, mesh, method, gate, init_robust, covariance): servers in
 # one process share them.
 _COMPILED: dict[tuple, _Compiled] = {}
 
@@ -942,9 +958,11 @@ class _Servo:
 
     # -- configuration -------------------------------------------------------------------
     def apply_config(self, cfg: ServoConfig) -> None:
-        key = (cfg.object, _part(cfg.mesh), cfg.method, cfg.gate, cfg.init_robust)
+        key = (cfg.object, _part(cfg.mesh), cfg.method, cfg.gate, cfg.init_robust, cfg.covariance)
         if key not in _COMPILED:
-            c = _Compiled(cfg.object, cfg.method, cfg.mesh, cfg.gate, cfg.init_robust)
+            c = _Compiled(
+                cfg.object, cfg.method, cfg.mesh, cfg.gate, cfg.init_robust, cfg.covariance
+            )
             c.warm_up(cfg, c.put(_params(cfg)))
             _COMPILED[key] = c
         self.compiled[key] = _COMPILED[key]
@@ -1280,8 +1298,8 @@ class Server:
             teaching=len(s.teach_buffer),
             image_frames=callable(s.image_detector),
             compiled=[
-                {"object": o, "method": m, "gate": g, "init_robust": r, **c.traces}
-                for (o, _, m, g, r), c in s.compiled.items()
+                {"object": o, "method": m, "gate": g, "init_robust": r, "covariance": q, **c.traces}
+                for (o, _, m, g, r, q), c in s.compiled.items()
             ],
         )
 

@@ -212,8 +212,8 @@ def test_every_command_respects_the_acceleration_limits(episode):
 def test_frames_do_not_recompile_the_controller(episode, client):
     compiled = client.ping().raw["compiled"]
     assert compiled == [
-        {"object": "gear", "method": "ekf", "gate": 0.99, "init_robust": "cauchy", "init": 1,
-         "step": 1, "teach": 1}
+        {"object": "gear", "method": "ekf", "gate": 0.99, "init_robust": "cauchy",
+         "covariance": "reported", "init": 1, "step": 1, "teach": 1}
     ]  # fmt: skip
 
 
@@ -224,6 +224,7 @@ def test_configure_with_the_same_object_does_not_recompile(fresh):
         "method": "ekf",
         "gate": 0.99,
         "init_robust": "cauchy",
+        "covariance": "reported",
         "init": 1,
         "step": 1,
         "teach": 1,
@@ -244,6 +245,32 @@ def test_configure_gate_and_init_robust_compile_a_second_filter(fresh):
     compiled = fresh.ping().raw["compiled"]
     assert {(c["gate"], c["init_robust"]) for c in compiled} >= {(None, "none")}
     assert fresh.configure(gate=0.99, init_robust="cauchy").ok
+
+
+def _first_frame(client, z, Q):
+    assert client.reset().ok
+    return client.frame(z, Q, dt=DT)
+
+
+def test_isotropic_covariances_compile_their_own_program_and_weight_keypoints_equally(fresh):
+    cam = Camera(fresh, noise_px=0.0)
+    z = cam.keypoints()
+    z[0] += 15.0  # one keypoint 15 px off ...
+    Q = np.array(cam.covariances())
+    Q[0] *= 400.0  # ... and reported 20x less certain, so the reported weights discount it
+    s2 = np.trace(Q, axis1=1, axis2=2).mean() / 2  # the frame's mean eigenvalue
+    Q_equal = np.broadcast_to(s2 * np.eye(2), Q.shape).copy()
+    reported = _first_frame(fresh, z, Q)
+    assert fresh.configure(covariance="isotropic").ok
+    iso, equal = _first_frame(fresh, z, Q), _first_frame(fresh, z, Q_equal)
+    assert reported.ok and iso.ok and equal.ok
+    # The isotropic filter sees the frame's mean covariance, whatever the frame reports.
+    np.testing.assert_allclose(iso.pose, equal.pose, atol=1e-6)
+    np.testing.assert_allclose(iso.covariance, equal.covariance, rtol=1e-4, atol=1e-9)
+    assert np.abs(iso.pose[:3, 3] - reported.pose[:3, 3]).max() > 1e-4  # weights differ
+    compiled = fresh.ping().raw["compiled"]
+    assert {c["covariance"] for c in compiled} >= {"reported", "isotropic"}
+    assert fresh.configure(covariance="reported").ok
 
 
 def test_entropy_above_the_threshold_slows_the_robot(fresh):
@@ -611,6 +638,10 @@ MALFORMED = {
     "configure_unknown_kernel": (
         lambda c: [b'{"type": "configure", "init_robust": "tukey"}'],
         "init_robust",
+    ),
+    "configure_unknown_covariance": (
+        lambda c: [b'{"type": "configure", "covariance": "diagonal"}'],
+        "covariance",
     ),
     "reset_not_rigid": (
         lambda c: [json.dumps({"type": "reset", "T_co": (2 * np.eye(4)).tolist()}).encode()],

@@ -36,16 +36,6 @@ NAME = "pnp_weighting"
 VARIANTS = ("network", "isotropic", "ransac", "oracle")
 
 
-def _isotropic(kps) -> np.ndarray:
-    """(N, K, 2, 2): per image, the mean eigenvalue of its usable keypoints' covariances, times I."""
-    ok = np.asarray(kps.ok)
-    half_trace = 0.5 * np.trace(np.asarray(kps.cov), axis1=-2, axis2=-1)  # (N, K)
-    n = np.maximum(ok.sum(1), 1)
-    s2 = np.where(ok, half_trace, 0.0).sum(1) / n  # (N,)
-    s2 = np.where(ok.any(1), s2, 1.0)
-    return np.broadcast_to(s2[:, None, None, None] * np.eye(2), kps.cov.shape).copy()
-
-
 def _spearman(a, b) -> float:
     """Spearman rank correlation of two 1-D samples (ties broken by order)."""
     ra = np.argsort(np.argsort(a)).astype(float)
@@ -95,7 +85,7 @@ def part_result(name: str, count: int, ransac_px: float, oracle_px: float, worke
     ok = np.asarray(kps.ok)
     variants = {
         "network": kps,
-        "isotropic": kps._replace(cov=_isotropic(kps)),
+        "isotropic": kps._replace(cov=evaluate.isotropic_covariances(kps)),
         "ransac": kps._replace(ok=ok & _ransac_inliers(kps, obj.keypoints, ds.K, ransac_px)),
         "oracle": kps._replace(ok=ok & (err < oracle_px)),
     }

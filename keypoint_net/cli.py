@@ -86,6 +86,10 @@ def cmd_eval(args) -> int:
             f"2D-proj<5px {100 * r['proj2d_5px']:5.1f} %  kp err {r['kp_err_px']:6.2f} px  "
             f"coverage95 {100 * r['coverage95']:5.1f} %  detected {100 * r['detect_rate']:5.1f} %"
         )
+        iso = r["isotropic"]
+        print(" " * 21 + f"one covariance per image: ADD-0.1d {100 * iso['add_01d']:5.1f} %  "
+              f"2D-proj<5px {100 * iso['proj2d_5px']:5.1f} %  median ADD "
+              f"{iso['add_median_mm']:.1f} mm (voting's: {r['add_median_mm']:.1f} mm)")  # fmt: skip
         bins = r["add_01d_by_distance"]
         e, a = bins["edges_m"], bins["add_01d"]
         print(" " * 21 + "ADD-0.1d by depth: " + ", ".join(

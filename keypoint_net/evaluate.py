@@ -14,6 +14,10 @@ Metrics (BOP / LINEMOD definitions, failures counted as misses):
 - ``coverage95``: fraction of usable keypoints whose true position lies in the 95 % ellipse.
 - ``add_01d_by_distance``: ``{"edges_m", "count", "add_01d"}``, ``add_01d`` per depth bin of the
   part's centre (:data:`DISTANCE_BINS`; ``None`` for an empty bin).
+- ``isotropic``: the pose scores (``add_01d``, ``proj2d_5px``, ``pnp_ok_rate``,
+  ``add_median_mm``) of the same keypoints with one covariance per image, the mean eigenvalue of
+  its keypoints' (:func:`isotropic_covariances`): whether the network's per-keypoint weights
+  help its PnP poses or hurt them.
 
 :func:`add_ceiling` scores exact keypoints plus Gaussian pixel noise the same way: the ADD-0.1d
 that keypoints of a given pixel accuracy allow on a camera and workspace.
@@ -27,10 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import metrics, pnp
+from jaxvs import detector, metrics, pnp
 from keypoint_net import calibrate, voting
 
-__all__ = ["predict", "pose_metrics", "add_ceiling", "evaluate"]
+__all__ = ["predict", "pose_metrics", "isotropic_covariances", "add_ceiling", "evaluate"]
 
 
 @functools.partial(jax.jit, static_argnames=("model_cfg", "vote_cfg"))
@@ -137,6 +141,16 @@ def _by_distance(hits, depth, edges) -> dict:
     }
 
 
+def isotropic_covariances(kps) -> np.ndarray:
+    """(N, K, 2, 2): each image's keypoints given one covariance, ``s^2 I`` with ``s^2`` the mean
+    eigenvalue of its usable keypoints' covariances (:func:`jaxvs.detector.isotropic` per image)."""
+    meas = detector.Measurement(
+        z=jnp.asarray(kps.uv), Q=jnp.asarray(kps.cov), mask=jnp.asarray(kps.ok),
+        frame_ok=jnp.any(jnp.asarray(kps.ok), -1),
+    )  # fmt: skip
+    return np.asarray(detector.isotropic(meas).Q)
+
+
 def pose_metrics(kps, T_true, obj, K, n_points: int = 500) -> dict:
     """PnP poses from keypoints ``kps`` and their ADD(-S)-0.1d and 2D-projection accuracies."""
     errs = _pose_errors(kps.uv, kps.cov, kps.ok, T_true, obj, K, n_points)
@@ -237,4 +251,6 @@ def evaluate(w, dataset, obj, batch: int = 8, seed: int = 0) -> dict:
     hit = solved & (add < 0.1 * obj.diameter)
     bins = _by_distance([hit], _centre_depth(dataset.T_co, obj), DISTANCE_BINS)
     res["add_01d_by_distance"] = {**bins, "add_01d": bins["add_01d"][0]}  # one list over bins
+    iso = _pose_errors(kps.uv, isotropic_covariances(kps), kps.ok, dataset.T_co, obj, dataset.K)
+    res["isotropic"] = {k: v for k, v in _pose_scores(*iso, obj).items() if k != "add_metric"}
     return res

@@ -40,6 +40,7 @@ def test_the_network_variant_is_eval_keypoints_own_pose(quick):
     ref = evaluate.evaluate(w, ds, weights.object_model(w, "gear"))
     for k in ("add_01d", "proj2d_5px", "pnp_ok_rate"):
         assert gear["variants"]["network"][k] == ref[k]
+        assert gear["variants"]["isotropic"][k] == ref["isotropic"][k]
     assert gear["kp_err_median_px"] == pytest.approx(ref["kp_err_median_px"], rel=1e-6)
 
 
@@ -56,6 +57,6 @@ def test_isotropic_covariances_keep_each_images_scale_and_drop_the_relative_weig
         uv=np.zeros((1, 3, 2)), cov=cov, ok=np.array([[True, True, False]]),
         detected=np.array([True]), n_foreground=np.array([100]), inlier_ratio=np.ones((1, 3)),
     )  # fmt: skip
-    iso = experiment._isotropic(kps)
+    iso = evaluate.isotropic_covariances(kps)
     np.testing.assert_allclose(iso[0, 0], 4.0 * np.eye(2))  # mean of 1, 3, 5, 7; not the 1e6
     np.testing.assert_array_equal(iso[0, 0], iso[0, 1])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxvs import _precision
 from jaxvs._checks import as_float
 
 __all__ = [
@@ -80,3 +81,6 @@ def in_image(uv, width, height):
     """Boolean (...,): pixel inside ``[0, width) x [0, height)``."""
     uv = as_float(uv, "uv", (2,), batch=True)
     return (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0) & (uv[..., 1] < height)
+
+
+_precision.wrap_public(globals())

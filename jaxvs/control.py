@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
-from jaxvs import ekf, se3, so3
+from jaxvs import _precision, ekf, se3, so3
 from jaxvs._checks import as_float, choice, finite_positive
 
 __all__ = [
@@ -193,3 +193,6 @@ def scale_velocity(v_c, h, threshold, slow_factor=0.1, smooth_width=None):
         s = smooth_entropy_scale(h, threshold, smooth_width, slow_factor)
     s = jnp.asarray(s, v_c.dtype)
     return v_c * s[..., None], s
+
+
+_precision.wrap_public(globals())

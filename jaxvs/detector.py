@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
-from jaxvs import camera, se3
+from jaxvs import _precision, camera, se3
 from jaxvs._checks import as_float, bool_mask, finite_positive, int_at_least, real_number
 
 __all__ = [
@@ -404,3 +404,6 @@ def scene_detector(
         return state, meas
 
     return Detector(init=init, measure=measure)
+
+
+_precision.wrap_public(globals())

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import _linalg as la
-from jaxvs import camera, se3, so3
+from jaxvs import _precision, camera, se3, so3
 from jaxvs._checks import as_float, bool_mask, choice, same_dim
 
 __all__ = [
@@ -422,3 +422,6 @@ def update(
         applied=applied,
     )
     return new, info
+
+
+_precision.wrap_public(globals())

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
-from jaxvs import camera, se3
+from jaxvs import _precision, camera, se3
 from jaxvs._checks import as_float, bool_mask, choice, same_dim
 
 __all__ = [
@@ -291,3 +291,6 @@ def desired_pixels(T_cdo, X_o, K):
     s_star, Z_star = desired_features(T_cdo, X_o)
     K = as_float(K, "K", (3, 3))
     return camera.denormalize(K.astype(s_star.dtype), s_star), Z_star
+
+
+_precision.wrap_public(globals())

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import se3, so3
+from jaxvs import _precision, se3, so3
 from jaxvs._checks import as_float, bool_mask, same_dim
 
 __all__ = [
@@ -298,3 +298,6 @@ def summarize(success, te, re, lr, confidence=0.95, ddof=0):
         out[f"{name}_mean"] = mean
         out[f"{name}_std"] = std
     return out
+
+
+_precision.wrap_public(globals())

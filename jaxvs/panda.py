@@ -67,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import _linalg, se3, so3
+from jaxvs import _linalg, _precision, se3, so3
 from jaxvs.worlds import World
 
 __all__ = [
@@ -759,3 +759,6 @@ def panda_world(
         )
 
     return World(reset=reset, step=step, T_co=T_co)
+
+
+_precision.wrap_public(globals())

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
-from jaxvs import camera, ekf, se3, so3
+from jaxvs import _precision, camera, ekf, se3, so3
 from jaxvs._checks import as_float, bool_mask, choice, finite_positive, same_dim
 
 __all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost", "ROBUST_KERNELS"]
@@ -395,3 +395,6 @@ def solve(
         rmse_inliers_px=jnp.where(ok & (n_inliers > 0), rmse_in, jnp.inf),
     )
     return T, info
+
+
+_precision.wrap_public(globals())

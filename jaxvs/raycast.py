@@ -13,6 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxvs import _precision
 from jaxvs._checks import as_float
 
 __all__ = ["Boxes", "segment_hits_box", "occluded"]
@@ -74,3 +75,6 @@ def occluded(camera_centre, points, boxes: Boxes):
         return jnp.any(hits & boxes.valid)
 
     return jax.vmap(per_point)(points)
+
+
+_precision.wrap_public(globals())

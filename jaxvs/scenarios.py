@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxvs import detector, raycast, so3, trials
+from jaxvs import _precision, detector, raycast, so3, trials
 from jaxvs._checks import as_float, int_at_least
 
 __all__ = ["Scenario", "CONDITIONS", "sample", "sample_batch"]
@@ -107,3 +107,6 @@ def sample_batch(key, n: int, X_o, K, adverse, cfg: trials.TrialConfig = _DEFAUL
     """``n`` scenarios of one object and condition (one key each from ``key``)."""
     int_at_least(n, "n", 0)
     return jax.vmap(lambda k: sample(k, X_o, K, adverse, cfg))(jax.random.split(key, n))
+
+
+_precision.wrap_public(globals())

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxvs import so3
+from jaxvs import _precision, so3
 from jaxvs._checks import as_float
 
 __all__ = ["exp", "log", "inverse", "adjoint", "from_rt", "to_rt", "compose", "transform"]
@@ -81,3 +81,6 @@ def adjoint(T):
     top = jnp.concatenate([C, tC], axis=-1)
     bottom = jnp.concatenate([zero, C], axis=-1)
     return jnp.concatenate([top, bottom], axis=-2)
+
+
+_precision.wrap_public(globals())

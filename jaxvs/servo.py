@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
-from jaxvs import control, ekf, ibvs, metrics, pnp, se3, so3
+from jaxvs import _precision, control, ekf, ibvs, metrics, pnp, se3, so3
 from jaxvs._checks import choice, finite_positive, int_at_least, real_number
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
@@ -829,3 +829,6 @@ def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConf
         steps=ep.steps_run,
         teach_ok=ep.teach_ok,
     )
+
+
+_precision.wrap_public(globals())

@@ -23,6 +23,7 @@ import math
 import jax.numpy as jnp
 
 from jaxvs import _linalg as la
+from jaxvs import _precision
 from jaxvs._checks import as_float
 
 __all__ = [
@@ -235,3 +236,6 @@ def renormalize(C):
     C = la.materialize(as_float(C, "C", (3, 3), batch=True))  # read 9 times per entry below
     CtC = la.matmul(jnp.swapaxes(C, -1, -2), C)
     return la.matmul(C, 1.5 * _eye_like(C[..., 0]) - 0.5 * CtC)
+
+
+_precision.wrap_public(globals())

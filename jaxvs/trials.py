@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import camera, se3, so3
+from jaxvs import _precision, camera, se3, so3
 from jaxvs._checks import as_float, int_at_least
 
 __all__ = ["TrialConfig", "Trial", "sample", "sample_batch", "camera_above"]
@@ -102,3 +102,6 @@ def sample_batch(key, n: int, X_o, K, cfg: TrialConfig = TrialConfig()) -> Trial
     """``n`` independent trials (a batched :class:`Trial`), one key each from ``key``."""
     int_at_least(n, "n", 0)
     return jax.vmap(lambda k: sample(k, X_o, K, cfg))(jax.random.split(key, n))
+
+
+_precision.wrap_public(globals())

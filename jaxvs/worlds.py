@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxvs import se3
+from jaxvs import _precision, se3
 from jaxvs._checks import finite_positive
 
 __all__ = ["World", "FreeCameraState", "free_camera"]
@@ -80,3 +80,6 @@ def free_camera(max_linear: float | None = None, max_angular: float | None = Non
 
     has_limits = max_linear is not None or max_angular is not None
     return World(reset=reset, step=step, T_co=lambda s: s.T_co, limit=limit if has_limits else None)
+
+
+_precision.wrap_public(globals())

@@ -90,7 +90,13 @@ def _pose_errors(uv, cov, ok, T_true, obj, K, n_points: int = 500):
 
     ``uv`` (N, K, 2), ``cov`` (N, K, 2, 2), ``ok`` (N, K); ``T_true`` (N, 4, 4).
     Returns numpy ``(solved (N,) bool, add (N,), proj (N,))``; a failed solve is not solved.
+    Products at full float32 precision (a GPU's default, TF32, moves the scores).
     """
+    with jax.default_matmul_precision("highest"):
+        return _pose_errors_full(uv, cov, ok, T_true, obj, K, n_points)
+
+
+def _pose_errors_full(uv, cov, ok, T_true, obj, K, n_points):
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     Kj = jnp.asarray(K, jnp.float32)
     T, solved = _solve_all(

@@ -1,33 +1,11 @@
-"""Full float32 matrix products on every backend.
-
-XLA's default precision for float32 products on a GPU is TF32 (a 10-bit mantissa, about 3
-significant digits), which the filter, the PnP and the Lie-group maps cannot afford: on an H200,
-``jaxvs eval-keypoints --object zigzag`` scored 1.3 % of its PnP poses within 5 px at the default
-precision against 17.3 % with ``JAX_DEFAULT_MATMUL_PRECISION=highest`` (16.7 % on a CPU), with the
-same keypoints. The public functions of the numeric modules therefore trace their products at
-``"highest"`` (``jax.default_matmul_precision``, a trace-time setting: nothing global changes).
-On a CPU, float32 products are full precision either way.
-"""
+"""Full float32 matrix products on every backend for the numeric modules' public functions
+(:func:`jaxvs.xla_options.full_precision`, which says why)."""
 
 from __future__ import annotations
 
-import functools
 import inspect
 
-import jax
-
-PRECISION = "highest"
-
-
-def full_precision(fn):
-    """``fn`` with every matrix product it traces at full float32 precision."""
-
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        with jax.default_matmul_precision(PRECISION):
-            return fn(*args, **kwargs)
-
-    return wrapped
+from jaxvs.xla_options import full_precision
 
 
 def wrap_public(namespace: dict) -> None:

@@ -28,11 +28,15 @@ JAX's default asynchronous dispatch, 35 us with it off. It must be called before
 computation (JAX reads it once, when it creates the CPU client). It sets the JAX option
 ``jax_cpu_enable_async_dispatch`` to False; jax 0.10 does not read that option from the
 environment, so ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false`` has no effect.
+
+:func:`full_precision` wraps a function so that the matrix products it traces run at full
+float32 precision on every backend (a GPU's default is TF32); jaxvs's numeric modules apply it
+to their public functions, and ``keypoint_net`` to its voting and evaluation.
 """
 
 from __future__ import annotations
 
-__all__ = ["CPU_OPTIONS", "compiler_options", "sync_dispatch"]
+__all__ = ["CPU_OPTIONS", "compiler_options", "sync_dispatch", "full_precision"]
 
 CPU_OPTIONS: dict = {
     "xla_cpu_experimental_ynn_fusion_type": "",
@@ -72,3 +76,26 @@ def sync_dispatch(enabled: bool = True) -> None:
             "reads the setting only when it creates the client"
         )
     jax.config.update("jax_cpu_enable_async_dispatch", want_async)
+
+
+def full_precision(fn):
+    """``fn`` with every matrix product it traces at full float32 precision.
+
+    XLA's default precision for float32 products on a GPU is TF32 (a 10-bit mantissa, about 3
+    significant digits), which a filter, a PnP and the Lie-group maps cannot afford: on an H200,
+    ``jaxvs eval-keypoints --object zigzag`` scored 1.3 % of its PnP poses within 5 px at the
+    default against 17.3 % at full precision (16.7 % on a CPU), from the same keypoints. The
+    wrapper sets ``jax.default_matmul_precision("highest")`` while ``fn`` runs, i.e. while it is
+    traced: products the caller writes outside ``fn`` keep the caller's precision, and nothing
+    global changes. On a CPU, float32 products are full precision either way.
+    """
+    import functools
+
+    import jax
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import detector, metrics, pnp
+from jaxvs import detector, metrics, pnp, xla_options
 from keypoint_net import calibrate, voting
 
 __all__ = ["predict", "pose_metrics", "isotropic_covariances", "add_ceiling", "evaluate"]
@@ -85,6 +85,7 @@ def _add_s(T, T_true, pts):
     return jax.lax.map(lambda a: metrics.add_s(a[0], a[1], pts), (T, T_true))
 
 
+@xla_options.full_precision
 def _pose_errors(uv, cov, ok, T_true, obj, K, n_points: int = 500):
     """Per image: PnP solved, ADD(-S) (m) and mean 2D-projection error (px) of the PnP pose.
 
@@ -92,11 +93,6 @@ def _pose_errors(uv, cov, ok, T_true, obj, K, n_points: int = 500):
     Returns numpy ``(solved (N,) bool, add (N,), proj (N,))``; a failed solve is not solved.
     Products at full float32 precision (a GPU's default, TF32, moves the scores).
     """
-    with jax.default_matmul_precision("highest"):
-        return _pose_errors_full(uv, cov, ok, T_true, obj, K, n_points)
-
-
-def _pose_errors_full(uv, cov, ok, T_true, obj, K, n_points):
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     Kj = jnp.asarray(K, jnp.float32)
     T, solved = _solve_all(

@@ -27,12 +27,12 @@ vmaps over images; :func:`detect` runs network and voting.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from jaxvs import xla_options
 from keypoint_net import model as _model
 
 __all__ = ["VotingConfig", "Keypoints", "vote", "vote_batch", "detect"]
@@ -83,19 +83,7 @@ def _inv2_solve(A, b):
     return x, jnp.abs(det) > 1e-9
 
 
-def _full_precision(fn):
-    """``fn`` tracing its products at full float32 precision (a GPU's default is TF32, a 10-bit
-    mantissa: too coarse for the refit's normal equations and the covariance)."""
-
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        with jax.default_matmul_precision("highest"):
-            return fn(*args, **kwargs)
-
-    return wrapped
-
-
-@_full_precision
+@xla_options.full_precision  # the refit's products: a GPU's default (TF32) is too coarse
 def _vote_one(key, p, d, valid, n_valid, cfg: VotingConfig):
     """One keypoint: p (P, 2) pixels, d (P, 2) unit vectors, valid (P,) -> uv, cov, ok, ratio."""
     P, Hn = p.shape[0], cfg.n_hypotheses

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from helpers import T_CDO, T_CO, X_O, K
 
-from jaxvs import _precision, control, detector, ekf, pnp, se3, servo, so3
+from jaxvs import control, detector, ekf, pnp, se3, servo, so3, xla_options
 
 F32 = jnp.float32
 _DOT = re.compile(r"dot_general.*?precision = \[(\w+), (\w+)\]")
@@ -82,5 +82,5 @@ def test_the_episode_engine_traces_the_controllers_products_at_full_precision():
 def test_full_precision_changes_nothing_on_the_cpu():
     a = np.random.default_rng(0).standard_normal((6, 6)).astype(np.float32)
     plain = jax.jit(lambda x: x @ x)(a)
-    full = jax.jit(_precision.full_precision(lambda x: x @ x))(a)
+    full = jax.jit(xla_options.full_precision(lambda x: x @ x))(a)
     np.testing.assert_array_equal(np.asarray(plain), np.asarray(full))

@@ -33,6 +33,7 @@ import numpy as np
 
 from experiments import _common as c
 from jaxvs import evaluation, servo
+from jaxvs.detector import COVARIANCES
 
 NAME = "table1_synthetic"
 METHODS = ("ibvs", "pbvs", "ekf")
@@ -135,7 +136,7 @@ def merge(paths) -> dict:
     for path in paths:
         with open(path) as f:
             shards.append(json.load(f))
-        shards[-1].setdefault("covariance", "network")  # shards made before the option
+        shards[-1].setdefault("covariance", "reported")  # shards made before the option
     first = shards[0]
     for path, sh in zip(paths, shards, strict=True):
         if "per_trial" not in sh:
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
         help="write table1_network.json from shards (no episodes run)",
     )  # fmt: skip
     p.add_argument(
-        "--covariance", choices=["network", "isotropic"], default="network",
+        "--covariance", choices=list(COVARIANCES), default="reported",
         help="--detector network: the voting's covariances (the paper's) or one per frame",
     )  # fmt: skip
     p.add_argument(
@@ -251,7 +252,7 @@ def main(argv=None) -> int:
     run = None if args.run_objects is None else list(args.run_objects)
     if run is not None and args.detector != "network":
         p.error("--run-objects is for --detector network")
-    if args.covariance != "network" and args.detector != "network":
+    if args.covariance != "reported" and args.detector != "network":
         p.error("--covariance is for --detector network")
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")

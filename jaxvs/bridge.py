@@ -80,8 +80,6 @@ STATUSES = ("ok", "stale", "lost", "error")
 REQUEST_TYPES = ("ping", "configure", "reset", "frame", "teach")
 TEACH_STATUSES = ("collecting", "ok", "lost", "error")
 METHODS = ("ekf", "pbvs", "ibvs")
-COVARIANCES = ("reported", "isotropic")
-"""The values of :attr:`ServoConfig.covariance`."""
 MAX_PARTS = 4  # header + at most one image payload, with room for a routing envelope
 _DTYPE = np.float32  # the servo runs in float32 (the filter is SPD-stable there; see test_ekf)
 _ZERO6 = (0.0,) * 6
@@ -365,7 +363,7 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "method": lambda x, f: _choice(x, f, METHODS),
     "gate": lambda x, f: _optional(x, _probability, f),
     "init_robust": lambda x, f: _choice(x, f, _robust_kernels()),
-    "covariance": lambda x, f: _choice(x, f, COVARIANCES),
+    "covariance": lambda x, f: _choice(x, f, _covariances()),
     "K": _intrinsics,
     "width": lambda x, f: _integer(x, f, lo=1, hi=16384),
     "height": lambda x, f: _integer(x, f, lo=1, hi=16384),
@@ -408,6 +406,12 @@ def _choice(x, field, options):
     if not isinstance(x, str) or x not in options:
         raise ProtocolError(field, f"must be one of {list(options)}, got {x!r}")
     return x
+
+
+def _covariances():
+    from jaxvs.detector import COVARIANCES
+
+    return COVARIANCES
 
 
 def _robust_kernels():

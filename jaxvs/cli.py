@@ -289,7 +289,7 @@ def cmd_evaluate(args) -> int:
             return 2
         try:
             workers = 1 if args.render_workers is None else args.render_workers
-            cov = "network" if args.covariance is None else args.covariance
+            cov = "reported" if args.covariance is None else args.covariance
             detectors, K = closed_loop.detectors(objects_, workers=workers, covariance=cov)
         except (WeightsNotFoundError, ValueError) as err:
             print(f"error: --detector network: {err}", file=sys.stderr)
@@ -421,9 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--covariance",
-        choices=["network", "isotropic"],
+        choices=["reported", "isotropic"],  # jaxvs.detector.COVARIANCES (no jax import here)
         default=None,
-        help="--detector network: the keypoints' covariances, the voting's (default, the "
+        help="--detector network: the keypoints' covariances, the voting's (reported: the "
         "paper's) or one per frame (jaxvs.detector.isotropic)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")

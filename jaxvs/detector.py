@@ -29,6 +29,7 @@ __all__ = [
     "stateless",
     "isotropic",
     "map_measurements",
+    "COVARIANCES",
     "Conditions",
     "NORMAL",
     "ADVERSE",
@@ -167,6 +168,12 @@ class Detector(NamedTuple):
 def stateless(fn: Callable[[jax.Array, jax.Array], Measurement]) -> Detector:
     """Wrap ``fn(key, T_co) -> Measurement`` as a :class:`Detector` with no state."""
     return Detector(init=lambda key, scenario: (), measure=lambda s, key, T_co: (s, fn(key, T_co)))
+
+
+COVARIANCES = ("reported", "isotropic")
+"""Which covariances a servo uses: the detector's own (``"reported"``, the paper's) or one per
+frame (``"isotropic"``, :func:`isotropic`); the network detector's and ``jaxvs serve``'s
+``covariance`` option take these values."""
 
 
 def isotropic(meas: Measurement) -> Measurement:

@@ -187,7 +187,7 @@ class NetworkDetector:
       render_cfg: the weights' :class:`keypoint_net.render.RenderConfig` (image size, fovy).
       workers: render processes (1: render in the calling process).
       width, height: the controller image, px.
-      covariance: the keypoints' covariances: ``"network"`` (the voting's, scaled; the
+      covariance: the keypoints' covariances: ``"reported"`` (the voting's, scaled; the
         paper's) or ``"isotropic"`` (:func:`jaxvs.detector.isotropic`: the frame's mean, no
         per-keypoint weights).
     """
@@ -199,7 +199,7 @@ class NetworkDetector:
     workers: int = 1
     width: int = 640
     height: int = 480
-    covariance: str = "network"
+    covariance: str = "reported"
 
     def __post_init__(self):
         _check_covariance(self.covariance)
@@ -225,13 +225,9 @@ class NetworkDetector:
         )  # fmt: skip
 
 
-COVARIANCES = ("network", "isotropic")
-"""The values of ``covariance`` (:func:`network_detector`, :func:`detectors`)."""
-
-
 def _check_covariance(covariance) -> None:
-    if covariance not in COVARIANCES:
-        raise ValueError(f"covariance must be one of {COVARIANCES}, got {covariance!r}")
+    if covariance not in detector.COVARIANCES:
+        raise ValueError(f"covariance must be one of {detector.COVARIANCES}, got {covariance!r}")
 
 
 def network_detector(
@@ -245,7 +241,7 @@ def network_detector(
     workers: int = 1,
     width: int = 640,
     height: int = 480,
-    covariance: str = "network",
+    covariance: str = "reported",
 ) -> detector.Detector:
     """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`).
 
@@ -299,14 +295,14 @@ def network_detector(
 
 
 def detectors(
-    object_names, workers: int = 1, weights: dict | None = None, covariance: str = "network"
+    object_names, workers: int = 1, weights: dict | None = None, covariance: str = "reported"
 ) -> tuple[dict, np.ndarray]:
     """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, and
     the controller intrinsics ``K`` (3, 3) they report in.
 
     ``weights`` maps a part to a weights file (default: the shipped weights). All parts' weights
     must share one camera (``K`` and image size), since one controller image serves them all.
-    ``covariance``: ``"network"`` or ``"isotropic"`` (:class:`NetworkDetector`).
+    ``covariance``: one of :data:`jaxvs.detector.COVARIANCES` (:class:`NetworkDetector`).
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: a part has no weights.

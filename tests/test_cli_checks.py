@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from jaxvs import cli
+from jaxvs import cli, detector
 
 
 def _evaluate(tmp_path, *argv):
@@ -41,7 +41,7 @@ def test_evaluate_refuses_render_workers_without_the_network_detector(workers, t
     assert "error: --render-workers applies to --detector network only" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("covariance", ["network", "isotropic"])
+@pytest.mark.parametrize("covariance", detector.COVARIANCES)  # every value the flag must accept
 def test_evaluate_refuses_a_covariance_without_the_network_detector(covariance, tmp_path, capsys):
     assert _evaluate(tmp_path, "--covariance", covariance) == 2
     assert "error: --covariance applies to --detector network only" in capsys.readouterr().err

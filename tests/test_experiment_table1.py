@@ -138,7 +138,7 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: covariance"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
-    other["covariance"] = "network"  # what a shard without the key was made with
+    other["covariance"] = "reported"  # what a shard without the key was made with
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="every object"):  # the covariances agree
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])

@@ -620,23 +620,22 @@ def limit_velocity(v, v_last, v_max, a_max, dt):
     """Per-axis velocity then acceleration limits, each applied by a uniform scale.
 
     The target ``v`` is scaled by the largest ``s <= 1`` with ``|s v_i| <= v_max_i`` on every
-    axis (a uniform scale, unlike a per-axis clip, keeps the PBVS direction, so the path stays
-    the geodesic one); then the step from the last command, ``dv = target - v_last``, by the
-    largest factor with ``|dv_i| <= a_max_i dt``. The result lies on the segment between two
-    points inside the velocity box, so both limits hold on every axis whenever ``v_last`` is
-    inside the box. Works on NumPy or JAX arrays (it is traced inside the server's compiled
-    step). Non-finite input gives zero.
+    axis (:func:`jaxvs.control.saturate`, ViSP's ``vpRobot::saturateVelocities``: a uniform
+    scale, unlike a per-axis clip, keeps the PBVS direction, so the path stays the geodesic
+    one); then the step from the last command, ``dv = target - v_last``, by the largest factor
+    with ``|dv_i| <= a_max_i dt``. The result lies on the segment between two points inside the
+    velocity box, so both limits hold on every axis whenever ``v_last`` is inside the box. Works
+    on NumPy or JAX arrays (it is traced inside the server's compiled step). Non-finite input
+    gives zero.
     """
     import jax.numpy as jnp
 
-    def fit(x, bound):
-        ax = jnp.abs(x)
-        return jnp.minimum(jnp.min(jnp.where(ax > bound, bound / jnp.maximum(ax, 1e-30), 1.0)), 1.0)
+    from jaxvs import control
 
-    target = v * fit(v, v_max)
-    dv = target - v_last
-    out = v_last + dv * fit(dv, a_max * dt)
-    return jnp.where(jnp.all(jnp.isfinite(out)), out, jnp.zeros_like(out))
+    target = control.saturate(v, v_max)
+    out = v_last + control.saturate(target - v_last, a_max * dt)
+    ok = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(out))
+    return jnp.where(ok, out, jnp.zeros_like(out))
 
 
 # --------------------------------------------------------------------------------------------

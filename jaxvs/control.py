@@ -19,6 +19,7 @@ from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, ekf, se3, so3
@@ -35,6 +36,7 @@ __all__ = [
     "entropy_scale",
     "smooth_entropy_scale",
     "scale_velocity",
+    "saturate",
 ]
 
 
@@ -193,6 +195,40 @@ def scale_velocity(v_c, h, threshold, slow_factor=0.1, smooth_width=None):
         s = smooth_entropy_scale(h, threshold, smooth_width, slow_factor)
     s = jnp.asarray(s, v_c.dtype)
     return v_c * s[..., None], s
+
+
+def saturate(v_c, v_max):
+    """A twist scaled into a velocity box by one factor, as ViSP's ``vpRobot::saturateVelocities``.
+
+    ``v_c * s`` with the largest ``s <= 1`` such that ``|s v_i| <= v_max_i`` on every axis. One
+    factor for the whole twist keeps its direction (a PBVS command stays on the geodesic path),
+    where a per-axis clip turns it towards a corner of the box.
+
+    Args:
+      v_c: (..., N) twists (``N = 6`` for ``[v_p, w]``, but any length works).
+      v_max: (N,) or a scalar, per-axis limits (> 0; m/s for the translation, rad/s for the
+        rotation); an ``inf`` entry leaves that axis unlimited.
+
+    Returns:
+      (..., N) the scaled twists. A non-finite entry in a twist gives that twist's zero (inside
+      jit there is no error to raise).
+
+    Raises:
+      ValueError: a concrete ``v_max`` with an entry that is not > 0 (NaN included).
+    """
+    if not isinstance(v_max, jax.core.Tracer):
+        lim = np.asarray(v_max, dtype=float)
+        if not np.all(lim > 0):
+            raise ValueError(f"v_max must be > 0 on every axis (inf: no limit), got {lim}")
+    v_c = jnp.asarray(v_c)
+    if not jnp.issubdtype(v_c.dtype, jnp.floating):
+        v_c = v_c.astype(jnp.result_type(float))
+    bound = jnp.asarray(v_max, v_c.dtype)
+    ax = jnp.abs(v_c)
+    ratio = jnp.where(ax > bound, bound / jnp.maximum(ax, jnp.finfo(v_c.dtype).tiny), 1.0)
+    s = jnp.minimum(jnp.min(ratio, axis=-1, keepdims=True), 1.0)
+    finite = jnp.all(jnp.isfinite(v_c), axis=-1, keepdims=True)
+    return jnp.where(finite, v_c * s, jnp.zeros_like(v_c))
 
 
 _precision.wrap_public(globals())

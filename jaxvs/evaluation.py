@@ -210,12 +210,22 @@ def default_world(backend: str | None = None) -> str:
     return "free" if backend == "cpu" else "mjx"
 
 
-def make_world(kind: str, dt: float, *, max_linear: float = 0.3, max_angular: float = 1.0):
+def make_world(
+    kind: str,
+    dt: float,
+    *,
+    max_linear: float = 0.3,
+    max_angular: float = 1.0,
+    saturation: str = "clip",
+):
     """The world named ``kind`` (one of :data:`WORLDS`) at control period ``dt`` s. The free
-    camera saturates twists at ``max_linear`` m/s and ``max_angular`` rad/s (the arm worlds have
-    the Panda's joint velocity limits instead)."""
+    camera saturates twists at ``max_linear`` m/s and ``max_angular`` rad/s per axis, the way
+    ``saturation`` names (:data:`jaxvs.worlds.SATURATIONS`); the arm worlds have the Panda's
+    joint velocity limits instead."""
     if kind == "free":
-        return worlds.free_camera(max_linear=max_linear, max_angular=max_angular)
+        return worlds.free_camera(
+            max_linear=max_linear, max_angular=max_angular, saturation=saturation
+        )
     if kind in ("arm", "mjx"):
         from jaxvs import panda
 

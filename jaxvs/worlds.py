@@ -16,11 +16,13 @@
 integrated exactly on SE(3), ``T_wc <- T_wc exp(v_c dt)``, i.e. ``T_co <- exp(-v_c dt) T_co`` for a
 static object. (The EKF's motion model is the first-order version of this, ``t' = R t - v_p dt``;
 the difference, ``(J_l(-w dt) - I) v_p dt``, is second order in ``dt`` and is left to the process
-noise, exactly as on a real robot.) Optional per-axis velocity limits clamp the command, each
-axis on its own: unlike ViSP's ``vpRobot::saturateVelocities`` and ``jaxvs serve``
-(:func:`jaxvs.bridge.limit_velocity`), which scale the whole twist by one factor and so keep its
-direction, a clamped twist turns towards the box's corner. The committed results were made with
-the clamp (it acts in about 1 % of Table I's EKF-PBVS steps).
+noise, exactly as on a real robot.) Optional per-axis velocity limits act on the command in one
+of two ways (``saturation``): ``"clip"`` clamps each axis on its own, so a clamped twist turns
+towards the box's corner; ``"uniform"`` scales the whole twist by one factor and keeps its
+direction, as ViSP's ``vpRobot::saturateVelocities`` and ``jaxvs serve``
+(:func:`jaxvs.bridge.limit_velocity`) do (:func:`jaxvs.control.saturate`). The default is
+``"clip"``, with which the committed results were made (it acts in about 1 % of Table I's
+EKF-PBVS steps).
 """
 
 from __future__ import annotations
@@ -32,10 +34,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxvs import _precision, se3
-from jaxvs._checks import finite_positive
+from jaxvs import _precision, control, se3
+from jaxvs._checks import choice, finite_positive
 
-__all__ = ["World", "FreeCameraState", "free_camera"]
+__all__ = ["World", "FreeCameraState", "free_camera", "SATURATIONS"]
+
+SATURATIONS = ("clip", "uniform")
+"""How :func:`free_camera` applies its limits: per axis, or one factor for the whole twist."""
 
 
 class World(NamedTuple):
@@ -53,21 +58,39 @@ class FreeCameraState:
     T_co: jax.Array
 
 
-def free_camera(max_linear: float | None = None, max_angular: float | None = None) -> World:
-    """Kinematic free-flying camera; optional per-axis limits (m/s, rad/s) clamp each command
-    (``World.limit``; ``step`` applies them too, so a command may be given limited or not).
+def free_camera(
+    max_linear: float | None = None,
+    max_angular: float | None = None,
+    *,
+    saturation: str = "clip",
+) -> World:
+    """Kinematic free-flying camera; optional per-axis limits (m/s on each of ``v_p``'s axes,
+    rad/s on each of ``w``'s) on every command (``World.limit``; ``step`` applies them too, so a
+    command may be given limited or not).
+
+    ``saturation``: ``"clip"`` clamps each axis to its limit; ``"uniform"`` scales the whole
+    twist by the one factor that brings every axis inside its limit (ViSP's
+    ``vpRobot::saturateVelocities``; :func:`jaxvs.control.saturate`), keeping its direction.
 
     Raises:
-      ValueError: a limit that is neither None nor a finite number > 0.
+      ValueError: a limit that is neither None nor a finite number > 0, or a ``saturation`` not
+        in :data:`SATURATIONS`.
     """
     for name, lim in (("max_linear", max_linear), ("max_angular", max_angular)):
         if lim is not None:
             finite_positive(lim, name, " (or None: no limit)")
+    choice(saturation, "saturation", SATURATIONS)
+    inf = float("inf")
+    v_max = [inf if max_linear is None else float(max_linear)] * 3
+    v_max += [inf if max_angular is None else float(max_angular)] * 3
 
     def reset(trial):
         return FreeCameraState(T_co=trial.T_co)
 
     def limit(v_c):
+        v_c = jnp.asarray(v_c)
+        if saturation == "uniform":
+            return control.saturate(v_c, jnp.asarray(v_max, v_c.dtype))
         if max_linear is not None:
             v_c = v_c.at[:3].set(jnp.clip(v_c[:3], -max_linear, max_linear))
         if max_angular is not None:

@@ -384,3 +384,44 @@ def test_velocity_and_covariance_equal_the_separate_functions():
     np.testing.assert_allclose(
         np.asarray(Sigma), np.asarray(velocity_covariance(s, T_CDO, 0.5)), rtol=1e-12, atol=0
     )
+
+
+# --- saturate: ViSP's vpRobot::saturateVelocities --------------------------------------------
+
+V_BOX = np.array([0.3, 0.3, 0.3, 1.0, 1.0, 1.0])
+
+
+@SETTINGS
+@given(v=_vec(-3.0, 3.0, 6))
+def test_saturate_keeps_every_axis_inside_its_limit_and_the_twist_direction(v):
+    out = np.asarray(jax.jit(control.saturate)(v, V_BOX), np.float64)
+    assert np.all(np.abs(out) <= V_BOX * (1 + 1e-6))
+    s = float(np.max(np.abs(v) / V_BOX))
+    expected = v / max(s, 1.0)  # one factor for the whole twist, never more than 1
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-7)
+
+
+def test_saturate_leaves_a_twist_inside_the_box_unchanged():
+    v = np.array([0.1, -0.2, 0.05, 0.5, -0.9, 0.0], np.float32)
+    assert np.array_equal(np.asarray(control.saturate(v, V_BOX)), v)
+
+
+def test_saturate_scales_a_batch_twist_by_twist():
+    v = np.array([[0.6, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0.5], [0, 0, 0.3, 2.0, 0, 0]], np.float32)
+    out = np.asarray(jax.vmap(control.saturate, (0, None))(v, V_BOX))
+    np.testing.assert_allclose(out, [v[0] / 2, v[1], v[2] / 2], rtol=1e-6)
+    np.testing.assert_array_equal(out, np.asarray(control.saturate(v, V_BOX)))
+
+
+def test_saturate_gives_zero_for_a_non_finite_twist_and_leaves_inf_limits_open():
+    bad = np.array([np.nan, 0, 0, 0, 0, 0.1])
+    assert np.array_equal(np.asarray(control.saturate(bad, V_BOX)), np.zeros(6))
+    v = np.array([5.0, 0, 0, 0, 0, 2.0])
+    out = np.asarray(control.saturate(v, [np.inf] * 3 + [1.0] * 3))
+    np.testing.assert_allclose(out, v / 2)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])
+def test_saturate_refuses_a_limit_that_is_not_positive(bad):
+    with pytest.raises(ValueError, match="v_max must be > 0"):
+        control.saturate(np.ones(6), [0.3, 0.3, bad, 1.0, 1.0, 1.0])

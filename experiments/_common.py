@@ -102,17 +102,6 @@ class Sizes:
         )
 
 
-THREADS = max(1, os.cpu_count() or 1)
-"""Independent runs (one per method) at once, with the synthetic detector: each compiles while
-another compiles or runs (:func:`jaxvs.evaluation.in_threads`); results as from a loop."""
-
-
-def each_method(fn, methods) -> dict:
-    """``{m: fn(m) for m in methods}``, :data:`THREADS` at a time."""
-    methods = list(methods)
-    return dict(zip(methods, evaluation.in_threads(fn, methods, THREADS), strict=True))
-
-
 def episodes(method, batch, key, sizes: Sizes, options=None):
     """Scores (dict of (B,) arrays) and EVERY episode recorded in full (NumPy tree, leading B).
 

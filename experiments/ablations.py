@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     adverse = np.asarray(batch.adverse)
     key = c.keys(args.seed)[1]  # Table I's noise streams, the same for every variant
     methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init", "ekf-reinit")
-    runs = c.each_method(lambda m: c.episodes(m, batch, key, sizes), methods)
+    runs = {m: c.episodes(m, batch, key, sizes) for m in methods}
 
     # (a) propagation
     nees_c, nees_p = _nees_replay(

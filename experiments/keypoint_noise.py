@@ -94,10 +94,9 @@ def main(argv=None) -> int:
         for s in sigmas:
             b = with_noise(batch, s)
             line = []
-            run = lambda m, b=b, factory=factory: evaluation.run_method(  # noqa: E731
-                m, b, k_run, cfg=sizes.cfg, chunk=sizes.chunk, detector=factory
-            )[0]
-            for m, sc in c.each_method(run, METHODS).items():
+            for m in METHODS:
+                sc, _ = evaluation.run_method(m, b, k_run, cfg=sizes.cfg, chunk=sizes.chunk,
+                                              detector=factory)  # fmt: skip
                 for cond in c.CONDITIONS:
                     sel = adverse == (cond == "adverse")
                     entry = metrics.summarize(sc["success"][sel], sc["te"][sel], sc["re"][sel],

@@ -264,8 +264,7 @@ def main(argv=None) -> int:
     if args.methods is not None and len(set(args.methods)) < len(args.methods):
         p.error(f"--methods must be distinct, got {args.methods}")
     methods = [m for m in METHODS if args.methods is None or m in args.methods]  # table order
-    kw = dict(method_threads=c.THREADS)  # the synthetic detector's methods side by side
-    detector = "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
+    kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights
 
@@ -273,7 +272,7 @@ def main(argv=None) -> int:
         dets, K = closed_loop.detectors(
             names, workers=args.render_workers, covariance=args.covariance
         )
-        kw = dict(K=K, detectors=dets, run_objects=run)  # one thread: pools and callbacks
+        kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
             ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in names) + ")"
         )

@@ -113,10 +113,9 @@ def main(argv=None) -> int:
                 line = []
                 for cond in c.CONDITIONS:
                     out[cond] = {}
-                run = lambda m, b=b, cfg=cfg, factory=factory: evaluation.run_method(  # noqa: E731
-                    m, b, k_run, cfg=cfg, chunk=sizes.chunk, detector=factory
-                )[0]
-                for m, sc in c.each_method(run, methods).items():
+                for m in methods:
+                    sc, _ = evaluation.run_method(m, b, k_run, cfg=cfg, chunk=sizes.chunk,
+                                                  detector=factory)  # fmt: skip
                     for cond in c.CONDITIONS:
                         sel = adverse == (cond == "adverse")
                         entry = metrics.summarize(sc["success"][sel], sc["te"][sel],

@@ -316,9 +316,6 @@ def cmd_evaluate(args) -> int:
             K=K,
             detectors=detectors,
             detector=detector,
-            # The synthetic detector's methods compile and run side by side (one per core);
-            # the rendered loop's process pools and callbacks stay on one thread.
-            method_threads=1 if detectors is not None else max(1, os.cpu_count() or 1),
         )
     elapsed = time.perf_counter() - t0
     if detectors is not None:

@@ -30,7 +30,6 @@ __all__ = [
     "run_method",
     "evaluate",
     "summarize_scores",
-    "in_threads",
     "D435_K",
     "WORLDS",
     "default_world",
@@ -420,13 +419,8 @@ def evaluate(
     detectors: dict | None = None,
     detector=None,
     run_objects: Sequence[str] | None = None,
-    method_threads: int = 1,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
-
-    ``method_threads``: how many methods run at once, each in its own thread (see
-    :func:`in_threads`; ``jaxvs evaluate`` uses one per CPU core with the synthetic detector).
-    The results are the same for any value.
 
     ``summary["reachable"]`` is, per condition, the fraction of trials whose initial camera pose
     the arm reaches (1.0 for the free camera). ``K`` (3, 3) is the controllers' camera.
@@ -484,44 +478,17 @@ def evaluate(
     summary["start_not_in_view"] = {
         cond: int(np.sum(ran & ~in_view & (adverse == (cond == "adverse")))) for cond in conditions
     }
-    # The same run key for every method: identical measurement noise streams per trial.
-    kw = dict(world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress, K=K)
-
-    def one(m):
-        if detectors is None:
-            return run_method(m, batch, k_run, detector=detector, **kw)
-        return _run_per_object(m, batch, k_run, object_names, detectors, kw, run_objects)
-
     per_trial, examples = {}, {}
-    for m, (sc, ex) in zip(methods, in_threads(one, methods, method_threads), strict=True):
+    for m in methods:
+        # The same run key for every method: identical measurement noise streams per trial.
+        kw = dict(world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress, K=K)
+        if detectors is None:
+            sc, ex = run_method(m, batch, k_run, detector=detector, **kw)
+        else:
+            sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw, run_objects)
         per_trial[m], examples[m] = sc, ex
     summary["results"] = summarize_scores(per_trial, obj_id, adverse, object_names, conditions, ran)
     return summary, per_trial, examples, batch
-
-
-def in_threads(fn, items: Sequence, threads: int = 1) -> list:
-    """``[fn(x) for x in items]``, up to ``threads`` at a time in a thread pool.
-
-    XLA compiles each program on one thread and releases the GIL while it compiles and runs, so
-    independent evaluations (one per method, each its own program) overlap one's compile with
-    another's compile or run: ``jaxvs evaluate``'s three methods compile in 41 s instead of 60
-    on the 2-core CPU (BENCHMARKS.md). Results are the ones a loop gives. Thread-local JAX
-    settings of the caller (``with jax.default_device(...)``) do not reach the pool's threads:
-    keep ``threads=1`` under them.
-
-    Raises:
-      ValueError: ``threads`` not an int >= 1.
-    """
-    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
-        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
-    items = list(items)
-    n = min(int(threads), len(items))
-    if n <= 1:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(fn, items))
 
 
 def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ran=None) -> dict:

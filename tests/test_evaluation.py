@@ -415,33 +415,3 @@ def test_the_ekf_method_is_initialised_robustly_and_ekf_plain_init_is_the_old_fi
     # The ablation pairs differ from ekf in one option each.
     assert evaluation.METHODS["ekf-nogate"][1] == {**opts, "gate": None}
     assert evaluation.METHODS["ekf-paper"][1] == {**opts, "gate": None, "propagation": "paper"}
-
-
-# Methods side by side: in_threads
-
-
-def test_in_threads_returns_the_results_in_the_order_of_the_items():
-    import time
-
-    def slow_first(x):
-        time.sleep(0.05 * (3 - x))  # the first item finishes last
-        return x * x
-
-    assert evaluation.in_threads(slow_first, [0, 1, 2], threads=3) == [0, 1, 4]
-    assert evaluation.in_threads(slow_first, [0, 1, 2]) == [0, 1, 4]  # one thread: a loop
-
-
-@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
-def test_in_threads_refuses_a_thread_count_that_is_not_a_positive_int(bad):
-    with pytest.raises(ValueError, match="threads must be an int >= 1"):
-        evaluation.in_threads(lambda x: x, [1, 2], threads=bad)
-
-
-def test_methods_run_in_threads_score_every_trial_as_a_loop_does():
-    key = jax.random.PRNGKey(5)
-    kw = dict(methods=["ekf", "pbvs"], cfg=CFG, **SMALL)
-    loop = evaluation.evaluate(key, **kw)[1]
-    threads = evaluation.evaluate(key, method_threads=2, **kw)[1]
-    for m in ("ekf", "pbvs"):
-        for k, v in loop[m].items():
-            np.testing.assert_array_equal(threads[m][k], v, err_msg=f"{m} {k}")

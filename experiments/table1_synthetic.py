@@ -91,9 +91,16 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
 SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc", "teach_ok")
 """The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads);
 shards written before ``teach_ok`` existed lack it."""
+MATMUL_PRECISION = "highest"
+"""What a network run records as ``matmul_precision``: since session 18 the filter's, PnP's and
+the voting refit's float32 products are traced at full precision
+(:func:`jaxvs.xla_options.full_precision`). Shards written before lack the key and merge as
+``"default"``: on a GPU their products ran at XLA's default, TF32, which cost the PnP most of
+its accuracy there; ``--merge`` does not mix the two."""
 _SAME = (
     "desired",
     "covariance",
+    "matmul_precision",
     "experiment",
     "objects",
     "conditions",
@@ -137,6 +144,7 @@ def merge(paths) -> dict:
         with open(path) as f:
             shards.append(json.load(f))
         shards[-1].setdefault("covariance", "reported")  # shards made before the option
+        shards[-1].setdefault("matmul_precision", "default")  # before full precision
     first = shards[0]
     for path, sh in zip(paths, shards, strict=True):
         if "per_trial" not in sh:
@@ -290,6 +298,7 @@ def main(argv=None) -> int:
         closed_loop.close_pools()
     if args.detector == "network":
         summary["covariance"] = args.covariance
+        summary["matmul_precision"] = MATMUL_PRECISION
     summary.update(
         experiment=NAME,
         desired=args.desired,

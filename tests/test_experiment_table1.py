@@ -66,6 +66,7 @@ def test_a_network_shard_from_main_merges_into_the_table(tmp_path):
     assert out["sizes"]["steps"] == 4 and out["sizes"]["trials_per_object_and_condition"] == 1
     assert out["run_objects"] == ["gear"] and set(out["weights_sha256"]) == {"gear"}
     assert list(out["methods"]) == ["ekf"]
+    assert out["matmul_precision"] == "highest"  # full-precision products, the merge checks it
     for cond in ("normal", "adverse"):
         assert set(out["results"][cond]) == {"ekf"}
     merged_dir = tmp_path / "merged"
@@ -138,6 +139,12 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: covariance"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    del other["covariance"]
+    other["matmul_precision"] = "highest"  # a full-precision shard beside one made before
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: matmul_precision 'default' != 'highest'"):
+        table1_synthetic.merge([str(tmp_path / "other.json"), paths[0]])
+    del other["matmul_precision"]
     other["covariance"] = "reported"  # what a shard without the key was made with
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="every object"):  # the covariances agree

@@ -90,7 +90,7 @@ def free_camera(
     def limit(v_c):
         v_c = jnp.asarray(v_c)
         if saturation == "uniform":
-            return control.saturate(v_c, jnp.asarray(v_max, v_c.dtype))
+            return control.saturate(v_c, v_max)  # checked above; cast to v_c.dtype there
         if max_linear is not None:
             v_c = v_c.at[:3].set(jnp.clip(v_c[:3], -max_linear, max_linear))
         if max_angular is not None:

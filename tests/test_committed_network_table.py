@@ -1,0 +1,51 @@
+"""The committed network Table I (``experiments/results/table1_synthetic/table1_network.json``) is
+what its committed shards merge to, at full precision, with the weights that ship: a result that
+no longer matches the files it names fails here, not in a reader's hands."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments import _common, table1_synthetic  # noqa: E402
+
+RESULTS = ROOT / "experiments" / "results" / "table1_synthetic"
+SHARDS = sorted((RESULTS / "shards").glob("table1_network_*.json"))
+
+
+@pytest.fixture(scope="module")
+def committed():
+    return json.loads((RESULTS / "table1_network.json").read_text())
+
+
+def test_the_shards_cover_every_part_once():
+    names = {p.stem.removeprefix("table1_network_") for p in SHARDS}
+    assert names == {"zigzag", "pipe", "gear", "cat", "connector"}
+
+
+def test_the_committed_table_is_the_merge_of_the_committed_shards(committed):
+    merged = json.loads(json.dumps(table1_synthetic.merge([str(p) for p in SHARDS])))
+    assert merged["results"] == committed["results"]
+    assert merged["reachable"] == committed["reachable"]
+    assert sorted(s["run_objects"][0] for s in merged["shards"]) == sorted(
+        s["run_objects"][0] for s in committed["shards"]
+    )
+
+
+def test_every_shard_ran_at_full_precision(committed):
+    assert committed["matmul_precision"] == "highest"
+    for path in SHARDS:
+        assert json.loads(path.read_text())["matmul_precision"] == "highest", path.name
+
+
+@pytest.mark.parametrize("path", SHARDS, ids=lambda p: p.stem)
+def test_each_shard_names_the_weights_that_ship(path):
+    """A retrained part's shipped file needs its shard re-run (benchmarks/gpu_session.sh
+    table1-shard PART) before the table may speak for it."""
+    shard = json.loads(path.read_text())
+    for part, sha in shard["weights_sha256"].items():
+        assert sha == _common.weights_sha256(part), f"{path.name}: {part}'s weights changed"

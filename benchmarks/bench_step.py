@@ -454,7 +454,7 @@ def throughput_row(label, fn, args, n_trials, np_rate, calls) -> None:
         f"{label}: {s[0] * 1e3:8.2f} ms per call [{s[1] * 1e3:.2f}, {s[2] * 1e3:.2f}] "
         f"= {fmt_rate(rate)} trial-steps/s [{fmt_rate(n_trials / s[2])}, "
         f"{fmt_rate(n_trials / s[1])}]   {verdict(rate >= TARGET_THROUGHPUT)} (>= 1e6)   "
-        f"{ratio:6.0f}x NumPy {verdict(ratio >= TARGET_THROUGHPUT_RATIO)} "
+        f"{ratio:6.1f}x NumPy {verdict(ratio >= TARGET_THROUGHPUT_RATIO)} "
         f"(>= {TARGET_THROUGHPUT_RATIO:g}x)"
     )
 

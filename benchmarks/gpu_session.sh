@@ -19,6 +19,8 @@
 #                                                while BUDGET (default 540) lasts; merge the
 #                                                shards with table1_synthetic --merge;
 #                                                DESIRED=taught: the teach-by-showing table
+#   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
+#                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds)
 #   bash benchmarks/gpu_session.sh precision zigzag  # eval-keypoints on the shipped weights twice,
 #                                                XLA's default matmul precision (TF32 on the
 #                                                GPU) and JAX_DEFAULT_MATMUL_PRECISION=highest,
@@ -30,7 +32,7 @@
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
 t_call=$(date +%s)  # budgets count from here: the call's setup (debs, wheels) is on its clock
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART...}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART... | closed-loop | precision PART...}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -153,6 +155,22 @@ case "$phase" in
     } 2>&1 | clean > "$OUT/precision.txt"
     rm -f "$OUT/gpu.txt"
     cat "$OUT/precision.txt"
+    ;;
+  closed-loop)
+    # The rendered closed loop (issue 6's performance rows) with the shipped weights: batches 1
+    # and 64 with 20 steps, then batch 1024 with 10, each in its own process and timeout so a
+    # slow batch 1024 does not lose the others.
+    {
+      cat "$OUT/gpu.txt"
+      timeout "${CL_TIMEOUT:-120}" python3 -m benchmarks.bench_closed_loop --batch 1 64 \
+        --steps 20 --workers 16 --json "$OUT/closed_loop_1_64.json"
+      echo "exit status $? at $(( $(date +%s) - t_call )) s"
+      timeout "${CL1024_TIMEOUT:-200}" python3 -m benchmarks.bench_closed_loop --batch 1024 \
+        --steps 10 --workers 16 --json "$OUT/closed_loop_1024.json"
+      echo "exit status $? at $(( $(date +%s) - t_call )) s"
+    } 2>&1 | clean > "$OUT/logs.txt"
+    rm -f "$OUT/gpu.txt"
+    cat "$OUT/logs.txt"
     ;;
   *) echo "unknown phase $phase"; exit 2 ;;
 esac

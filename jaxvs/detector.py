@@ -15,10 +15,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, se3
-from jaxvs._checks import as_float, bool_mask, finite_positive, int_at_least, real_number
+from jaxvs._checks import as_float, bool_mask, int_at_least
 
 __all__ = [
     "Measurement",
@@ -68,6 +69,11 @@ class Measurement:
 class SyntheticNoise:
     """Rates of the synthetic detector (defaults: a well-working detector, normal conditions).
 
+    A pytree: the rates and ``min_depth`` are its leaves, ``width`` and ``height`` static, so
+    one compiled program serves every noise level (pass it to a jitted function, or ``vmap``
+    over a batch of rates, e.g. ``jax.vmap(lambda s: synthetic(key, T_co, X_o, K,
+    SyntheticNoise(sigma_px=s)))``). It is also hashable, for ``static_argnames``.
+
     Attributes:
       sigma_px: standard deviation of the pixel noise, px (isotropic).
       p_outlier: probability that a keypoint is a gross outlier (uniform in the image) reported
@@ -93,25 +99,58 @@ class SyntheticNoise:
     min_depth: float = 0.02
 
     def __post_init__(self):
-        def concrete(name):  # traced rates (built inside a jitted function) pass through
+        # Scalars or arrays (a batch of rates to vmap over); traced values (a noise built inside
+        # a jitted or vmapped function) pass unchecked.
+        def concrete(name):
             x = getattr(self, name)
-            return None if isinstance(x, jax.core.Tracer) else real_number(x, name)
+            if isinstance(x, jax.core.Tracer):
+                return None
+            a = np.asarray(x) if not isinstance(x, (str, bytes)) else np.asarray(None)
+            if a.dtype.kind not in "iuf":
+                raise ValueError(f"{name} must be a real number (or an array of them), got {x!r}")
+            return a.astype(float)
 
-        finite_positive(
-            self.sigma_px,
-            "sigma_px",
-            ": the reported covariance is sigma_px^2 I, and a zero one marks every keypoint "
-            "invalid (use a small value, e.g. 1e-6, for near-exact keypoints)",
-        )
+        sigma = concrete("sigma_px")
+        if sigma is not None and not np.all(np.isfinite(sigma) & (sigma > 0.0)):
+            raise ValueError(
+                f"sigma_px must be a finite number > 0, got {self.sigma_px!r}: the reported "
+                "covariance is sigma_px^2 I, and a zero one marks every keypoint invalid (use a "
+                "small value, e.g. 1e-6, for near-exact keypoints)"
+            )
         for name in ("p_outlier", "p_dropout", "p_frame_drop"):
             p = concrete(name)
-            if p is not None and not 0.0 <= p <= 1.0:
-                raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+            if p is not None and not np.all((p >= 0.0) & (p <= 1.0)):
+                raise ValueError(
+                    f"{name} must be a probability in [0, 1], got {getattr(self, name)!r}"
+                )
         for name in ("width", "height"):
             int_at_least(getattr(self, name), name, 1)
         d = concrete("min_depth")
-        if d is not None and not math.isfinite(d):
-            raise ValueError(f"min_depth must be a finite number, got {d!r}")
+        if d is not None and not np.all(np.isfinite(d)):
+            raise ValueError(f"min_depth must be a finite number, got {self.min_depth!r}")
+
+
+_NOISE_LEAVES = ("sigma_px", "p_outlier", "p_dropout", "p_frame_drop", "min_depth")
+
+
+def _noise_flatten(noise: SyntheticNoise):
+    children = tuple(getattr(noise, f) for f in _NOISE_LEAVES)
+    return children, (noise.width, noise.height)
+
+
+def _noise_unflatten(aux, children) -> SyntheticNoise:
+    # Not through __init__: JAX rebuilds pytrees with placeholder leaves (vmap's in_axes, tree
+    # prefixes, None), which the constructor's checks would refuse; validation is the
+    # constructor's job, for values a user writes.
+    noise = object.__new__(SyntheticNoise)
+    for name, value in zip(_NOISE_LEAVES, children, strict=True):
+        object.__setattr__(noise, name, value)
+    object.__setattr__(noise, "width", aux[0])
+    object.__setattr__(noise, "height", aux[1])
+    return noise
+
+
+jax.tree_util.register_pytree_node(SyntheticNoise, _noise_flatten, _noise_unflatten)
 
 
 def project_model(T_co, X_o, K):

@@ -249,6 +249,59 @@ def test_synthetic_noise_refuses_bad_rates_and_sizes_naming_the_field(kw, name):
         SyntheticNoise(**kw)
 
 
+def test_synthetic_noise_is_a_pytree_of_its_rates_with_the_image_size_static():
+    noise = SyntheticNoise(sigma_px=2.0, p_outlier=0.1, width=320, height=240, min_depth=0.05)
+    leaves, treedef = jax.tree.flatten(noise)
+    assert leaves == [2.0, 0.1, 0.0, 0.0, 0.05]
+    assert jax.tree.unflatten(treedef, leaves) == noise
+    other = jax.tree.structure(SyntheticNoise(width=640, height=240))
+    assert treedef != other  # the image size is part of the structure (a new compile)
+
+
+def test_one_compiled_synthetic_detector_serves_every_noise_level():
+    traces = []
+
+    def measure(key, noise):
+        traces.append(None)
+        return detector.synthetic(key, T_CO, X_O, K, noise)
+
+    f = jax.jit(measure)
+    for noise in (SyntheticNoise(sigma_px=0.5), NOISY):
+        got = f(KEYS[3], noise)
+        want = _synthetic(KEYS[3], T_CO, X_O, K, noise)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert len(traces) == 1
+
+
+def test_vmap_over_a_batch_of_noise_levels_equals_each_level_alone():
+    sigmas = np.array([0.5, 1.0, 3.0])
+    noise = SyntheticNoise(sigma_px=sigmas, p_dropout=np.array([0.0, 0.5, 0.9]))
+    axes = jax.tree.map(lambda x: 0 if np.ndim(x) else None, noise)
+    batch = jax.jit(jax.vmap(detector.synthetic, in_axes=(None, None, None, None, axes)))
+    m = batch(KEYS[4], T_CO, X_O, K, noise)
+    for i, s in enumerate(sigmas):
+        one = _synthetic(
+            KEYS[4], T_CO, X_O, K, SyntheticNoise(sigma_px=s, p_dropout=[0, 0.5, 0.9][i])
+        )
+        np.testing.assert_allclose(np.asarray(m.z[i]), np.asarray(one.z), rtol=1e-6, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(m.mask[i]), np.asarray(one.mask))
+        np.testing.assert_allclose(np.asarray(m.Q[i, :, 0, 0]), s**2, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"sigma_px": np.array([1.0, 0.0])}, "sigma_px"),
+        ({"p_dropout": np.array([0.5, 1.5])}, "p_dropout"),
+        ({"min_depth": np.array([0.1, np.inf])}, "min_depth"),
+    ],
+)
+def test_a_batch_of_rates_is_checked_entry_by_entry(kw, name):
+    with pytest.raises(ValueError, match=rf"^{name}\b"):
+        SyntheticNoise(**kw)
+
+
 def _frame(variances, mask):
     Q = jnp.stack([jnp.diag(jnp.asarray(v, jnp.float32)) for v in variances])
     z = jnp.arange(2.0 * len(variances), dtype=jnp.float32).reshape(-1, 2)

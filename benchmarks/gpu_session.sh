@@ -20,7 +20,8 @@
 #                                                shards with table1_synthetic --merge;
 #                                                DESIRED=taught: the teach-by-showing table
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
-#                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds)
+#                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
+#                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
 #   bash benchmarks/gpu_session.sh precision zigzag  # eval-keypoints on the shipped weights twice,
 #                                                XLA's default matmul precision (TF32 on the
 #                                                GPU) and JAX_DEFAULT_MATMUL_PRECISION=highest,
@@ -162,11 +163,13 @@ case "$phase" in
     # slow batch 1024 does not lose the others.
     {
       cat "$OUT/gpu.txt"
-      timeout "${CL_TIMEOUT:-120}" python3 -m benchmarks.bench_closed_loop --batch 1 64 \
-        --steps 20 --workers 16 --json "$OUT/closed_loop_1_64.json"
-      echo "exit status $? at $(( $(date +%s) - t_call )) s"
+      if [[ ${CL_SMALL:-1} == 1 ]]; then
+        timeout "${CL_TIMEOUT:-120}" python3 -m benchmarks.bench_closed_loop --batch 1 64 \
+          --steps 20 --workers 16 --json "$OUT/closed_loop_1_64.json"
+        echo "exit status $? at $(( $(date +%s) - t_call )) s"
+      fi
       timeout "${CL1024_TIMEOUT:-200}" python3 -m benchmarks.bench_closed_loop --batch 1024 \
-        --steps 10 --workers 16 --json "$OUT/closed_loop_1024.json"
+        --steps "${CL1024_STEPS:-10}" --workers 16 --json "$OUT/closed_loop_1024.json"
       echo "exit status $? at $(( $(date +%s) - t_call )) s"
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"

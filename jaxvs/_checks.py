@@ -46,6 +46,20 @@ def as_float(x, name: str, shape: Sequence[int | str | None], *, batch: bool = F
     return arr
 
 
+def real_scalar(x, name: str, dtype=None):
+    """``x`` as a JAX scalar (shape ``()``) of a real (integer or floating) dtype, cast to ``dtype``
+    when given, or a ValueError naming the argument. Traced values are checked too (their shape
+    and dtype are static); their value is not."""
+    arr = jnp.asarray(x)
+    if arr.dtype == bool or not (
+        jnp.issubdtype(arr.dtype, jnp.floating) or jnp.issubdtype(arr.dtype, jnp.integer)
+    ):
+        raise ValueError(f"{name} must be a real number, got dtype {arr.dtype}")
+    if arr.shape != ():
+        raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
+    return arr if dtype is None else arr.astype(dtype)
+
+
 def same_dim(name_a: str, a: int, name_b: str, b: int, what: str = "N") -> None:
     """Raise if two named dimensions disagree."""
     if a != b:

@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, ekf, se3, so3
-from jaxvs._checks import as_float, choice, finite_positive
+from jaxvs._checks import as_float, choice, finite_positive, real_scalar
 
 __all__ = [
     "pbvs_velocity",
@@ -50,6 +50,7 @@ def pbvs_velocity(T_co, T_cdo, gain):
     """
     T_co = as_float(T_co, "T_co", (4, 4))
     T_cdo = as_float(T_cdo, "T_cdo", (4, 4))
+    gain = real_scalar(gain, "gain", jnp.result_type(T_co, T_cdo))
     T_cdc = T_cdo @ se3.inverse(T_co)
     C, t = se3.to_rt(T_cdc)
     return -gain * jnp.concatenate([C.T @ t, so3.log(C)])
@@ -92,6 +93,7 @@ def _jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
 def _analytic_jacobian_and_velocity(state: ekf.EKFState, T_cdo, gain):
     """``(J, v_c)`` in closed form (see :func:`velocity_jacobian`)."""
     state, T_cdo = _state_and_target(state, T_cdo)
+    gain = real_scalar(gain, "gain", state.t.dtype)
     C_cdo, t_cdo = T_cdo[:3, :3], T_cdo[:3, 3]
     a = la.matvec(state.C, la.matvec(C_cdo.T, t_cdo))
     thetau = so3.log(la.matmul(C_cdo, state.C.T))
@@ -224,8 +226,16 @@ def saturate(v_c, v_max):
     if not jnp.issubdtype(v_c.dtype, jnp.floating):
         v_c = v_c.astype(jnp.result_type(float))
     bound = jnp.asarray(v_max, v_c.dtype)
+    if bound.ndim > 1 or (bound.ndim == 1 and bound.shape[0] != v_c.shape[-1]):
+        raise ValueError(
+            f"v_max must be a scalar or have shape ({v_c.shape[-1]},) to match v_c's last axis, "
+            f"got shape {tuple(bound.shape)}"
+        )
     ax = jnp.abs(v_c)
-    ratio = jnp.where(ax > bound, bound / jnp.maximum(ax, jnp.finfo(v_c.dtype).tiny), 1.0)
+    # Double where: the untaken branch's divisor is 1, so no 0 (or tiny) divisor puts an inf
+    # into a reverse-mode gradient (a twist with a zero entry, or the zero twist).
+    over = ax > bound
+    ratio = jnp.where(over, bound / jnp.where(over, ax, 1.0), 1.0)
     s = jnp.minimum(jnp.min(ratio, axis=-1, keepdims=True), 1.0)
     finite = jnp.all(jnp.isfinite(v_c), axis=-1, keepdims=True)
     return jnp.where(finite, v_c * s, jnp.zeros_like(v_c))

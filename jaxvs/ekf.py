@@ -43,7 +43,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, se3, so3
-from jaxvs._checks import as_float, bool_mask, choice, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, int_at_least, real_scalar, same_dim
 
 __all__ = [
     "EKFState",
@@ -151,7 +151,9 @@ def init(T_co, P0) -> EKFState:
 
 
 def pose(state: EKFState):
-    """The estimate ``T_co`` (4, 4)."""
+    """The estimate ``T_co`` (4, 4) (or (..., 4, 4) of a batched state)."""
+    if not isinstance(state, EKFState):
+        raise ValueError(f"state must be an EKFState, got {type(state).__name__}")
     return se3.from_rt(state.C, state.t)
 
 
@@ -184,6 +186,7 @@ def motion_model(t, C, v_c, dt, noise=None):
     """
     t, C = _check_tC(t, C)
     v_c = as_float(v_c, "v_c", (6,))
+    dt = real_scalar(dt, "dt", t.dtype)
     if noise is not None:
         v_c = v_c + as_float(noise, "noise", (6,))
     R = so3.exp(-v_c[3:] * dt)
@@ -201,6 +204,7 @@ def transition_jacobians(t, C, v_c, dt, propagation: Propagation = "consistent")
     t, C = _check_tC(t, C)
     v_c = as_float(v_c, "v_c", (6,))
     dtype = t.dtype
+    dt = real_scalar(dt, "dt", dtype)
     wdt = -v_c[3:] * dt
     R = so3.exp(wdt)
     Z = jnp.zeros((3, 3), dtype)
@@ -213,6 +217,13 @@ def transition_jacobians(t, C, v_c, dt, propagation: Propagation = "consistent")
         F = jnp.block([[R, Z], [Z, so3.right_jacobian_inv(so3.log(R @ C))]])
         G = jnp.eye(6, dtype=dtype)
     return F, G
+
+
+def _noise_sigma(sigma, name, dtype):
+    sigma = jnp.asarray(sigma)
+    if sigma.shape not in ((), (3,)):
+        raise ValueError(f"{name} must be a scalar or have shape (3,), got {tuple(sigma.shape)}")
+    return sigma.astype(dtype)
 
 
 def predict(
@@ -229,8 +240,10 @@ def predict(
       state: current estimate.
       v_c: camera twist ``[v_p, w]`` (6,), m/s and rad/s, camera frame (the last command).
       dt: step length, s.
-      sigma_v: standard deviation of the translational velocity noise, m/s (squared here).
-      sigma_w: standard deviation of the angular velocity noise, rad/s (squared here).
+      sigma_v: standard deviation of the translational velocity noise, m/s (squared here): a
+        scalar, or (3,) per camera axis.
+      sigma_w: standard deviation of the angular velocity noise, rad/s (squared here): a scalar,
+        or (3,) per camera axis.
       propagation: ``"consistent"`` (exact Jacobians, default) or ``"paper"`` (Eqs. 7-11).
 
     The predicted ``C`` is pulled back onto SO(3) (:func:`jaxvs.so3.renormalize`), as is the
@@ -239,9 +252,9 @@ def predict(
     state = _check_state(state)
     dtype = state.t.dtype
     v_c = as_float(v_c, "v_c", (6,)).astype(dtype)
-    dt = jnp.asarray(dt, dtype)
-    sv2 = jnp.square(jnp.asarray(sigma_v, dtype))
-    sw2 = jnp.square(jnp.asarray(sigma_w, dtype))
+    dt = real_scalar(dt, "dt", dtype)
+    sv2 = jnp.square(_noise_sigma(sigma_v, "sigma_v", dtype))
+    sw2 = jnp.square(_noise_sigma(sigma_w, "sigma_w", dtype))
     F, G = transition_jacobians(state.t, state.C, v_c, dt, propagation)
     t, C = motion_model(state.t, state.C, v_c, dt)
     C = so3.renormalize(C)
@@ -334,8 +347,7 @@ def update(
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
     mask = bool_mask(mask, n)
-    if not isinstance(iterations, int) or iterations < 1:
-        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+    iterations = int_at_least(iterations, "iterations", 1)
     gate_d2 = None if gate is None else chi2_2dof(gate)
 
     uv, p_c, H = measurement_jacobian(state.t, state.C, X_o, K)

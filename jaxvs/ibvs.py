@@ -22,10 +22,12 @@ non-finite result the velocity is zero and ``info.ok`` is False. Shapes are fixe
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, se3
@@ -113,15 +115,64 @@ def _svd_pinv_parts(L, rcond):
     return U, inv, Vt, sig, keep
 
 
+def _pinv_of_parts(U, inv, Vt):
+    return (Vt.T * inv[None, :]) @ U.T
+
+
+# The pseudo-inverse's derivatives in closed form (Golub & Pereyra 1973, for a locally constant
+# rank; the rank is the rcond cut's):
+#   dA+ = -A+ dA A+ + A+ A+^T dA^T (I - A A+) + (I - A+ A) dA^T A+^T A+,
+# instead of differentiating the SVD, whose derivative divides by sigma_i^2 - sigma_j^2 and is
+# NaN wherever singular values repeat (a centred square of four points, ViSP's textbook target,
+# has two such pairs). As ``jnp.linalg.pinv`` does.
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _pinv(L, rcond):
+    U, inv, Vt, _, _ = _svd_pinv_parts(L, rcond)
+    return _pinv_of_parts(U, inv, Vt)
+
+
+@_pinv.defjvp
+def _pinv_jvp(rcond, primals, tangents):
+    (L,), (dL,) = primals, tangents
+    Ap = _pinv(L, rcond)  # (n, m)
+    m, n = L.shape
+    term1 = -Ap @ dL @ Ap
+    term2 = Ap @ Ap.T @ dL.T @ (jnp.eye(m, dtype=L.dtype) - L @ Ap)
+    term3 = (jnp.eye(n, dtype=L.dtype) - Ap @ L) @ dL.T @ Ap.T @ Ap
+    return Ap, term1 + term2 + term3
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _pinv_apply(L, e, rcond):
+    """``(L^+ e, sigma, keep)`` from one SVD of ``L`` (m, n), ``e`` (m,)."""
+    U, inv, Vt, sig, keep = _svd_pinv_parts(L, rcond)
+    return Vt.T @ (inv * (U.T @ e)), sig, keep
+
+
+@_pinv_apply.defjvp
+def _pinv_apply_jvp(rcond, primals, tangents):
+    (L, e), (dL, de) = primals, tangents
+    U, inv, Vt, sig, keep = _svd_pinv_parts(L, rcond)
+    Ap = _pinv_of_parts(U, inv, Vt)  # (n, m)
+    y = Ap @ e
+    w = Ap.T @ y  # A+^T A+ e
+    r = e - L @ y  # (I - A A+) e
+    dy = -Ap @ (dL @ y) + Ap @ (Ap.T @ (dL.T @ r)) + dL.T @ w - Ap @ (L @ (dL.T @ w)) + Ap @ de
+    dsig = jnp.sum(U * (dL @ Vt.T), axis=0)  # u_i^T dL v_i
+    return (y, sig, keep), (dy, dsig, np.zeros(keep.shape, jax.dtypes.float0))
+
+
 def pinv(L, rcond=1e-6):
     """Moore-Penrose pseudo-inverse (n, m) of ``L`` (m, n) by SVD, as ``vpMatrix::pseudoInverse``.
 
     ``L^+ = V diag(1/sigma_i if sigma_i > rcond * sigma_max else 0) U^T``; a zero matrix gives
-    a zero pseudo-inverse.
+    a zero pseudo-inverse. Differentiable in both modes through the closed-form derivative of
+    the pseudo-inverse (constant rank), so also where singular values repeat.
     """
     L = as_float(L, "L", (None, None))
-    U, inv, Vt, _, _ = _svd_pinv_parts(L, rcond)
-    return (Vt.T * inv[None, :]) @ U.T
+    return _pinv(L, rcond)
 
 
 def velocity(
@@ -201,8 +252,8 @@ def velocity(
     L = jnp.where(rows[:, None], L, 0.0)
     e = jnp.where(col, s_u - ss_u, 0.0).reshape(-1)
 
-    U, inv, Vt, sig, keep = _svd_pinv_parts(L, rcond)
-    v = -gain * (Vt.T @ (inv * (U.T @ e)))
+    y, sig, keep = _pinv_apply(L, e, rcond)
+    v = -gain * y
 
     n_used = jnp.sum(used)
     ok = (n_used >= min_points) & jnp.all(jnp.isfinite(v))
@@ -246,6 +297,7 @@ def velocity_pixels(
     if uv.shape[0] == 0:
         raise ValueError("uv must have at least one row (N >= 1), got shape (0, 2)")
     uv_star = as_float(uv_star, "uv_star", ("N", 2))
+    same_dim("uv", uv.shape[0], "uv_star", uv_star.shape[0])
     K = as_float(K, "K", (3, 3))
     s = camera.normalize(K.astype(uv.dtype), uv)
     s_star = camera.normalize(K.astype(uv_star.dtype), uv_star)

@@ -13,8 +13,8 @@ batch dimensions; lengths are in metres, angles in radians, velocities in m/s an
   ``ADD(T_co_final, T_cdo) < add_frac * diameter``; SR comes with a Wilson score interval.
 
 Everything but :func:`summarize` (which builds a JSON-friendly dict of Python floats) is
-jittable and returns no NaN for finite inputs; a non-finite pose or point gives a NaN metric
-(never a silent 0) and a failed :func:`success`.
+jittable and returns no NaN for finite inputs; a non-finite pose or point gives a non-finite
+metric (NaN or inf, never a silent 0) and a failed :func:`success`.
 """
 
 from __future__ import annotations
@@ -143,12 +143,15 @@ def length_ratio(positions, p_start, p_desired, mask=None, *, eps=1e-9):
     ``p_start``, ``p_desired`` (3,) in the same frame. The denominator is clamped at ``eps``
     (1e-9 m) so that the value is finite: a pure rotation (start and desired centres equal) gives
     a huge ratio for any translation and 0 for none, which callers should treat as undefined.
+    A non-finite ``p_start``, ``p_desired`` or path gives NaN.
     """
     p_start = as_float(p_start, "p_start", (3,))
     p_desired = as_float(p_desired, "p_desired", (3,))
     length = path_length(positions, mask)
     straight = jnp.maximum(_norm(p_desired - p_start), eps)
-    return (length / straight).astype(length.dtype)
+    finite = jnp.isfinite(length) & jnp.isfinite(straight)
+    ratio = length / jnp.where(finite, straight, 1.0)
+    return jnp.where(finite, ratio, jnp.nan).astype(length.dtype)
 
 
 def success(
@@ -202,8 +205,16 @@ def wilson_interval(successes, trials, confidence=0.95):
 
     ``confidence`` is a Python float (static). ``successes`` and ``trials`` may be Python
     numbers, NumPy or JAX arrays (elementwise, jittable); ``trials == 0`` gives ``(0, 1)``.
-    The interval is clipped to ``[0, 1]``.
+    The interval is clipped to ``[0, 1]``. Concrete counts with ``successes < 0`` or
+    ``successes > trials`` raise a ValueError; traced ones are clipped to ``[0, trials]``.
     """
+    if not isinstance(successes, jax.core.Tracer) and not isinstance(trials, jax.core.Tracer):
+        k_np, n_np = np.asarray(successes, float), np.asarray(trials, float)
+        bad = (k_np < 0) | ((k_np > n_np) & (n_np > 0))
+        if np.any(bad):
+            raise ValueError(
+                f"successes must lie in [0, trials], got successes={successes!r}, trials={trials!r}"
+            )
     z = _normal_quantile(confidence)
     k = jnp.asarray(successes, dtype=jnp.result_type(float))
     n_raw = jnp.asarray(trials, dtype=k.dtype)
@@ -214,6 +225,12 @@ def wilson_interval(successes, trials, confidence=0.95):
     low = jnp.where(empty | (k <= 0), 0.0, jnp.clip(centre - half, 0.0, 1.0))
     high = jnp.where(empty | (k >= n), 1.0, jnp.clip(centre + half, 0.0, 1.0))
     return low, high
+
+
+def _scaled_to_unit(x):
+    """``x * 2^-e`` with ``2^(e-1) <= max|x| < 2^e`` (``x`` unchanged when it is all zero)."""
+    _, e = jnp.frexp(jnp.max(jnp.abs(x), initial=0.0))
+    return jnp.ldexp(x, -e)
 
 
 def pearson(a, b, mask=None):
@@ -234,16 +251,18 @@ def pearson(a, b, mask=None):
     w = use.astype(dtype)
     count = jnp.sum(w)
     c = jnp.maximum(count, 1.0)
-    a0 = jnp.where(use, a, 0.0)
-    b0 = jnp.where(use, b, 0.0)
+    # Each sample scaled by a power of two near 1 / max|x|: exact (r and every rounding in it
+    # are unchanged), and the sums of squares neither overflow nor underflow for any finite data.
+    a0 = _scaled_to_unit(jnp.where(use, a, 0.0))
+    b0 = _scaled_to_unit(jnp.where(use, b, 0.0))
     da = jnp.where(use, a0 - jnp.sum(a0) / c, 0.0)
     db = jnp.where(use, b0 - jnp.sum(b0) / c, 0.0)
     saa, sbb, sab = jnp.sum(da * da), jnp.sum(db * db), jnp.sum(da * db)
     # A constant sample has saa ~ 0 only up to the rounding of its mean: a variance below
     # count * (8 eps max|a|)^2 counts as none.
     eps = jnp.finfo(dtype).eps
-    floor_a = count * jnp.square(8 * eps * jnp.max(jnp.abs(a0)))
-    floor_b = count * jnp.square(8 * eps * jnp.max(jnp.abs(b0)))
+    floor_a = count * jnp.square(8 * eps * jnp.max(jnp.abs(a0), initial=0.0))
+    floor_b = count * jnp.square(8 * eps * jnp.max(jnp.abs(b0), initial=0.0))
     defined = (count >= 2) & (saa > floor_a) & (sbb > floor_b)
     denom = jnp.sqrt(jnp.where(defined, saa, 1.0)) * jnp.sqrt(jnp.where(defined, sbb, 1.0))
     return jnp.where(defined, jnp.clip(sab / denom, -1.0, 1.0), 0.0)
@@ -275,7 +294,15 @@ def summarize(success, te, re, lr, confidence=0.95, ddof=0):
       is ``None``; ``sr`` and ``sr_ci`` are ``None`` when ``B == 0``. Non-finite values of
       successful trials are kept (they would show a bug, not hide it).
     """
-    success = np.asarray(success).astype(bool).reshape(-1)
+    success = np.asarray(success).reshape(-1)
+    if success.dtype != bool:
+        numeric = success.dtype.kind in "iuf"
+        if not numeric or not np.all((success == 0) | (success == 1)):
+            raise ValueError(
+                "success must be booleans (or 0/1) per trial, got values "
+                f"{np.unique(success)[:5]} of dtype {success.dtype}"
+            )
+        success = success.astype(bool)
     B = success.shape[0]
     arrays = {}
     for name, x in (("te", te), ("re", re), ("lr", lr)):

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, ekf, se3, so3
-from jaxvs._checks import as_float, bool_mask, choice, finite_positive, same_dim
+from jaxvs._checks import as_float, bool_mask, choice, finite_positive, int_at_least, same_dim
 
 __all__ = ["PnPInfo", "solve", "dlt", "homography_start", "reprojection_cost", "ROBUST_KERNELS"]
 
@@ -331,8 +331,7 @@ def solve(
     choice(robust, "robust", ROBUST_KERNELS)
     if robust != "none":
         finite_positive(robust_scale, "robust_scale", f" (with robust={robust!r})")
-    if not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
+    iterations = int_at_least(iterations, "iterations", 0)
     mask = bool_mask(mask, n)
     if init is not None:
         init = as_float(init, "init", (4, 4)).astype(dtype)

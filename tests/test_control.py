@@ -425,3 +425,43 @@ def test_saturate_gives_zero_for_a_non_finite_twist_and_leaves_inf_limits_open()
 def test_saturate_refuses_a_limit_that_is_not_positive(bad):
     with pytest.raises(ValueError, match="v_max must be > 0"):
         control.saturate(np.ones(6), [0.3, 0.3, bad, 1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize(
+    "v",
+    [
+        np.zeros(6),
+        np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0]),  # over the box, zeros elsewhere
+        np.array([0.1, 0.0, 0.0, 0.0, 0.5, 0.0]),  # inside the box
+    ],
+)
+def test_saturate_gradient_is_finite_and_equals_forward_mode_with_zero_entries(v):
+    # A zero entry's untaken branch used to divide by a tiny number: -inf times a zero
+    # cotangent gave NaN in reverse mode.
+    f = lambda x: control.saturate(x, V_BOX)  # noqa: E731
+    J_rev = np.asarray(jax.jacrev(f)(jnp.asarray(v, jnp.float32)))
+    J_fwd = np.asarray(jax.jacfwd(f)(jnp.asarray(v, jnp.float32)))
+    assert np.all(np.isfinite(J_rev))
+    np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("v_max", [np.ones(3), np.ones((2, 6))])
+def test_saturate_refuses_limits_that_do_not_match_the_twist(v_max):
+    with pytest.raises(ValueError, match=r"^v_max must be a scalar or have shape \(6,\)"):
+        control.saturate(np.ones(6), v_max)
+
+
+def test_pbvs_gain_must_be_a_scalar():
+    with pytest.raises(ValueError, match=r"^gain must be a scalar"):
+        control.pbvs_velocity(T_CO, T_CDO, np.ones(2))
+
+
+@pytest.mark.parametrize("jacobian", control.VELOCITY_JACOBIANS)
+def test_a_float64_gain_keeps_a_float32_filter_in_float32(jacobian):
+    # The docstrings promise the state's dtype; a NumPy float64 gain (from a config) used to
+    # promote the twist and Sigma_v to float64 with x64 enabled.
+    state = ekf.init(jnp.asarray(T_CO, jnp.float32), jnp.asarray(prior_covariance(), jnp.float32))
+    gain = np.float64(0.7)
+    v, S = control.velocity_and_covariance(state, T_CDO, gain, jacobian=jacobian)
+    assert v.dtype == jnp.float32 and S.dtype == jnp.float32
+    assert control.pbvs_velocity_from_state(state, T_CDO, gain).dtype == jnp.float32

@@ -852,6 +852,8 @@ BAD_UPDATE = {
     "K int": (dict(K=lambda K_: K_.astype(np.int64)), "K"),
     "mask (N-1,)": (dict(mask=lambda m: np.ones(N_KP - 1, bool)), "mask"),
     "iterations 0": (dict(iterations=lambda i: 0), "iterations"),
+    "iterations True": (dict(iterations=lambda i: True), "iterations"),
+    "iterations 2.0": (dict(iterations=lambda i: 2.0), "iterations"),
     "gate 1.5": (dict(gate=lambda g: 1.5), "gate"),
 }
 
@@ -884,6 +886,38 @@ def test_predict_rejects_bad_velocity_naming_it(v_c, match):
     s, _, _ = _good()
     with pytest.raises(ValueError, match=match):
         ekf.predict(s, v_c, 0.05, 0.01, 0.01)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(dt=np.full(2, 0.05)), r"^dt must be a scalar"),
+        (dict(dt=np.full(3, 0.05)), r"^dt must be a scalar"),  # broadcast silently before
+        (dict(sigma_v=np.full(2, 0.01)), r"^sigma_v must be a scalar or have shape \(3,\)"),
+        (dict(sigma_w=np.ones((3, 3))), r"^sigma_w must be a scalar or have shape \(3,\)"),
+    ],
+)
+def test_predict_rejects_bad_step_or_noise_naming_it(kw, match):
+    s, _, _ = _good()
+    args = dict(dt=0.05, sigma_v=0.01, sigma_w=0.01) | kw
+    with pytest.raises(ValueError, match=match):
+        ekf.predict(s, np.zeros(6), **args)
+
+
+def test_predict_takes_per_axis_noise_as_three_scalars_would():
+    s, _, _ = _good()
+    v = np.array([0.05, -0.02, 0.01, 0.1, 0.0, -0.2])
+    one = ekf.predict(s, v, 0.05, 0.01, 0.02)
+    per_axis = ekf.predict(s, v, 0.05, np.full(3, 0.01), np.full(3, 0.02))
+    np.testing.assert_array_equal(np.asarray(one.P), np.asarray(per_axis.P))
+    anisotropic = ekf.predict(s, v, 0.05, np.array([0.01, 0.01, 0.05]), 0.02)
+    assert float(anisotropic.P[2, 2]) > float(one.P[2, 2])
+    assert float(anisotropic.P[0, 0]) == pytest.approx(float(one.P[0, 0]), rel=1e-12)
+
+
+def test_pose_of_something_that_is_not_a_state_names_the_argument():
+    with pytest.raises(ValueError, match=r"^state must be an EKFState"):
+        ekf.pose((np.zeros(3), np.eye(3)))
 
 
 @pytest.mark.parametrize(

@@ -352,3 +352,70 @@ def test_rotation_about_the_optical_axis_is_commanded_about_z():
     s, Z = _features(T, X_O)
     v, _ = _velocity(s, s_star, Z, Z_star, 1.0, "mean")
     assert float(v[5]) > 0.15 and float(np.linalg.norm(v[3:5])) < 0.02
+
+
+# ViSP's textbook target: a centred square of four points, whose interaction matrix has two pairs
+# of equal singular values (the SVD's own derivative divides by their difference).
+SQUARE = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+
+
+def _square_velocity(s):
+    s_star = 1.1 * SQUARE + 0.01
+    Z = jnp.full(4, 0.3, s.dtype)
+    return ibvs.velocity(s, jnp.asarray(s_star, s.dtype), Z, Z, 0.5)[0]
+
+
+def _central_difference(f, x, h):
+    cols = []
+    for i in range(x.size):
+        d = np.zeros(x.size)
+        d[i] = h
+        d = d.reshape(x.shape)
+        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * h))
+    return np.stack(cols, -1).reshape(*np.shape(f(x)), *x.shape)
+
+
+def test_velocity_derivatives_are_finite_and_exact_at_repeated_singular_values():
+    s = jnp.asarray(SQUARE, jnp.float64)
+    sig = np.linalg.svd(
+        np.asarray(ibvs.interaction_matrices(s, jnp.full(4, 0.3))), compute_uv=False
+    )
+    assert np.isclose(sig[0], sig[1]) and np.isclose(sig[4], sig[5])  # the degenerate case
+    J_fwd = np.asarray(jax.jacfwd(_square_velocity)(s))
+    J_rev = np.asarray(jax.jacrev(_square_velocity)(s))
+    J_num = _central_difference(_square_velocity, np.asarray(s), 1e-6)
+    assert np.all(np.isfinite(J_fwd)) and np.all(np.isfinite(J_rev))
+    np.testing.assert_allclose(J_fwd, J_num, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-10, atol=1e-10)
+
+
+def test_velocity_gradient_is_finite_at_repeated_singular_values_in_float32():
+    g = jax.jit(jax.grad(lambda s: jnp.sum(_square_velocity(s))))(jnp.asarray(SQUARE, jnp.float32))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("shape", [(8, 6), (6, 8), (8, 6, "rank 4")])
+def test_pinv_jacobian_equals_central_differences(shape):
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=shape[:2])
+    if len(shape) == 3:  # a rank-deficient matrix: the cut keeps the rank under the difference
+        U, _, Vt = np.linalg.svd(L, full_matrices=False)
+        L = U[:, :4] @ np.diag([3.0, 2.0, 1.5, 1.0]) @ Vt[:4]
+    L = jnp.asarray(L, jnp.float64)
+    J_fwd = np.asarray(jax.jacfwd(ibvs.pinv)(L))
+    J_rev = np.asarray(jax.jacrev(ibvs.pinv)(L))
+    if len(shape) == 3:
+        # The pseudo-inverse is differentiable along rank-preserving directions only: compare
+        # on perturbations inside the matrix's row and column spaces.
+        U, _, Vt = np.linalg.svd(np.asarray(L), full_matrices=False)
+        D = U[:, :4] @ rng.normal(size=(4, 4)) @ Vt[:4]
+        h = 1e-6
+        num = (np.linalg.pinv(np.asarray(L) + h * D) - np.linalg.pinv(np.asarray(L) - h * D)) / (
+            2 * h
+        )
+        np.testing.assert_allclose(np.einsum("ijkl,kl->ij", J_fwd, D), num, rtol=1e-6, atol=1e-6)
+    else:
+        np.testing.assert_allclose(
+            J_fwd, _central_difference(np.linalg.pinv, np.asarray(L), 1e-6), atol=1e-6
+        )
+    np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-9, atol=1e-9)

@@ -292,3 +292,49 @@ def test_pose_metrics_need_at_least_one_model_point(fn, extra):
     args = (np.zeros(6), T, T) if fn is metrics.success else (T, T)
     with pytest.raises(ValueError, match=r"\bpoints\b.*at least one row"):
         fn(*args, np.zeros((0, 3)), *extra)
+
+
+def test_pearson_of_no_samples_is_zero():
+    empty = np.zeros(0)
+    assert float(metrics.pearson(empty, empty)) == 0.0
+    assert float(_pearson(empty, empty)) == 0.0
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e-12, 1e12, 1e30])
+def test_pearson_is_scale_invariant_in_float32(scale):
+    # The sums of squares of unscaled data overflowed (or underflowed) float32 and gave 0.
+    x = np.arange(30.0, dtype=np.float32)
+    y = (x + np.sin(x)).astype(np.float32)
+    r = float(_pearson(x, y))
+    assert float(_pearson((scale * x).astype(np.float32), y)) == pytest.approx(r, rel=1e-6)
+    assert float(_pearson(x, (scale * y).astype(np.float32))) == pytest.approx(r, rel=1e-6)
+
+
+@pytest.mark.parametrize("which", ["p_start", "p_desired", "positions"])
+def test_length_ratio_of_a_non_finite_input_is_nan(which):
+    args = dict(
+        positions=np.linspace([0, 0, 0], [1, 0, 0], 5),
+        p_start=np.zeros(3),
+        p_desired=np.array([1.0, 0, 0]),
+    )
+    args[which] = np.where(np.ones_like(args[which], bool), np.inf, args[which])
+    assert np.isnan(float(_lr(args["positions"], args["p_start"], args["p_desired"])))
+
+
+@pytest.mark.parametrize("success", [[1, 0, 0.2], [True, np.nan, False], ["yes", "no", "no"]])
+def test_summarize_refuses_successes_that_are_not_booleans(success):
+    # astype(bool) used to count 0.2 and NaN as successes.
+    with pytest.raises(ValueError, match=r"^success must be booleans"):
+        metrics.summarize(success, np.zeros(3), np.zeros(3), np.zeros(3))
+
+
+def test_summarize_takes_zeros_and_ones_as_booleans():
+    as_int = metrics.summarize([1, 0, 1], np.zeros(3), np.zeros(3), np.ones(3))
+    as_bool = metrics.summarize([True, False, True], np.zeros(3), np.zeros(3), np.ones(3))
+    assert as_int == as_bool
+
+
+@pytest.mark.parametrize("k, n", [(6, 5), (-1, 5), (np.array([1, 7]), np.array([5, 5]))])
+def test_wilson_interval_refuses_counts_outside_zero_to_trials(k, n):
+    with pytest.raises(ValueError, match=r"^successes must lie in \[0, trials\]"):
+        metrics.wilson_interval(k, n)

@@ -347,10 +347,17 @@ def test_robust_scale_must_be_finite_and_positive_with_a_kernel(robust, scale):
         pnp.solve(project(K, T_CO, X_O), I2, X_O, K, robust=robust, robust_scale=scale)
 
 
-@pytest.mark.parametrize("iterations", [-1, 2.0, None])
+@pytest.mark.parametrize("iterations", [-1, 2.0, None, True])
 def test_iterations_must_be_an_int_of_at_least_zero(iterations):
     with pytest.raises(ValueError, match=r"\biterations\b"):
         pnp.solve(project(K, T_CO, X_O), I2, X_O, K, iterations=iterations)
+
+
+def test_iterations_may_be_a_numpy_int():
+    z = project(K, T_CO, X_O)
+    T_np, _ = pnp.solve(z, I2, X_O, K, iterations=np.int64(5))
+    T_py, _ = pnp.solve(z, I2, X_O, K, iterations=5)
+    np.testing.assert_array_equal(np.asarray(T_np), np.asarray(T_py))
 
 
 _XY = (project(K, T_CO, X_O) - K[:2, 2]) / np.diag(K)[:2]  # normalised image points

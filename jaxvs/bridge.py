@@ -290,8 +290,9 @@ def _vector6_positive(x, field: str) -> tuple:
 
 def _intrinsics(x, field: str) -> tuple:
     K = _array(x, field, (3, 3))
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ProtocolError(field, "focal lengths K[0][0] and K[1][1] must be > 0")
+    if not (0 < K[0, 0] <= 1e6 and 0 < K[1, 1] <= 1e6):
+        # 1e6 px: far beyond any lens, and well inside the servo's float32.
+        raise ProtocolError(field, "focal lengths K[0][0] and K[1][1] must be in (0, 1e6] px")
     if not (K[0, 1] == 0 and K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1):
         raise ProtocolError(field, "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
     return tuple(map(tuple, K.tolist()))
@@ -372,7 +373,9 @@ _CONFIG_PARSERS: dict[str, Callable[[Any, str], Any]] = {
     "dt": lambda x, f: _number(x, f, lo=0, hi=1.0, lo_open=True),
     "sigma_v": lambda x, f: _number(x, f, lo=0, hi=10, lo_open=True),
     "sigma_w": lambda x, f: _number(x, f, lo=0, hi=10, lo_open=True),
-    "sigma_px": lambda x, f: _number(x, f, lo=0, hi=1000, lo_open=True),
+    # sigma_px^2 I must lie where explicit covariances must ([1e-6, 1e8] px^2): a smaller one
+    # is zero in float32, and every keypoint would be dropped as having no covariance.
+    "sigma_px": lambda x, f: _number(x, f, lo=1e-3, hi=1000),
     "entropy_threshold": lambda x, f: _optional(x, _number, f),
     "slow_factor": lambda x, f: _number(x, f, lo=0, hi=1),
     "entropy_lost": lambda x, f: _optional(x, _number, f),
@@ -1044,7 +1047,10 @@ class _Servo:
         out = self.c.unpack(out)
         if started_from is not None:
             out["n_used"] = started_from
-        self.bad_frames = self.bad_frames + 1 if out["n_used"] < cfg.min_keypoints else 0
+        # A bad frame: too few usable keypoints, or (PBVS, IBVS) no pose from this frame's PnP,
+        # whose zero velocity and previous pose are no servo (the EKF predicts through it).
+        bad = out["n_used"] < cfg.min_keypoints or (cfg.method != "ekf" and not out["ok"])
+        self.bad_frames = self.bad_frames + 1 if bad else 0
         reason = None
         if not out["finite"]:
             reason = "the estimate became non-finite or its velocity covariance degenerate"

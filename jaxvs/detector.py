@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, se3
-from jaxvs._checks import as_float, bool_mask, int_at_least
+from jaxvs._checks import as_float, bool_mask, int_at_least, real_number
 
 __all__ = [
     "Measurement",
@@ -130,27 +130,32 @@ class SyntheticNoise:
             raise ValueError(f"min_depth must be a finite number, got {self.min_depth!r}")
 
 
-_NOISE_LEAVES = ("sigma_px", "p_outlier", "p_dropout", "p_frame_drop", "min_depth")
+def _register_checked_dataclass(cls, data_fields, meta_fields=()):
+    """Register a frozen dataclass whose constructor validates as a pytree that is rebuilt
+    without it: JAX rebuilds pytrees with placeholder leaves (vmap's in_axes, tree prefixes,
+    ``jax.tree.map(lambda _: 0, x)``), which the checks would refuse. Validation is the
+    constructor's job, for values a user writes."""
+
+    def flatten(x):
+        return tuple(getattr(x, f) for f in data_fields), tuple(getattr(x, f) for f in meta_fields)
+
+    def unflatten(aux, children):
+        x = object.__new__(cls)
+        for name, value in zip(data_fields, children, strict=True):
+            object.__setattr__(x, name, value)
+        for name, value in zip(meta_fields, aux, strict=True):
+            object.__setattr__(x, name, value)
+        return x
+
+    jax.tree_util.register_pytree_node(cls, flatten, unflatten)
+    return cls
 
 
-def _noise_flatten(noise: SyntheticNoise):
-    children = tuple(getattr(noise, f) for f in _NOISE_LEAVES)
-    return children, (noise.width, noise.height)
-
-
-def _noise_unflatten(aux, children) -> SyntheticNoise:
-    # Not through __init__: JAX rebuilds pytrees with placeholder leaves (vmap's in_axes, tree
-    # prefixes, None), which the constructor's checks would refuse; validation is the
-    # constructor's job, for values a user writes.
-    noise = object.__new__(SyntheticNoise)
-    for name, value in zip(_NOISE_LEAVES, children, strict=True):
-        object.__setattr__(noise, name, value)
-    object.__setattr__(noise, "width", aux[0])
-    object.__setattr__(noise, "height", aux[1])
-    return noise
-
-
-jax.tree_util.register_pytree_node(SyntheticNoise, _noise_flatten, _noise_unflatten)
+_register_checked_dataclass(
+    SyntheticNoise,
+    ("sigma_px", "p_outlier", "p_dropout", "p_frame_drop", "min_depth"),
+    ("width", "height"),
+)
 
 
 def project_model(T_co, X_o, K):
@@ -161,6 +166,7 @@ def project_model(T_co, X_o, K):
 
 def synthetic(key, T_co, X_o, K, noise: SyntheticNoise = SyntheticNoise()) -> Measurement:
     """Synthetic keypoints of the true pose ``T_co`` (4, 4): projection + noise + failures."""
+    X_o = as_float(X_o, "X_o", (None, 3))
     dtype = X_o.dtype
     k_noise, k_out, k_pos, k_drop, k_frame = jax.random.split(key, 5)
     uv, depth = project_model(T_co, X_o, K)
@@ -217,7 +223,9 @@ frame (``"isotropic"``, :func:`isotropic`); the network detector's and ``jaxvs s
 
 def isotropic(meas: Measurement) -> Measurement:
     """The frame's keypoints with one covariance each: ``s^2 I``, ``s^2`` the mean eigenvalue
-    ``mean_i tr(Q_i) / 2`` over the reported keypoints (``mask``).
+    ``mean_i tr(Q_i) / 2`` over the reported keypoints (``mask``) whose covariance is usable
+    (finite, symmetric, positive definite); a keypoint whose covariance is not keeps its own, so
+    the filter and the PnP still leave it out.
 
     The frame keeps its overall uncertainty and loses the per-keypoint weights. For the shipped
     networks that is the better pose: their voting spread ranks keypoints weakly (Spearman 0.3-0.4
@@ -226,15 +234,17 @@ def isotropic(meas: Measurement) -> Measurement:
     parts). ``z``, ``mask`` and ``frame_ok`` are unchanged; a frame with no keypoint gets ``I``.
     Jittable and vmappable; compose it onto a detector with :func:`map_measurements`.
     """
-    m = meas.mask
+    good = la.is_covariance2(meas.Q)
+    m = meas.mask & good
     half_trace = 0.5 * (meas.Q[..., 0, 0] + meas.Q[..., 1, 1])  # (N,)
     n = jnp.sum(m, -1)
     s2 = jnp.sum(jnp.where(m, half_trace, 0.0), -1) / jnp.maximum(n, 1)
     s2 = jnp.where(n > 0, s2, 1.0).astype(meas.Q.dtype)
     eye = jnp.eye(2, dtype=meas.Q.dtype)
-    return dataclasses.replace(
-        meas, Q=jnp.broadcast_to(s2[..., None, None, None] * eye, meas.Q.shape)
-    )
+    Q = jnp.broadcast_to(s2[..., None, None, None] * eye, meas.Q.shape)
+    # A keypoint reported without a usable covariance keeps its own, so the filter and the PnP
+    # still leave it out, and it does not spoil the frame's mean.
+    return dataclasses.replace(meas, Q=jnp.where(good[..., None, None], Q, meas.Q))
 
 
 def map_measurements(det: Detector, fn: Callable[[Measurement], Measurement]) -> Detector:
@@ -256,7 +266,6 @@ def map_measurements(det: Detector, fn: Callable[[Measurement], Measurement]) ->
     return Detector(init=det.init, measure=measure, measure_active=active)
 
 
-@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Conditions:
     """Per-trial rates of the scene detector (a pytree of scalars, so conditions are data and one
@@ -297,8 +306,30 @@ class Conditions:
     p_clutter: float = 0.0
     p_frame_drop: float = 0.0
 
+    def __post_init__(self):
+        # Python and NumPy numbers only: traced or array rates (a batch of conditions, or
+        # scenarios.sample's per-trial ones) pass unchecked.
+        def check(name, ok, what):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, int | float | np.integer | np.floating):
+                return
+            if not (math.isfinite(x) and ok(float(x))):
+                raise ValueError(f"{name} must be {what}, got {x!r}")
+
+        for name in ("sigma_px", "occluded_offset_px", "burst_noise_factor"):
+            check(name, lambda v: v > 0, "a finite number > 0")
+        check("sigma_spread", lambda v: v >= 0, "a finite number >= 0")
+        check("anisotropy", lambda v: v >= 1, "an axis ratio >= 1")
+        check("burst_frames", lambda v: v >= 1, "a mean length >= 1 frame")
+        for f in dataclasses.fields(self):
+            if f.name.startswith("p_") or f.name == "burst_outlier":
+                check(f.name, lambda v: 0 <= v <= 1, "a probability in [0, 1]")
+
     def astype(self, dtype) -> Conditions:
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
+
+
+_register_checked_dataclass(Conditions, tuple(f.name for f in dataclasses.fields(Conditions)))
 
 
 NORMAL = Conditions()
@@ -362,12 +393,17 @@ def scene_detector(
     averages away while the camera stands still; 1: a network's error at one view, the same in
     every frame of it (a filter that takes frames as independent grows over-confident).
     """
-    persistent = float(persistent)
+    persistent_in = persistent
+    persistent = real_number(persistent, "persistent")
     if not 0.0 <= persistent <= 1.0:
-        raise ValueError(f"persistent must be a fraction in [0, 1], got {persistent!r}")
+        raise ValueError(f"persistent must be a fraction in [0, 1], got {persistent_in!r}")
+    int_at_least(width, "width", 1)
+    int_at_least(height, "height", 1)
+    if not math.isfinite(real_number(min_depth, "min_depth")):
+        raise ValueError(f"min_depth must be a finite number, got {min_depth!r}")
     from jaxvs import raycast  # local: raycast is only needed for scene detectors
 
-    X_o = jnp.asarray(X_o)
+    X_o = as_float(X_o, "X_o", (None, 3))
     dtype = X_o.dtype
     K = jnp.asarray(K, dtype)
     n = X_o.shape[0]
@@ -425,8 +461,10 @@ def scene_detector(
         z = jnp.where((hidden & ~hidden_missing)[:, None], uv + shift, z)
 
         # Clutter: keypoints pulled to the distractor's projection.
-        uv_d = camera.project(K, C @ st.distractor + t)
-        clutter = jax.random.uniform(ks[7], (n,)) < c.p_clutter
+        p_d = C @ st.distractor + t
+        uv_d = camera.project(K, p_d)
+        # (A distractor behind the camera projects to a mirrored pixel: it attracts nothing.)
+        clutter = (jax.random.uniform(ks[7], (n,)) < c.p_clutter) & (p_d[2] > min_depth)
         z = jnp.where(
             clutter[:, None], uv_d + c.sigma_px * jax.random.normal(ks[8], (n, 2), dtype), z
         )

@@ -24,11 +24,13 @@ which cancels a detector's error that repeats at the same view.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, control, ekf, ibvs, metrics, pnp, se3, so3
@@ -115,6 +117,20 @@ class Slowdown:
     slow_factor: float = 0.1
     smooth_width: float | None = None
 
+    def __post_init__(self):
+        # Concrete values only: the bridge builds one from traced parameters.
+        def concrete(x):
+            return not isinstance(x, jax.core.Tracer)
+
+        if concrete(self.threshold) and math.isnan(real_number(self.threshold, "threshold")):
+            raise ValueError("threshold must be a number of nats (inf: never), got nan")
+        if concrete(self.slow_factor):
+            f = real_number(self.slow_factor, "slow_factor")
+            if not 0.0 <= f <= 1.0:
+                raise ValueError(f"slow_factor must lie in [0, 1] (a slow-down), got {f!r}")
+        if self.smooth_width is not None and concrete(self.smooth_width):
+            finite_positive(self.smooth_width, "smooth_width")
+
     def apply(self, v, h):
         return control.scale_velocity(v, h, self.threshold, self.slow_factor, self.smooth_width)
 
@@ -166,6 +182,15 @@ class EKFControllerState:
     T_cdo: jax.Array
     initialised: jax.Array
     bad_frames: jax.Array = dataclasses.field(default_factory=lambda: jnp.zeros((), jnp.int32))
+
+
+def _check_noise_sigma(sigma, name):
+    """A concrete velocity-noise standard deviation, scalar or (3,), must be finite and >= 0."""
+    if isinstance(sigma, jax.core.Tracer):
+        return
+    s = np.asarray(sigma, dtype=float)
+    if not np.all(np.isfinite(s) & (s >= 0.0)):
+        raise ValueError(f"{name} must be finite and >= 0, got {sigma!r}")
 
 
 def ekf_controller(
@@ -238,6 +263,10 @@ def ekf_controller(
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     # As ekf.predict and ekf.update check them when the step is traced: here, at once.
     choice(propagation, "propagation", get_args(ekf.Propagation))
+    finite_positive(gain, "gain")
+    finite_positive(dt, "dt")
+    _check_noise_sigma(sigma_v, "sigma_v")
+    _check_noise_sigma(sigma_w, "sigma_w")
     if gate is not None:
         ekf.chi2_2dof(real_number(gate, "gate"))
     if not isinstance(iterations, int) or iterations < 1:
@@ -261,7 +290,15 @@ def ekf_controller(
         raise ValueError(f"init_robust must be one of {pnp.ROBUST_KERNELS}, got {init_robust!r}")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
-    floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
+    floor = jnp.asarray(P0_floor, X_o.dtype)
+    if floor.shape != (6,) or not (
+        isinstance(floor, jax.core.Tracer) or bool(jnp.all(jnp.isfinite(floor) & (floor >= 0)))
+    ):
+        raise ValueError(
+            "P0_floor must be 6 finite standard deviations >= 0 (m, m, m, rad, rad, rad), "
+            f"got {P0_floor!r}"
+        )
+    floor = jnp.square(floor)
     fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
 
     def initial_P(info: pnp.PnPInfo, frames=1):
@@ -498,6 +535,7 @@ def pbvs_controller(
     PnP fails gives zero velocity.
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
+    finite_positive(gain, "gain")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     first = _pnp_init(X_o, K, robust)
@@ -542,6 +580,7 @@ def ibvs_controller(
     and ``"mean"``) come from the per-frame PnP pose, the desired ones from ``T_cdo``.
     """
     choice(mode, "mode", ibvs.MODES)
+    finite_positive(gain, "gain")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
     first = _pnp_init(X_o, K, robust)
@@ -639,8 +678,7 @@ class EpisodeConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.desired not in DESIRED:
             raise ValueError(f"desired must be one of {DESIRED}, got {self.desired!r}")
-        if not (isinstance(self.teach_frames, int) and self.teach_frames >= 1):
-            raise ValueError(f"teach_frames must be an int >= 1, got {self.teach_frames!r}")
+        int_at_least(self.teach_frames, "teach_frames", 1)
 
 
 @jax.tree_util.register_dataclass

@@ -89,6 +89,21 @@ def test_configure_rejects_principal_point_outside_the_image():
     assert e.value.field == "K"
 
 
+@pytest.mark.parametrize(
+    "fields, name",
+    [
+        ({"sigma_px": 1e-25}, "sigma_px"),  # sigma^2 = 0 in float32: every keypoint dropped
+        ({"sigma_px": 5e-4}, "sigma_px"),
+        ({"K": [[1e39, 0, 320], [0, 615, 240], [0, 0, 1]]}, "K"),  # inf in float32
+        ({"K": [[615, 0, 320], [0, 2e6, 240], [0, 0, 1]]}, "K"),
+    ],
+)
+def test_configure_refuses_values_the_float32_servo_cannot_hold(fields, name):
+    with pytest.raises(bridge.ProtocolError) as e:
+        bridge.parse_configure({"type": "configure", **fields}, CFG)
+    assert e.value.field == name
+
+
 def test_desired_pose_must_be_rigid():
     T = np.eye(4)
     T[0, 1] = 0.5
@@ -537,3 +552,22 @@ def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_se
     P0 = np.asarray(jax.jit(ctrl.init)(np.asarray(cfg.T_cdo, np.float32), meas).filter.P)
     P1 = np.asarray(server.servo.cs.filter.P)
     assert np.trace(P1) >= 0.99 * np.trace(P0)
+
+
+@pytest.mark.parametrize("method", ["pbvs", "ibvs"])
+def test_a_pnp_that_keeps_failing_loses_the_per_frame_servos_after_lost_frames(method):
+    # Nine keypoints on one pixel: enough keypoints, no pose. The reply used to stay ok (zero
+    # velocity, the previous pose) for ever, with no re-initialisation.
+    cfg = bridge.ServoConfig(method=method, max_age=None, lost_frames=3)
+    server = bridge.Server(cfg)
+    good = FakeDetector(cfg).z.tolist()
+    r = handle(server, kp_frame(seq=0, keypoints=good, stamp=time.time()))
+    assert r["status"] == "ok", r
+    same = [[320.0, 240.0]] * N
+    statuses = [
+        handle(server, kp_frame(seq=i, keypoints=same, stamp=time.time()))["status"]
+        for i in range(1, 4)
+    ]
+    assert statuses == ["ok", "ok", "lost"]
+    r = handle(server, kp_frame(seq=4, keypoints=good, stamp=time.time()))
+    assert r["status"] == "ok", r  # re-initialised by PnP on the next good frame

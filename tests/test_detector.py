@@ -4,6 +4,7 @@ The reference projection is NumPy (tests/helpers.project); statistics are over a
 PRNG keys, with tolerances of several standard errors.
 """
 
+import dataclasses
 import functools
 import re
 
@@ -349,3 +350,44 @@ def test_map_measurements_applies_to_measure_and_measure_active():
         detector.stateless(lambda k, T: base.measure(0, k, T)[1]), detector.isotropic
     )
     assert plain.measure_active is None
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"sigma_px": 0.0}, "sigma_px"),  # every keypoint's noise factor was NaN: empty frames
+        ({"p_dropout": 2.0}, "p_dropout"),
+        ({"burst_outlier": -0.1}, "burst_outlier"),
+        ({"burst_frames": 0.5}, "burst_frames"),
+        ({"anisotropy": 0.5}, "anisotropy"),
+        ({"sigma_spread": float("nan")}, "sigma_spread"),
+    ],
+)
+def test_conditions_refuse_bad_rates_naming_the_field(kw, name):
+    with pytest.raises(ValueError, match=rf"^{name}\b"):
+        detector.Conditions(**kw)
+
+
+def test_conditions_rebuild_from_placeholder_leaves_for_vmap():
+    # vmap's in_axes written as the tree of zeros: not a condition a user built.
+    batch = jax.tree.map(lambda x: jnp.full((3,), x), detector.ADVERSE)
+    axes = jax.tree.map(lambda _: 0, detector.ADVERSE)
+    out = jax.vmap(lambda c: c.sigma_px * c.p_dropout, in_axes=(axes,))(batch)
+    np.testing.assert_allclose(np.asarray(out), 1.5 * 0.03, rtol=1e-6)
+
+
+def test_isotropic_leaves_a_keypoint_without_a_usable_covariance_out_of_the_mean():
+    # One NaN covariance used to make every keypoint's covariance NaN: the frame lost them all.
+    m = _frame([[1.0, 3.0], [5.0, 7.0], [1.0, 1.0]], [True, True, True])
+    Q = m.Q.at[2].set(jnp.nan)
+    iso = detector.isotropic(dataclasses.replace(m, Q=Q))
+    np.testing.assert_allclose(np.asarray(iso.Q[:2]), np.broadcast_to(4.0 * np.eye(2), (2, 2, 2)))
+    assert np.all(np.isnan(np.asarray(iso.Q[2])))  # still not a covariance: still left out
+
+
+def test_synthetic_takes_model_points_as_a_list():
+    key = jax.random.PRNGKey(3)
+    as_list = detector.synthetic(key, T_CO, np.asarray(X_O).tolist(), K, NOISELESS)
+    as_array = detector.synthetic(key, T_CO, jnp.asarray(X_O), K, NOISELESS)
+    np.testing.assert_array_equal(as_list.z, as_array.z)
+    np.testing.assert_array_equal(as_list.mask, as_array.mask)

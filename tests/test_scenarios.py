@@ -223,7 +223,44 @@ def test_reported_covariance_is_calibrated_under_persistent_noise():
     assert np.mean(d2) == pytest.approx(2.0, rel=0.1)  # chi-square, 2 dof
 
 
-@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), None, "0.5"])
 def test_persistent_outside_the_unit_interval_is_an_error_naming_it(bad):
     with pytest.raises(ValueError, match="persistent"):
         detector.scene_detector(X_O, K, persistent=bad)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(width=0), r"^width must be an int >= 1"),
+        (dict(height=480.0), r"^height must be an int >= 1"),
+        (dict(min_depth=float("nan")), r"^min_depth must be a finite number"),
+        (dict(X_o=np.zeros((4, 2))), r"^X_o must have shape \(\.\.\., 3\)"),
+    ],
+)
+def test_scene_detector_refuses_a_bad_image_size_depth_or_model_naming_it(kw, match):
+    args = dict(X_o=X_O, K=K) | kw
+    with pytest.raises(ValueError, match=match):
+        detector.scene_detector(**args)
+
+
+def test_a_distractor_behind_the_camera_attracts_no_keypoint(batches):
+    # It projects to a mirrored pixel inside the image; with p_clutter 1 every keypoint used
+    # to be reported there.
+    _, adverse = batches
+    one = jax.tree.map(lambda x: x[:1], adverse)
+    cond = jax.tree.map(
+        lambda x: x,
+        dataclasses.replace(one.conditions, p_clutter=jnp.ones(1), p_outlier=jnp.zeros(1)),
+    )
+    C, t = se3.to_rt(one.T_co[0])
+    behind = C.T @ (jnp.array([0.0, 0.0, -0.5]) - t)  # object frame, 0.5 m behind the camera
+    sc = dataclasses.replace(one, conditions=cond, distractor=behind[None])
+    det = detector.scene_detector(X_O, K)
+    st = det.init(jax.random.PRNGKey(0), jax.tree.map(lambda x: x[0], sc))
+    _, m = det.measure(st, jax.random.PRNGKey(1), one.T_co[0])
+    p_d = C @ behind + t
+    mirrored = np.asarray(camera.project(K, p_d))
+    z = np.asarray(m.z)[np.asarray(m.mask)]
+    assert z.shape[0] > 0
+    assert np.all(np.linalg.norm(z - mirrored, axis=-1) > 20.0)

@@ -731,7 +731,12 @@ def test_taught_desired_needs_a_controller_that_can_teach():
 
 @pytest.mark.parametrize(
     "kw, match",
-    [({"desired": "shown"}, "desired"), ({"teach_frames": 0}, "teach_frames")],
+    [
+        ({"desired": "shown"}, "desired"),
+        ({"teach_frames": 0}, "teach_frames"),
+        ({"teach_frames": True}, "teach_frames"),
+        ({"teach_frames": 2.0}, "teach_frames"),
+    ],
 )
 def test_episode_config_refuses_unknown_desired_and_teach_frames(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -844,3 +849,58 @@ def test_velocity_error_statistics_are_against_the_pose_the_episode_servoed_to()
     ep = dataclasses.replace(ep, T_cdo=T_taught, v=v)
     stats = evaluation._uncertainty_stats(ep, 1.0)
     assert float(stats["mean_err"]) < 1e-5
+
+
+@pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
+@pytest.mark.parametrize("gain", [0.0, -1.0, float("nan")])
+def test_controllers_refuse_a_gain_that_is_not_positive(method, gain):
+    # A negative gain servoed away from the goal; NaN gave NaN twists.
+    with pytest.raises(ValueError, match=r"^gain must be a finite number > 0"):
+        servo.make_controller(method, X_O, K, 1 / 30, gain=gain)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(dt=0.0), r"^dt must be a finite number > 0"),
+        (dict(dt=float("nan")), r"^dt must be a finite number > 0"),
+        (dict(sigma_v=-0.01), r"^sigma_v must be finite and >= 0"),
+        (dict(sigma_w=float("inf")), r"^sigma_w must be finite and >= 0"),
+    ],
+)
+def test_the_ekf_controller_refuses_a_bad_period_or_noise(kw, match):
+    args = dict(dt=1 / 30) | kw
+    with pytest.raises(ValueError, match=match):
+        servo.ekf_controller(X_O, K, args.pop("dt"), **args)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(threshold=0.0, slow_factor=-1.0), r"^slow_factor must lie in \[0, 1\]"),
+        (dict(threshold=0.0, slow_factor=5.0), r"^slow_factor must lie in \[0, 1\]"),
+        (dict(threshold=float("nan")), r"^threshold must be a number of nats"),
+        (dict(threshold=0.0, smooth_width=0.0), r"^smooth_width must be a finite number > 0"),
+    ],
+)
+def test_slowdown_refuses_what_would_not_slow_the_robot(kw, match):
+    # slow_factor -1 reversed the twist above the threshold; a NaN threshold switched it off.
+    with pytest.raises(ValueError, match=match):
+        servo.Slowdown(**kw)
+
+
+def test_slowdown_takes_traced_parameters_and_an_infinite_threshold():
+    servo.Slowdown(float("inf"))  # never slows
+    v = jax.jit(lambda thr, f: servo.Slowdown(thr, f).apply(jnp.ones(6), jnp.asarray(1.0))[0])(
+        0.0, 0.5
+    )
+    np.testing.assert_allclose(np.asarray(v), 0.5)
+
+
+@pytest.mark.parametrize(
+    "floor",
+    [(1e-3,) * 3, (1e-3,) * 7, (1e-3, 1e-3, 1e-3, 0.02, 0.02, -0.02), (0.0,) * 5 + (np.nan,)],
+)
+def test_the_ekf_controller_refuses_a_p0_floor_that_is_not_six_standard_deviations(floor):
+    with pytest.raises(ValueError, match=r"^P0_floor must be 6 finite standard deviations"):
+        servo.ekf_controller(X_O, K, 1 / 30, P0_floor=floor)

@@ -42,7 +42,10 @@ def cmd_render(args) -> int:
     from keypoint_net import data, render
 
     _check_part(args, "render")
-    cfg = render.RenderConfig(height=args.height, width=args.width)
+    try:
+        cfg = render.RenderConfig(height=args.height, width=args.width)
+    except ValueError as err:  # names the field: --height or --width
+        raise SystemExit(f"error: {err}") from None
     occ = {"mix": None, "on": True, "off": False}[args.occlude]
     data.generate(args.out, args.object, args.count, args.seed, cfg, shard_size=args.shard_size,
                   workers=args.workers, occlude=occ, mesh=args.part)  # fmt: skip
@@ -61,8 +64,11 @@ def cmd_train(args) -> int:
         steps = 2000 if args.seconds is None else 10**7
     else:
         steps = args.steps
-    tc = train.TrainConfig(steps=steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                           crop=crop, seconds=args.seconds)  # fmt: skip
+    try:
+        tc = train.TrainConfig(steps=steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                               crop=crop, seconds=args.seconds)  # fmt: skip
+    except ValueError as err:  # names the field (batch_size: --batch)
+        raise SystemExit(f"error: {err}") from None
     path = pipeline.train_object(
         args.object, steps=steps, count=args.count, seed=args.seed, data_dir=args.data,
         out=args.out, weights_path=args.weights, train_cfg=tc, workers=args.workers,

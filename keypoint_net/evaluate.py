@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import detector, metrics, pnp, xla_options
-from keypoint_net import calibrate, voting
+from keypoint_net import _checks, calibrate, voting
 
 __all__ = ["predict", "pose_metrics", "isotropic_covariances", "add_ceiling", "evaluate"]
 
@@ -45,10 +45,18 @@ def _detect(params, images, key, model_cfg, vote_cfg, cov_scale):
 def predict(w, rgb: np.ndarray, batch: int = 8, seed: int = 0, cov_scale=None):
     """Keypoints (numpy :class:`keypoint_net.voting.Keypoints`) of images rgb (N, H, W, 3).
 
-    ``w`` is a :class:`keypoint_net.weights.Weights`; ``cov_scale`` overrides its scale.
+    ``w`` is a :class:`keypoint_net.weights.Weights`; ``cov_scale`` (> 0) overrides its scale.
     The last batch is padded so one compiled shape serves all.
+
+    Raises:
+      ValueError: ``rgb`` is not a non-empty batch of images, ``batch`` not an integer >= 1,
+        or ``cov_scale`` not a finite number > 0.
     """
+    _checks.integer(batch, "batch", 1)
     scale = w.cov_scale if cov_scale is None else cov_scale
+    _checks.real(scale, "cov_scale", 0.0, lo_open=True)
+    if np.ndim(rgb) != 4 or len(rgb) == 0:
+        raise ValueError(f"rgb must be a batch of images (N >= 1, H, W, 3), got {np.shape(rgb)}")
     n = len(rgb)
     outs = []
     key = jax.random.PRNGKey(seed)

@@ -23,9 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from keypoint_net import _checks
+
 __all__ = ["ModelConfig", "Outputs", "KeypointNet", "init", "apply", "check_image"]
 
 STRIDE = 16
+DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +48,21 @@ class ModelConfig:
     widths: tuple[int, ...] = (16, 32, 48, 96, 192)
     context: tuple[int, ...] = (2, 4)
     dtype: str = "float32"
+
+    def __post_init__(self):
+        _checks.integer(self.n_keypoints, "n_keypoints", 1)
+        if not isinstance(self.widths, tuple) or len(self.widths) != 5:
+            raise ValueError(
+                f"widths must be a tuple of 5 channel counts (strides 1-16), got {self.widths!r}"
+            )
+        for i, c in enumerate(self.widths):
+            _checks.integer(c, f"widths[{i}]", 1)
+        if not isinstance(self.context, tuple):
+            raise ValueError(f"context must be a tuple of dilations, got {self.context!r}")
+        for i, d in enumerate(self.context):
+            _checks.integer(d, f"context[{i}]", 1)
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
 
 
 DEFAULT = ModelConfig()

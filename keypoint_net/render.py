@@ -32,6 +32,7 @@ import os
 import numpy as np
 
 from jaxvs import objects
+from keypoint_net import _checks
 
 __all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix", "distractor_parts",
            "sample_pose"]  # fmt: skip
@@ -69,6 +70,21 @@ class RenderConfig:
     max_occlusion: float = 0.5
     max_distractors: int = 6
     augment: bool = True
+
+    def __post_init__(self):
+        _checks.integer(self.height, "height", 1)
+        _checks.integer(self.width, "width", 1)
+        _checks.real(self.fovy, "fovy", 0.0, 180.0, lo_open=True, hi_open=True)
+        d = self.distance
+        if not isinstance(d, tuple) or len(d) != 2:
+            raise ValueError(f"distance must be a (min, max) tuple, m, got {d!r}")
+        _checks.real(d[0], "distance[0]", 0.0, lo_open=True)
+        _checks.real(d[1], "distance[1]", d[0])
+        _checks.real(self.p_occlude, "p_occlude", 0.0, 1.0)
+        _checks.real(self.max_occlusion, "max_occlusion", 0.0, 1.0)
+        _checks.integer(self.max_distractors, "max_distractors", 0)
+        if not isinstance(self.augment, bool | np.bool_):
+            raise ValueError(f"augment must be True or False, got {self.augment!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> RenderConfig:

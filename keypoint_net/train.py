@@ -23,8 +23,10 @@ from typing import NamedTuple
 import flax.serialization
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
+from keypoint_net import _checks
 from keypoint_net import model as _model
 from keypoint_net._io import atomic_write
 
@@ -73,6 +75,31 @@ class TrainConfig:
     ckpt_every: int = 500
     crop: tuple[int, int] | None = None
     seconds: float | None = None
+
+    def __post_init__(self):
+        _checks.integer(self.steps, "steps", 0)
+        _checks.integer(self.batch_size, "batch_size", 1)
+        _checks.real(self.lr, "lr", 0.0)
+        _checks.integer(self.warmup, "warmup", 0)
+        _checks.real(self.final_lr_ratio, "final_lr_ratio", 0.0, 1.0)
+        _checks.real(self.seg_weight, "seg_weight", 0.0)
+        if not isinstance(self.seg_balance, bool | np.bool_):
+            raise ValueError(f"seg_balance must be True or False, got {self.seg_balance!r}")
+        _checks.real(self.weight_decay, "weight_decay", 0.0)
+        _checks.integer(self.seed, "seed", 0)
+        _checks.integer(self.log_every, "log_every", 1)
+        _checks.integer(self.ckpt_every, "ckpt_every", 1)
+        if self.crop is not None:
+            c = self.crop
+            ok = isinstance(c, tuple) and len(c) == 2
+            ok = ok and all(isinstance(x, int) and not isinstance(x, bool) for x in c)
+            if not (ok and all(x >= _model.STRIDE and x % _model.STRIDE == 0 for x in c)):
+                raise ValueError(
+                    f"crop must be None or an (h, w) tuple of multiples of {_model.STRIDE}, "
+                    f"got {c!r}"
+                )
+        if self.seconds is not None:
+            _checks.real(self.seconds, "seconds", 0.0, lo_open=True)
 
 
 class TrainState(NamedTuple):

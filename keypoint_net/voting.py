@@ -31,8 +31,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxvs import xla_options
+from keypoint_net import _checks
 from keypoint_net import model as _model
 
 __all__ = ["VotingConfig", "Keypoints", "vote", "vote_batch", "detect"]
@@ -51,6 +53,16 @@ class VotingConfig:
     seg_threshold: float = 0.0
     min_vote_ratio: float = 0.5
     min_var: float = 0.25
+
+    def __post_init__(self):
+        _checks.integer(self.n_pixels, "n_pixels", 2)  # a hypothesis needs two pixels
+        _checks.integer(self.n_hypotheses, "n_hypotheses", 1)
+        _checks.real(self.cos_threshold, "cos_threshold", -1.0, 1.0, lo_open=True, hi_open=True)
+        _checks.integer(self.min_pixels, "min_pixels", 0)
+        _checks.real(self.seg_threshold, "seg_threshold")
+        _checks.real(self.min_vote_ratio, "min_vote_ratio", 0.0, 1.0)
+        # The covariance floor keeps every reported covariance positive definite.
+        _checks.real(self.min_var, "min_var", 0.0, lo_open=True)
 
 
 DEFAULT = VotingConfig()
@@ -128,6 +140,19 @@ def _vote_one(key, p, d, valid, n_valid, cfg: VotingConfig):
     return uv, cov, ok, ratio
 
 
+def _check_cov_scale(cov_scale, K: int) -> None:
+    if jnp.shape(cov_scale) not in ((), (K,)):
+        raise ValueError(
+            f"cov_scale must be a scalar or ({K},) (one per keypoint), got shape "
+            f"{jnp.shape(cov_scale)}"
+        )
+    if isinstance(cov_scale, jax.core.Tracer):
+        return  # traced: its values are not known here
+    c = np.asarray(cov_scale, np.float64)
+    if not np.all(np.isfinite(c) & (c > 0)):
+        raise ValueError(f"cov_scale must be finite and > 0, got {cov_scale!r}")
+
+
 def vote(
     key: jax.Array,
     seg,
@@ -137,13 +162,20 @@ def vote(
 ) -> Keypoints:
     """Keypoints of one image from its mask logits ``seg`` (H, W) and ``vectors`` (H, W, K, 2).
 
-    ``cov_scale`` multiplies the raw covariances (scalar or (K,)); ``cfg`` is static. Pixel
-    ``(row i, col j)`` is at ``(u, v) = (j, i)``.
+    ``cov_scale`` multiplies the raw covariances (scalar or (K,), > 0); ``cfg`` is static.
+    Pixel ``(row i, col j)`` is at ``(u, v) = (j, i)``.
+
+    Raises:
+      ValueError: ``seg`` is not (H, W), ``vectors`` not (H, W, K, 2), or ``cov_scale`` neither
+        a scalar nor (K,), or (where concrete) not finite and positive.
     """
+    if jnp.ndim(seg) != 2:
+        raise ValueError(f"seg must have shape (H, W), got {jnp.shape(seg)}")
     H, W = seg.shape
     K = vectors.shape[-2]
     if vectors.shape != (H, W, K, 2):
         raise ValueError(f"vectors must have shape ({H}, {W}, K, 2), got {vectors.shape}")
+    _check_cov_scale(cov_scale, K)
     P = min(cfg.n_pixels, H * W)
     k_pix, k_hyp = jax.random.split(key)
     fg = (seg > cfg.seg_threshold).reshape(-1)

@@ -20,19 +20,24 @@ the accepted statistics are measured in the tests and written in README.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import _precision, camera, se3, so3
-from jaxvs._checks import as_float, int_at_least
+from jaxvs._checks import as_float, int_at_least, real_number
 
 __all__ = ["TrialConfig", "Trial", "sample", "sample_batch", "camera_above"]
 
 
 @dataclasses.dataclass(frozen=True)
 class TrialConfig:
+    """The sampler's settings (see the module docstring): heights and offsets in m, the largest
+    initial rotation per axis in degrees (in [0, 180]), the image size and margin in pixels, and
+    the number of candidate draws. Checked when made: a ValueError names a bad field."""
+
     height_desired: float = 0.15
     desired_offset: float = 0.05
     height_initial: float = 0.30
@@ -44,6 +49,19 @@ class TrialConfig:
     candidates: int = 512
 
     def __post_init__(self):
+        def check(name, ok, what):
+            v = real_number(getattr(self, name), name)
+            if not (math.isfinite(v) and ok(v)):
+                raise ValueError(f"{name} must be {what}, got {getattr(self, name)!r}")
+
+        for name in ("height_desired", "height_initial"):
+            check(name, lambda v: v > 0, "a finite height > 0 (m above the part)")
+        for name in ("desired_offset", "initial_offset"):
+            check(name, lambda v: v >= 0, "a finite offset >= 0 (m)")
+        check("max_rotation_deg", lambda v: 0 <= v <= 180, "an angle in [0, 180] degrees")
+        check("margin_px", lambda v: v >= 0, "a finite margin >= 0 (px)")
+        int_at_least(self.width, "width", 1)
+        int_at_least(self.height, "height", 1)
         int_at_least(self.candidates, "candidates", 1)
 
 

@@ -195,6 +195,35 @@ def test_candidates_must_be_a_positive_int(candidates):
         trials.TrialConfig(candidates=candidates)
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("height_desired", 0.0),
+        ("height_desired", -0.15),
+        ("height_initial", float("nan")),
+        ("desired_offset", -0.01),
+        ("initial_offset", float("inf")),
+        ("max_rotation_deg", -1.0),
+        ("max_rotation_deg", 200.0),
+        ("margin_px", -5.0),
+        ("margin_px", "10"),
+        ("width", 0),
+        ("height", 480.0),
+    ],
+)
+def test_a_bad_trial_setting_is_an_error_naming_it(field, value):
+    # A camera at or below the part, a negative offset, a rotation range past 180 degrees or an
+    # empty image would give trials that are all out of view (or nonsense) without a word.
+    with pytest.raises(ValueError, match=rf"^{field} must"):
+        trials.TrialConfig(**{field: value})
+
+
+def test_the_trial_settings_in_use_are_valid():
+    trials.TrialConfig()
+    trials.TrialConfig(max_rotation_deg=105.0)  # the grasping trials
+    trials.TrialConfig(max_rotation_deg=0.0, margin_px=400.0, desired_offset=0.0)
+
+
 @pytest.mark.parametrize("n", [-1, 2.0, None])
 def test_batch_size_must_be_an_int_of_at_least_zero(n):
     with pytest.raises(ValueError, match=r"^n must be an int >= 0"):

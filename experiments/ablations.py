@@ -22,6 +22,7 @@ import copy
 import dataclasses
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -226,20 +227,46 @@ def main(argv=None) -> int:
     adverse = np.asarray(batch.adverse)
     key = c.keys(args.seed)[1]  # Table I's noise streams, the same for every variant
     methods = ("ekf", "ekf-nogate", "ekf-paper", "ekf-plain-init", "ekf-reinit")
-    runs = {m: c.episodes(m, batch, key, sizes) for m in methods}
+    # Independent runs go two at a time: on a cold start their compiles (single-threaded, the
+    # bulk of a quick run) overlap; each run's episodes are the same in any order.
+    with ThreadPoolExecutor(2) as pool:
+        futs = {m: pool.submit(c.episodes, m, batch, key, sizes) for m in methods}
+        runs = {m: f.result() for m, f in futs.items()}
+
+    # (c)'s threshold needs only the ekf run: the entropy percentile under normal conditions (no
+    # tuning on the adverse outcome); the slow-down is applied to the adverse trials.
+    normal = ~adverse
+    ekf_sc, ekf_eps = runs["ekf"]
+    ent = np.asarray(ekf_eps.entropy, float)
+    act = np.asarray(ekf_eps.active) & np.asarray(ekf_eps.ok)
+    h_norm = ent[normal][act[normal] & np.isfinite(ent[normal])]
+    threshold = round(float(np.percentile(h_norm, ENTROPY_PERCENTILE)), 2)
+    sub = jax.tree.map(lambda x: x[np.flatnonzero(adverse)], batch)
+    slow = servo.Slowdown(threshold=threshold, slow_factor=SLOW_FACTOR)
+    # The slowed episodes take longer: the same run with twice the step cap separates "slower"
+    # from "fails" (the slow-down's cost in SR under a fixed time budget).
+    longer = copy.copy(sizes)
+    longer.cfg = dataclasses.replace(sizes.cfg, steps=2 * sizes.cfg.steps)
+    nogate = runs["ekf-nogate"][1]
+    with ThreadPoolExecutor(2) as pool:
+        nees_f = pool.submit(
+            _nees_replay,
+            batch,
+            nogate.T_co,
+            nogate.v,
+            nogate.active,
+            jax.random.PRNGKey(args.seed + 2),
+            sizes.cfg.dt,
+        )
+        on_f = pool.submit(c.episodes, "ekf", sub, key, sizes, options={"slowdown": slow})
+        long_f = pool.submit(c.episodes, "ekf", sub, key, longer, options={"slowdown": slow})
+        nees_c, nees_p = nees_f.result()
+        on_sc, on_eps = on_f.result()
+        long_sc, _ = long_f.result()
 
     # (a) propagation
-    nees_c, nees_p = _nees_replay(
-        batch,
-        runs["ekf-nogate"][1].T_co,
-        runs["ekf-nogate"][1].v,
-        runs["ekf-nogate"][1].active,
-        jax.random.PRNGKey(args.seed + 2),
-        sizes.cfg.dt,
-    )
-    use = np.asarray(runs["ekf-nogate"][1].active)
+    use = np.asarray(nogate.active)
     edges = np.logspace(-1, 4, 41)
-    normal = ~adverse
     a = dict(
         scores={m: _by_condition(runs[m][0], adverse) for m in ("ekf-nogate", "ekf-paper")},
         nees={
@@ -261,21 +288,7 @@ def main(argv=None) -> int:
     # (b) gating
     b = {m: _by_condition(runs[m][0], adverse) for m in ("ekf-nogate", "ekf")}
 
-    # (c) slow-down: threshold = a percentile of the entropy under normal conditions (no tuning
-    # on the adverse outcome); applied to the adverse trials.
-    ekf_sc, ekf_eps = runs["ekf"]
-    ent = np.asarray(ekf_eps.entropy, float)
-    act = np.asarray(ekf_eps.active) & np.asarray(ekf_eps.ok)
-    h_norm = ent[normal][act[normal] & np.isfinite(ent[normal])]
-    threshold = round(float(np.percentile(h_norm, ENTROPY_PERCENTILE)), 2)
-    sub = jax.tree.map(lambda x: x[np.flatnonzero(adverse)], batch)
-    slow = servo.Slowdown(threshold=threshold, slow_factor=SLOW_FACTOR)
-    on_sc, on_eps = c.episodes("ekf", sub, key, sizes, options={"slowdown": slow})
-    # The slowed episodes take longer: the same run with twice the step cap separates "slower"
-    # from "fails" (the slow-down's cost in SR under a fixed time budget).
-    longer = copy.copy(sizes)
-    longer.cfg = dataclasses.replace(sizes.cfg, steps=2 * sizes.cfg.steps)
-    long_sc, _ = c.episodes("ekf", sub, key, longer, options={"slowdown": slow})
+    # (c) slow-down on against off, adverse trials
     off_sc = {k: v[adverse] for k, v in ekf_sc.items()}
     off_eps = jax.tree.map(lambda x: x[adverse], ekf_eps)
     all_sub = np.ones(int(adverse.sum()), bool)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import jax.numpy as jnp
 import numpy as np
@@ -94,9 +95,12 @@ def main(argv=None) -> int:
         for s in sigmas:
             b = with_noise(batch, s)
             line = []
-            for m in METHODS:
-                sc, _ = evaluation.run_method(m, b, k_run, cfg=sizes.cfg, chunk=sizes.chunk,
-                                              detector=factory)  # fmt: skip
+            # The methods go two at a time: on a cold start their compiles overlap.
+            with ThreadPoolExecutor(2) as pool:
+                futs = [pool.submit(evaluation.run_method, m, b, k_run, cfg=sizes.cfg,
+                                    chunk=sizes.chunk, detector=factory) for m in METHODS]  # fmt: skip
+                scores = [f.result()[0] for f in futs]
+            for m, sc in zip(METHODS, scores, strict=True):
                 for cond in c.CONDITIONS:
                     sel = adverse == (cond == "adverse")
                     entry = metrics.summarize(sc["success"][sel], sc["te"][sel], sc["re"][sel],
@@ -112,11 +116,14 @@ def main(argv=None) -> int:
     persistent = evaluation.SceneDetector(persistent=1.0)
     for s in INFLATION_SIGMAS_QUICK if quick else INFLATION_SIGMAS_FULL:
         b = with_noise(batch, s)
-        for k in INFLATIONS_QUICK if quick else INFLATIONS_FULL:
+        inflations = INFLATIONS_QUICK if quick else INFLATIONS_FULL
+        with ThreadPoolExecutor(2) as pool:
             # One chunk of all trials, so that every episode is recorded (keep <= chunk).
-            sc, ex = evaluation.run_method("ekf", b, k_run, cfg=sizes.cfg, chunk=len(adverse),
-                                           keep=len(adverse), detector=persistent,
-                                           options={"q_inflation": k})  # fmt: skip
+            futs = [pool.submit(evaluation.run_method, "ekf", b, k_run, cfg=sizes.cfg,
+                                chunk=len(adverse), keep=len(adverse), detector=persistent,
+                                options={"q_inflation": k}) for k in inflations]  # fmt: skip
+            runs = [f.result() for f in futs]
+        for k, (sc, ex) in zip(inflations, runs, strict=True):
             _, _, d2 = c.velocity_errors(ex, T_cdo)
             use = np.asarray(ex.active) & np.asarray(ex.ok) & np.isfinite(d2)
             row = dict(sigma_px=s, q_inflation=k)

@@ -101,6 +101,21 @@ def finite_positive(x, name: str, why: str = "") -> float | None:
     return v
 
 
+def concrete_values(x, name: str) -> np.ndarray | None:
+    """The values of ``x`` (a number or an array of them) as a float64 NumPy array, for checks
+    that can only run on known values; None for a traced ``x`` (its values are not known at trace
+    time: it passes unchecked). A ValueError names the argument if ``x`` holds no real numbers."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError):
+        a = np.asarray(None)
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be a real number or an array of them, got {x!r}")
+    return a.astype(np.float64)
+
+
 def bool_mask(mask, n: int, name: str = "mask"):
     """``mask`` as a boolean ``(n,)`` array (all True when None), or a ValueError naming it."""
     if mask is None:

@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, ekf, se3, so3
-from jaxvs._checks import as_float, choice, finite_positive, real_scalar
+from jaxvs._checks import as_float, choice, concrete_values, finite_positive, real_scalar
 
 __all__ = [
     "pbvs_velocity",
@@ -218,10 +218,9 @@ def saturate(v_c, v_max):
     Raises:
       ValueError: a concrete ``v_max`` with an entry that is not > 0 (NaN included).
     """
-    if not isinstance(v_max, jax.core.Tracer):
-        lim = np.asarray(v_max, dtype=float)
-        if not np.all(lim > 0):
-            raise ValueError(f"v_max must be > 0 on every axis (inf: no limit), got {lim}")
+    lim = concrete_values(v_max, "v_max")
+    if lim is not None and not np.all(lim > 0):
+        raise ValueError(f"v_max must be > 0 on every axis (inf: no limit), got {lim}")
     v_c = jnp.asarray(v_c)
     if not jnp.issubdtype(v_c.dtype, jnp.floating):
         v_c = v_c.astype(jnp.result_type(float))

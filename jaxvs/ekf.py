@@ -43,7 +43,15 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, camera, se3, so3
-from jaxvs._checks import as_float, bool_mask, choice, int_at_least, real_scalar, same_dim
+from jaxvs._checks import (
+    as_float,
+    bool_mask,
+    choice,
+    concrete_values,
+    int_at_least,
+    real_scalar,
+    same_dim,
+)
 
 __all__ = [
     "EKFState",
@@ -139,13 +147,14 @@ def init(T_co, P0) -> EKFState:
     if P0.ndim == 1:
         P0 = jnp.diag(as_float(P0, "P0", (6,)))
     P0 = as_float(P0, "P0", (6, 6)).astype(T_co.dtype)
-    if not isinstance(P0, jax.core.Tracer):
-        P_np = np.asarray(P0, np.float64)
-        if not np.all(np.isfinite(P_np)) or not _is_positive_definite(0.5 * (P_np + P_np.T)):
-            raise ValueError(
-                "P0 must be symmetric positive definite (the update factors P with a Cholesky; "
-                f"a zero or negative variance never lets a keypoint in), got diagonal {np.diag(P_np)}"
-            )
+    P_np = concrete_values(P0, "P0")
+    if P_np is not None and not (
+        np.all(np.isfinite(P_np)) and _is_positive_definite(0.5 * (P_np + P_np.T))
+    ):
+        raise ValueError(
+            "P0 must be symmetric positive definite (the update factors P with a Cholesky; "
+            f"a zero or negative variance never lets a keypoint in), got diagonal {np.diag(P_np)}"
+        )
     C, t = se3.to_rt(T_co)
     return EKFState(t=t, C=C, P=la.symmetrize(P0))
 

@@ -34,7 +34,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, control, ekf, ibvs, metrics, pnp, se3, so3
-from jaxvs._checks import choice, finite_positive, int_at_least, real_number
+from jaxvs._checks import choice, concrete_values, finite_positive, int_at_least, real_number
 from jaxvs.detector import Detector, Measurement, stateless
 from jaxvs.worlds import World
 
@@ -186,10 +186,8 @@ class EKFControllerState:
 
 def _check_noise_sigma(sigma, name):
     """A concrete velocity-noise standard deviation, scalar or (3,), must be finite and >= 0."""
-    if isinstance(sigma, jax.core.Tracer):
-        return
-    s = np.asarray(sigma, dtype=float)
-    if not np.all(np.isfinite(s) & (s >= 0.0)):
+    s = concrete_values(sigma, name)
+    if s is not None and not np.all(np.isfinite(s) & (s >= 0.0)):
         raise ValueError(f"{name} must be finite and >= 0, got {sigma!r}")
 
 
@@ -290,15 +288,13 @@ def ekf_controller(
         raise ValueError(f"init_robust must be one of {pnp.ROBUST_KERNELS}, got {init_robust!r}")
     X_o = jnp.asarray(X_o)
     K = jnp.asarray(K, X_o.dtype)
-    floor = jnp.asarray(P0_floor, X_o.dtype)
-    if floor.shape != (6,) or not (
-        isinstance(floor, jax.core.Tracer) or bool(jnp.all(jnp.isfinite(floor) & (floor >= 0)))
-    ):
+    f = concrete_values(P0_floor, "P0_floor")
+    if np.shape(P0_floor) != (6,) or (f is not None and not np.all(np.isfinite(f) & (f >= 0))):
         raise ValueError(
             "P0_floor must be 6 finite standard deviations >= 0 (m, m, m, rad, rad, rad), "
             f"got {P0_floor!r}"
         )
-    floor = jnp.square(floor)
+    floor = jnp.square(jnp.asarray(P0_floor, X_o.dtype))
     fallback_P = jnp.diag(jnp.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], X_o.dtype) ** 2)
 
     def initial_P(info: pnp.PnPInfo, frames=1):

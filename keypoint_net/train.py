@@ -90,14 +90,13 @@ class TrainConfig:
         _checks.integer(self.log_every, "log_every", 1)
         _checks.integer(self.ckpt_every, "ckpt_every", 1)
         if self.crop is not None:
-            c = self.crop
-            ok = isinstance(c, tuple) and len(c) == 2
-            ok = ok and all(isinstance(x, int) and not isinstance(x, bool) for x in c)
-            if not (ok and all(x >= _model.STRIDE and x % _model.STRIDE == 0 for x in c)):
-                raise ValueError(
-                    f"crop must be None or an (h, w) tuple of multiples of {_model.STRIDE}, "
-                    f"got {c!r}"
-                )
+            c, s = self.crop, _model.STRIDE
+            if not (isinstance(c, tuple) and len(c) == 2):
+                raise ValueError(f"crop must be None or an (h, w) tuple, got {c!r}")
+            for i, x in enumerate(c):
+                _checks.integer(x, f"crop[{i}]", s)
+                if x % s:
+                    raise ValueError(f"crop[{i}] must be a multiple of {s} (the stride), got {x}")
         if self.seconds is not None:
             _checks.real(self.seconds, "seconds", 0.0, lo_open=True)
 

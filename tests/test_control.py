@@ -465,3 +465,14 @@ def test_a_float64_gain_keeps_a_float32_filter_in_float32(jacobian):
     v, S = control.velocity_and_covariance(state, T_CDO, gain, jacobian=jacobian)
     assert v.dtype == jnp.float32 and S.dtype == jnp.float32
     assert control.pbvs_velocity_from_state(state, T_CDO, gain).dtype == jnp.float32
+
+
+def test_saturate_names_v_max_when_it_holds_no_numbers():
+    # Before, NumPy's own "could not convert string to float" came out, naming nothing.
+    with pytest.raises(ValueError, match=r"^v_max must be a real number or an array of them"):
+        control.saturate(np.ones(6), "fast")
+
+
+def test_saturate_takes_a_traced_limit_unchecked():
+    out = jax.jit(control.saturate)(jnp.array([0.6, 0, 0, 0, 0, 0]), jnp.float64(0.3))
+    np.testing.assert_allclose(np.asarray(out), [0.3, 0, 0, 0, 0, 0])

@@ -149,4 +149,4 @@ def test_train_keypoints_reports_a_bad_batch_size_as_an_error():
 def test_train_keypoints_reports_a_crop_off_the_network_stride_as_an_error():
     with pytest.raises(SystemExit) as exc:
         jaxvs_cli.main(["train-keypoints", "--object", "gear", "--crop", "100", "128"])
-    assert "error: crop must be None or an (h, w) tuple of multiples of 16" in str(exc.value)
+    assert "error: crop[0] must be a multiple of 16 (the stride), got 100" in str(exc.value)

@@ -34,12 +34,8 @@ def inventory(cache_dir: str) -> tuple[list[tuple[float, str]], int]:
             continue
         with open(os.path.join(cache_dir, f), "rb") as fh:
             blob = fh.read()
-        try:
-            try:
-                blob = cc.decompress_executable(blob)
-            except Exception:
-                pass  # stored uncompressed
-            _, seconds = cc.extract_executable_and_time(blob)  # whole seconds, truncated
+        try:  # as JAX writes them: compressed (executable, seconds)
+            _, seconds = cc.extract_executable_and_time(cc.decompress_executable(blob))
         except Exception:
             bad += 1
             continue

@@ -1,6 +1,7 @@
 """``benchmarks/compile_inventory.py`` reads the compile times JAX records in its persistent cache:
-entries written in JAX's own format (``compilation_cache.combine_executable_and_time``) come back
-with their times, grouped by program name; files that are not cache entries are left out."""
+entries written as JAX writes them (``compilation_cache.put_executable_and_time``: the executable
+and its compile time combined, then compressed) come back with their times, grouped by program
+name; an entry that cannot be read is counted, and files that are not cache entries are left out."""
 
 import pathlib
 import sys
@@ -15,7 +16,7 @@ HASH = "0" * 63
 
 
 def _entry(folder, name, i, seconds):
-    blob = cc.combine_executable_and_time(b"not an executable", seconds)
+    blob = cc.compress_executable(cc.combine_executable_and_time(b"not an executable", seconds))
     (folder / f"{name}-{HASH}{i}-cache").write_bytes(blob)
 
 
@@ -32,9 +33,11 @@ def test_main_sums_by_name_and_reports_a_missing_folder(tmp_path, capsys):
     _entry(tmp_path, "jit_run", 1, 24)
     _entry(tmp_path, "jit_run", 2, 18)
     (tmp_path / "not-a-cache-entry.txt").write_text("ignored")
+    (tmp_path / f"jit_broken-{HASH}9-cache").write_bytes(b"truncated")
     assert compile_inventory.main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "2 programs, 42 s" in out
+    assert "(1 entries could not be read)" in out
     assert ">= 5 s: 2 programs, 42 s" in out
     assert compile_inventory.main([str(tmp_path / "missing")]) == 2
     assert "is not a folder" in capsys.readouterr().err

@@ -249,10 +249,7 @@ def test_a_distractor_behind_the_camera_attracts_no_keypoint(batches):
     # to be reported there.
     _, adverse = batches
     one = jax.tree.map(lambda x: x[:1], adverse)
-    cond = jax.tree.map(
-        lambda x: x,
-        dataclasses.replace(one.conditions, p_clutter=jnp.ones(1), p_outlier=jnp.zeros(1)),
-    )
+    cond = dataclasses.replace(one.conditions, p_clutter=jnp.ones(1), p_outlier=jnp.zeros(1))
     C, t = se3.to_rt(one.T_co[0])
     behind = C.T @ (jnp.array([0.0, 0.0, -0.5]) - t)  # object frame, 0.5 m behind the camera
     sc = dataclasses.replace(one, conditions=cond, distractor=behind[None])

@@ -357,18 +357,24 @@ def machine():
 
 
 def kernel_counts(fn, args):
-    """Kernels in the compiled program: fusions, dots, custom calls, other ops (entry computation)."""
+    """Kernels in the compiled program: fusions, dots, custom calls, other ops (entry
+    computation), and reductions anywhere in it (each costs a one-problem call more than an
+    elementwise kernel: ``jaxvs._linalg.by_batching``)."""
     text = fn.lower(*args).compile().as_text()
     entry = text[text.index("\nENTRY") :]
     ops = re.findall(r"=\s*\S+\s+([a-z][\w-]*)\(", entry)
     skip = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast"}
     counts = {k: ops.count(k) for k in ("fusion", "dot", "custom-call")}
     counts["other"] = sum(1 for o in ops if o not in skip and o not in counts)
+    counts["reduce"] = len(re.findall(r"\sreduce\(", text))
     return counts
 
 
 def fmt_counts(c):
-    return f"{c['fusion']} fusions, {c['dot']} dots, {c['custom-call']} custom calls, {c['other']} other"
+    return (
+        f"{c['fusion']} fusions, {c['reduce']} reductions, {c['dot']} dots, "
+        f"{c['custom-call']} custom calls, {c['other']} other"
+    )
 
 
 def add_xla_arguments(p) -> None:

@@ -5,9 +5,19 @@ through one library call per matrix; the versions below are written as elementwi
 scalars (unrolled at trace time), which XLA fuses into one vectorised loop over the batch. On the
 2-core reference machine this is about 7x faster for a 6x6 product and 5x for a Cholesky factor
 (see BENCHMARKS.md). All functions accept leading batch dimensions.
+
+One problem at a time (a robot's loop, ``jaxvs serve``) is a different machine: there the
+arithmetic is negligible and XLA:CPU's price per kernel is what counts, above all the price of a
+reduction (:func:`by_batching`). :func:`matmul`, :func:`matvec`, :func:`small_sum` and
+:func:`small_all` therefore compile to elementwise kernels on one problem and to the plain
+reductions under ``vmap``, where a batch of trials computes bit for bit what it did before.
 """
 
 from __future__ import annotations
+
+import functools
+import math
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -40,14 +50,134 @@ def materialize(x):
     return x / (x == x).astype(x.dtype)
 
 
-def matmul(a, b):
-    """``a @ b`` for small matrices, as a broadcast multiply and sum (fuses under vmap)."""
+def by_batching(single, batched):
+    """One function, computed by ``single`` on one problem and by ``batched`` under ``vmap``.
+
+    Both must compute the same mathematical function of the same arguments (arrays); they differ
+    in the kernels XLA:CPU makes of them. A call on one problem pays a fixed price per kernel,
+    and more for a kernel holding a reduction: on every call, XLA:CPU's PjRt client (jaxlib
+    0.10.2) heap-allocates and frees a descriptor for each thread-local buffer of the program,
+    and each scalar of each reduction's combiner is one; glibc serves those aligned allocations
+    slowly. A reduction costs about 0.4 us a call on the 2-core reference machine, an elementwise
+    kernel about 0.05 us (BENCHMARKS.md, "One perception-control step"). Under ``vmap`` over
+    thousands of trials the price per call does not count and the work per trial does, which
+    the plain reductions do best.
+
+    Under ``vmap`` (also of a ``lax.scan`` body, whose batching happens on its jaxpr) the result
+    is exactly ``vmap(batched)``. Derivatives are always ``batched``'s (``jax.jvp``, symbolic
+    zeros kept symbolic), so ``jax.grad``, ``jax.jacfwd`` and ``jax.jacrev`` see plain JAX
+    operations.
+    """
+    f = jax.custom_batching.custom_vmap(single)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        del axis_size
+        out = jax.vmap(batched, in_axes=tuple(0 if b else None for b in in_batched))(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    g = jax.custom_jvp(lambda *args: f(*args))
+
+    def _jvp(primals, tangents):
+        live = [not isinstance(t, jax.custom_derivatives.SymbolicZero) for t in tangents]
+
+        def of_live(*xs):
+            it = iter(xs)
+            return batched(*(next(it) if lv else p for p, lv in zip(primals, live, strict=True)))
+
+        return jax.jvp(
+            of_live,
+            tuple(p for p, lv in zip(primals, live, strict=True) if lv),
+            tuple(t for t, lv in zip(tangents, live, strict=True) if lv),
+        )
+
+    g.defjvp(_jvp, symbolic_zeros=True)
+    return functools.wraps(single)(g)
+
+
+def _matmul_sum(a, b):
     return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 
 
-def matvec(a, x):
-    """``a @ x`` for a small matrix ``a`` (..., m, n) and vector ``x`` (..., n)."""
+def _matmul_outer(a, b):
+    # sum over j of the outer product of a's column j and b's row j: elementwise, no reduction;
+    # materialised, as a reduction's output is, so that consumers do not recompute it.
+    terms = [a[..., :, j, None] * b[..., None, j, :] for j in range(a.shape[-1])]
+    return materialize(functools.reduce(operator.add, terms))
+
+
+def _matvec_sum(a, x):
     return (a * x[..., None, :]).sum(-1)
+
+
+def _matvec_outer(a, x):
+    return functools.reduce(
+        operator.add, [a[..., :, j] * x[..., j, None] for j in range(a.shape[-1])]
+    )
+
+
+_matmul = by_batching(_matmul_outer, _matmul_sum)
+
+
+_MAX_UNROLLED = 64  # terms; a longer reduction stays a reduction on one problem too
+
+
+def _axes(ndim: int, axis) -> tuple[int, ...]:
+    axis = tuple(range(ndim)) if axis is None else (axis,) if isinstance(axis, int) else axis
+    return tuple(a % ndim for a in axis)  # in the caller's order, as jnp.sum gets them
+
+
+def _unrolled(op, x, axes):
+    """``x`` reduced over ``axes`` by ``op`` term by term, in index order (elementwise)."""
+    x = jnp.moveaxis(x, axes, tuple(range(x.ndim - len(axes), x.ndim)))
+    x = x.reshape(x.shape[: x.ndim - len(axes)] + (-1,))
+    return functools.reduce(op, [x[..., i] for i in range(x.shape[-1])])
+
+
+@functools.cache
+def _reduction(kind: str, axes: tuple[int, ...]):
+    plain = functools.partial(jnp.sum if kind == "sum" else jnp.all, axis=axes)
+
+    def single(x):
+        n = math.prod(x.shape[a] for a in axes)
+        if n == 0 or n > _MAX_UNROLLED:
+            return plain(x)
+        if kind == "sum":
+            return _unrolled(operator.add, x.astype(jax.eval_shape(plain, x).dtype), axes)
+        return _unrolled(operator.and_, x.astype(bool), axes)
+
+    return by_batching(single, plain)
+
+
+def small_sum(x, axis=None):
+    """``jnp.sum(x, axis)`` (``axis`` an int, a tuple or None); on one problem, for up to 64
+    terms, as a chain of adds in index order instead of a reduction (see :func:`by_batching`)."""
+    x = jnp.asarray(x)
+    return _reduction("sum", _axes(x.ndim, axis))(x)
+
+
+def small_all(x, axis=None):
+    """``jnp.all(x, axis)``; on one problem a chain of ``&`` as :func:`small_sum`."""
+    x = jnp.asarray(x)
+    return _reduction("all", _axes(x.ndim, axis))(x)
+
+
+_matvec = by_batching(_matvec_outer, _matvec_sum)
+
+
+def matmul(a, b):
+    """``a @ b`` for small matrices (..., n, k) and (..., k, m), broadcasting leading axes.
+
+    Under ``vmap``: a broadcast multiply and sum, which XLA fuses into one loop over the batch.
+    On one problem: a sum of ``k`` outer products, elementwise (see :func:`by_batching`).
+    """
+    return _matmul(a, b)
+
+
+def matvec(a, x):
+    """``a @ x`` for a small matrix ``a`` (..., m, n) and vector ``x`` (..., n); as
+    :func:`matmul`, a sum of ``n`` columns on one problem."""
+    return _matvec(a, x)
 
 
 def sandwich(a, p):
@@ -101,14 +231,14 @@ def spd_inverse_and_logdet(a):
     """``(inv(a), log det a)`` for SPD ``a`` from one Cholesky factorisation."""
     low = cholesky(a)
     li = tril_inverse(low)
-    logdet = 2.0 * jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)).sum(-1)
+    logdet = 2.0 * small_sum(jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)), -1)
     return matmul(jnp.swapaxes(li, -1, -2), li), logdet
 
 
 def logdet_spd(a):
     """``log det a`` of an SPD matrix from its Cholesky factor (NaN if not positive definite)."""
     low = cholesky(a)
-    return 2.0 * jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)).sum(-1)
+    return 2.0 * small_sum(jnp.log(jnp.diagonal(low, axis1=-2, axis2=-1)), -1)
 
 
 def det3(a):
@@ -125,7 +255,7 @@ def is_covariance2(q, rtol: float = 1e-5):
     q_10| <= rtol (|q_00| + |q_11|)``, rounding allowed) and positive definite (``q_00 > 0``,
     ``det q > 0``)."""
     q00, q01, q10, q11 = q[..., 0, 0], q[..., 0, 1], q[..., 1, 0], q[..., 1, 1]
-    finite = jnp.all(jnp.isfinite(q), (-1, -2))
+    finite = small_all(jnp.isfinite(q), (-1, -2))
     symmetric = jnp.abs(q01 - q10) <= rtol * (jnp.abs(q00) + jnp.abs(q11))
     return finite & symmetric & (q00 > 0) & (q00 * q11 - q01 * q10 > 0)
 

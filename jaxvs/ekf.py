@@ -295,15 +295,15 @@ def measurement_jacobian(t, C, X_o, K):
 
 def _quad(M, e):
     """``e_i^T M_i e_i`` for (N, 2, 2) matrices and (N, 2) vectors."""
-    return (e[:, :, None] * M * e[:, None, :]).sum((1, 2))
+    return la.small_sum(e[:, :, None] * M * e[:, None, :], (1, 2))
 
 
 def _valid_keypoints(z, Q, p_c, mask, min_depth):
     """Keypoints that may enter an update, and why the others may not."""
-    measured = jnp.all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
+    measured = la.small_all(jnp.isfinite(z), -1) & la.is_covariance2(Q)
     in_front = p_c[:, 2] > min_depth
-    valid = measured & in_front & jnp.all(jnp.isfinite(p_c), -1)
-    return mask & valid, jnp.sum(~mask), jnp.sum(mask & ~valid)
+    valid = measured & in_front & la.small_all(jnp.isfinite(p_c), -1)
+    return mask & valid, la.small_sum(~mask), la.small_sum(mask & ~valid)
 
 
 def _prior_residual_jacobian(e_rot):
@@ -376,7 +376,7 @@ def update(
         used = valid
     else:
         used = valid & (maha <= gate_d2)
-    n_gated = jnp.sum(valid & ~used)
+    n_gated = la.small_sum(valid & ~used)
     W, _ = la.inv2(Q_s)
     W = la.materialize(jnp.where(used[:, None, None], W, 0.0))
 
@@ -400,7 +400,7 @@ def update(
     A, b = normal_equations(H, eps)
     P_post = posterior(A)
     dx = la.matvec(P_post, b)
-    nis = jnp.sum(_quad(W, eps)) - b @ dx
+    nis = la.small_sum(_quad(W, eps)) - b @ dx
     t_new, C_new = retract(state.t, state.C, dx)
 
     if iterations > 1:
@@ -422,9 +422,11 @@ def update(
         t_new, C_new = retract(t_new, C_new, step)
 
     C_new = so3.renormalize(C_new)  # onto SO(3) again (float32 drifts off it in ~1e4 cycles)
-    n_used = jnp.sum(used)
+    n_used = la.small_sum(used)
     finite = (
-        jnp.all(jnp.isfinite(P_post)) & jnp.all(jnp.isfinite(t_new)) & jnp.all(jnp.isfinite(C_new))
+        la.small_all(jnp.isfinite(P_post))
+        & la.small_all(jnp.isfinite(t_new))
+        & la.small_all(jnp.isfinite(C_new))
     )
     applied = (n_used > 0) & finite
     new = EKFState(

@@ -50,7 +50,7 @@ def _small_angle(dtype) -> float:
 
 def _angle_terms(phi):
     """``(t2, small, t)`` with ``t`` safe to differentiate (1 where the series are used)."""
-    t2 = jnp.sum(phi * phi, axis=-1)
+    t2 = la.small_sum(phi * phi, -1)
     small = t2 < _small_angle(phi.dtype) ** 2
     t = jnp.sqrt(jnp.where(small, jnp.ones_like(t2), t2))
     return t2, small, t
@@ -212,7 +212,7 @@ def log(C):
     C = as_float(C, "C", (3, 3), batch=True)
     q = _quaternion(C)
     w, v = q[..., 0], q[..., 1:]
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = la.small_sum(v * v, -1)
     small = n2 < 1e-6
     n = jnp.sqrt(jnp.where(small, jnp.ones_like(n2), n2))
     exact = 2.0 * jnp.arctan2(n, w) / n

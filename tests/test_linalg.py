@@ -243,3 +243,107 @@ def test_one_matrix_at_a_time_routines_have_the_derivatives_of_the_batched_ones(
             np.testing.assert_allclose(
                 np.asarray(jax.vmap(d(mine))(a)), np.asarray(jax.vmap(d(ref))(a)), 1e-5, 1e-6
             )
+
+
+# --------------------------------------------------------------------------------------------
+# by_batching: one problem gets elementwise kernels, a vmapped batch the reductions it had
+
+
+def _reduces(f, *args):
+    hlo = jax.jit(f).lower(*args).compile(compiler_options=xla_options.compiler_options())
+    return hlo.as_text().count(" reduce(")
+
+
+def _small_operands(dtype, seed=2):
+    rng = np.random.default_rng(seed)
+    return (
+        rng.standard_normal((9, 2, 6)).astype(dtype),
+        rng.standard_normal((6, 6)).astype(dtype),
+        rng.standard_normal(6).astype(dtype),
+    )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_one_problem_products_and_sums_equal_the_plain_operations(dtype):
+    h, a, x = _small_operands(dtype)
+    tol = RTOL[dtype] * 10
+    np.testing.assert_allclose(np.asarray(jax.jit(la.matmul)(h, a)), h @ a, rtol=tol, atol=tol)
+    np.testing.assert_allclose(np.asarray(jax.jit(la.matvec)(a, x)), a @ x, rtol=tol, atol=tol)
+    for axis in (None, -1, 0, (1, 2), (0, 1)):
+        got = jax.jit(lambda v, axis=axis: la.small_sum(v, axis))(h)
+        assert got.dtype == dtype
+        np.testing.assert_allclose(np.asarray(got), h.sum(axis), rtol=tol, atol=tol)
+        np.testing.assert_array_equal(
+            np.asarray(jax.jit(lambda v, axis=axis: la.small_all(v > 0, axis))(h)),
+            np.all(h > 0, axis),
+        )
+
+
+def test_one_problem_products_and_sums_compile_without_reductions():
+    h, a, x = _small_operands(np.float32)
+    assert _reduces(la.matmul, h, a) == 0
+    assert _reduces(la.matvec, a, x) == 0
+    assert _reduces(lambda v: la.small_sum(v, (1, 2)), h) == 0
+    assert _reduces(lambda v: la.small_all(v > 0, -1), h) == 0
+    # The premise: the plain operations are reductions.
+    assert _reduces(lambda u, v: la._matmul_sum(u, v), h, a) > 0
+
+
+def test_under_vmap_products_and_sums_are_the_plain_programs_bit_for_bit():
+    # What a batch of trials computes must not change with the one-problem kernels: vmap (and
+    # vmap of a scan body, batched on its jaxpr) gets the plain broadcast-multiply-and-sum.
+    rng = np.random.default_rng(3)
+    hs = jnp.asarray(rng.standard_normal((64, 9, 2, 6)), jnp.float32)
+    a = jnp.asarray(rng.standard_normal((6, 6)), jnp.float32)
+    mine = jax.jit(jax.vmap(lambda h: la.small_sum(la.matmul(h, a), (0, 1))))(hs)
+    plain = jax.jit(jax.vmap(lambda h: jnp.sum(la._matmul_sum(h, a), (0, 1))))(hs)
+    np.testing.assert_array_equal(np.asarray(mine), np.asarray(plain))
+
+    def scanned(step):
+        def one(h):
+            return jax.lax.scan(lambda c, _: (step(h, c), None), a, None, length=3)[0]
+
+        return jax.vmap(one)
+
+    squares = hs[:, :6, 0, :]  # (64, 6, 6)
+    mine, plain = scanned(lambda h, c: la.matmul(h, c)), scanned(la._matmul_sum)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(mine)(squares)), np.asarray(jax.jit(plain)(squares))
+    )
+    assert _reduces(mine, squares) > 0
+    assert _reduces(jax.vmap(la.matmul), hs, jnp.broadcast_to(a, (64, 6, 6))) > 0
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_by_batching_routines_have_the_derivatives_of_the_plain_operations(dtype):
+    h, a, x = (jnp.asarray(v) for v in _small_operands(dtype))
+    tol = RTOL[dtype] * 10
+    pairs = [
+        (lambda m: la.matmul(h, m).sum(), lambda m: (h @ m).sum()),
+        (lambda m: la.matvec(m, x) @ x, lambda m: (m @ x) @ x),
+        (lambda m: la.small_sum(m * m, -1)[2], lambda m: jnp.sum(m * m, -1)[2]),
+    ]
+    for mine, ref in pairs:
+        for d in (jax.grad, jax.jacfwd, jax.jacrev):
+            np.testing.assert_allclose(
+                np.asarray(jax.jit(d(mine))(a)), np.asarray(d(ref)(a)), rtol=tol, atol=tol
+            )
+
+
+def test_a_constant_operand_does_not_enter_the_derivative():
+    # Symbolic zeros stay symbolic: differentiating through the finite operand only, an inf in
+    # the other (constant) operand gives the plain product's derivative, not 0 * inf = NaN.
+    a = jnp.array([[1.0, jnp.inf], [0.0, 1.0]])
+    jac = jax.jacfwd(lambda m: la.matmul(m, a))(jnp.eye(2))
+    ref = jax.jacfwd(lambda m: la._matmul_sum(m, a))(jnp.eye(2))
+    np.testing.assert_array_equal(np.isnan(np.asarray(jac)), np.isnan(np.asarray(ref)))
+
+
+def test_small_sum_keeps_jnp_sums_dtypes_and_edge_cases():
+    b = jnp.array([[True, False, True], [True, True, True]])
+    assert la.small_sum(b).dtype == jnp.sum(b).dtype and int(la.small_sum(b)) == 5
+    np.testing.assert_array_equal(np.asarray(la.small_sum(b, -1)), [2, 3])
+    assert la.small_sum(jnp.zeros((0, 3)), 0).shape == (3,)
+    assert bool(la.small_all(jnp.zeros((0,), bool)))
+    long = jnp.arange(100.0)
+    assert float(la.small_sum(long)) == 4950.0 and _reduces(la.small_sum, long) == 1

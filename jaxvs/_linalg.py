@@ -117,6 +117,7 @@ def _matvec_outer(a, x):
 
 
 _matmul = by_batching(_matmul_outer, _matmul_sum)
+_matvec = by_batching(_matvec_outer, _matvec_sum)
 
 
 _MAX_UNROLLED = 64  # terms; a longer reduction stays a reduction on one problem too
@@ -160,9 +161,6 @@ def small_all(x, axis=None):
     """``jnp.all(x, axis)``; on one problem a chain of ``&`` as :func:`small_sum`."""
     x = jnp.asarray(x)
     return _reduction("all", _axes(x.ndim, axis))(x)
-
-
-_matvec = by_batching(_matvec_outer, _matvec_sum)
 
 
 def matmul(a, b):

@@ -312,6 +312,12 @@ def test_under_vmap_products_and_sums_are_the_plain_programs_bit_for_bit():
     )
     assert _reduces(mine, squares) > 0
     assert _reduces(jax.vmap(la.matmul), hs, jnp.broadcast_to(a, (64, 6, 6))) > 0
+    # Any batch axis: the rule gets it first, as vmap gives it.
+    moved = jax.vmap(la.matmul, in_axes=(2, None), out_axes=1)(jnp.moveaxis(hs, 0, 2), a)
+    np.testing.assert_array_equal(
+        np.asarray(jnp.moveaxis(moved, 1, 0)),
+        np.asarray(jax.vmap(la._matmul_sum, (0, None))(hs, a)),
+    )
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

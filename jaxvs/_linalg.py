@@ -150,6 +150,26 @@ def _reduction(kind: str, axes: tuple[int, ...]):
     return by_batching(single, plain)
 
 
+
+def _argmax_single(x):
+    # The first maximum, NaN counting as the largest (jnp.argmax's rule), by comparisons.
+    dtype = jax.eval_shape(lambda v: jnp.argmax(v, axis=-1), x).dtype
+    best, idx = x[..., 0], jnp.zeros(x.shape[:-1], dtype)
+    for i in range(1, x.shape[-1]):
+        v = x[..., i]
+        better = (v > best) | (jnp.isnan(v) & ~jnp.isnan(best))
+        best, idx = jnp.where(better, v, best), jnp.where(better, jnp.asarray(i, dtype), idx)
+    return idx
+
+
+_argmax = by_batching(_argmax_single, lambda x: jnp.argmax(x, axis=-1))
+
+
+def small_argmax(x):
+    """``jnp.argmax(x, axis=-1)`` over a short last axis; on one problem by comparisons instead
+    of a reduction (see :func:`by_batching`)."""
+    return _argmax(jnp.asarray(x))
+
 def small_sum(x, axis=None):
     """``jnp.sum(x, axis)`` (``axis`` an int, a tuple or None); on one problem, for up to 64
     terms, as a chain of adds in index order instead of a reduction (see :func:`by_batching`)."""

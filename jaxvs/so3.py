@@ -179,7 +179,7 @@ def _quaternion(C):
     tr = r00 + r11 + r22
     # 4 * (the squared quaternion component each branch divides by).
     d = jnp.stack([1 + tr, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22], -1)
-    best = jnp.argmax(d, axis=-1)
+    best = la.small_argmax(d)
     # The chosen entry is >= 1 (the four sum to 4); guard the others against sqrt of <= 0.
     s = 2.0 * jnp.sqrt(jnp.where(d > 0.25, d, jnp.ones_like(d)))  # 4 * component
     q_w = jnp.stack(

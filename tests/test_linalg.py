@@ -353,3 +353,21 @@ def test_small_sum_keeps_jnp_sums_dtypes_and_edge_cases():
     assert bool(la.small_all(jnp.zeros((0,), bool)))
     long = jnp.arange(100.0)
     assert float(la.small_sum(long)) == 4950.0 and _reduces(la.small_sum, long) == 1
+
+
+def test_small_argmax_is_jnp_argmax_first_maximum_and_nan_included():
+    nan = np.nan
+    x = jnp.array(
+        [[1.0, 3.0, 3.0, 2.0], [4.0, 4.0, 4.0, 4.0], [1.0, nan, 5.0, nan], [nan, 9.0, 1.0, 2.0],
+         [-np.inf, -np.inf, -1.0, -np.inf], [0.0, -0.0, 0.0, 0.0]]
+    )  # fmt: skip
+    rows = np.asarray(x)
+    x = jnp.concatenate([x, jnp.asarray(np.random.default_rng(4).normal(size=(50, 4)))])
+    got = jax.jit(la.small_argmax)(x)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jnp.argmax(x, axis=-1)))
+    assert got.dtype == jnp.argmax(x, axis=-1).dtype
+    np.testing.assert_array_equal(np.asarray(got[: len(rows)]), [1, 0, 1, 0, 2, 0])
+    assert _reduces(la.small_argmax, x) == 0
+    batched = jax.vmap(la.small_argmax)(x)
+    np.testing.assert_array_equal(np.asarray(batched), np.asarray(jnp.argmax(x, axis=-1)))
+    assert _reduces(jax.vmap(la.small_argmax), x) > 0

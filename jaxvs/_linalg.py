@@ -150,7 +150,6 @@ def _reduction(kind: str, axes: tuple[int, ...]):
     return by_batching(single, plain)
 
 
-
 def _argmax_single(x):
     # The first maximum, NaN counting as the largest (jnp.argmax's rule), by comparisons.
     dtype = jax.eval_shape(lambda v: jnp.argmax(v, axis=-1), x).dtype
@@ -169,6 +168,7 @@ def small_argmax(x):
     """``jnp.argmax(x, axis=-1)`` over a short last axis; on one problem by comparisons instead
     of a reduction (see :func:`by_batching`)."""
     return _argmax(jnp.asarray(x))
+
 
 def small_sum(x, axis=None):
     """``jnp.sum(x, axis)`` (``axis`` an int, a tuple or None); on one problem, for up to 64

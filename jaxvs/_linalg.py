@@ -111,8 +111,8 @@ def _matvec_sum(a, x):
 
 
 def _matvec_outer(a, x):
-    return functools.reduce(
-        operator.add, [a[..., :, j] * x[..., j, None] for j in range(a.shape[-1])]
+    return materialize(
+        functools.reduce(operator.add, [a[..., :, j] * x[..., j, None] for j in range(a.shape[-1])])
     )
 
 
@@ -144,7 +144,11 @@ def _reduction(kind: str, axes: tuple[int, ...]):
         if n == 0 or n > _MAX_UNROLLED:
             return plain(x)
         if kind == "sum":
-            return _unrolled(operator.add, x.astype(jax.eval_shape(plain, x).dtype), axes)
+            total = _unrolled(operator.add, x.astype(jax.eval_shape(plain, x).dtype), axes)
+            # Computed once, as a reduction's output is: XLA would otherwise copy the adds into
+            # each consumer, where LLVM may contract them into FMAs differently, and a predicate
+            # such as so3's small-angle test could then differ between two consumers.
+            return materialize(total) if jnp.issubdtype(total.dtype, jnp.inexact) else total
         return _unrolled(operator.and_, x.astype(bool), axes)
 
     return by_batching(single, plain)
@@ -153,6 +157,8 @@ def _reduction(kind: str, axes: tuple[int, ...]):
 def _argmax_single(x):
     # The first maximum, NaN counting as the largest (jnp.argmax's rule), by comparisons.
     dtype = jax.eval_shape(lambda v: jnp.argmax(v, axis=-1), x).dtype
+    if jnp.issubdtype(x.dtype, jnp.inexact):
+        x = materialize(x)  # every consumer of the index compares the same values
     best, idx = x[..., 0], jnp.zeros(x.shape[:-1], dtype)
     for i in range(1, x.shape[-1]):
         v = x[..., i]

@@ -661,3 +661,19 @@ def test_integer_matrix_raises_naming_the_argument(name, arg):
 def test_wrong_shape_raises_under_jit_at_trace_time():
     with pytest.raises(ValueError, match=r"^phi must have shape"):
         jax.jit(so3.exp)(jnp.zeros(4))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_log_inverts_exp_in_one_program_at_the_series_boundary(dtype):
+    # At |phi| = the small-angle threshold, exp's series-or-closed-form predicate is decided by
+    # the last bit of |phi|^2. Compiled in one program with log, every consumer must see the
+    # same |phi|^2: a sum recomputed in each consumer (and contracted into FMAs differently)
+    # once mixed the series' t = 1 with the closed forms, a 15 % error in the angle.
+    from jaxvs.so3 import _small_angle
+
+    rng = np.random.default_rng(0)
+    u = np.array([0.00276213, 0.70710408, 0.70710408]) + rng.normal(size=(400, 3)) * 1e-8
+    phi = (u / np.linalg.norm(u, axis=1, keepdims=True) * _small_angle(dtype)).astype(dtype)
+    log_exp = jax.jit(lambda p: so3.log(so3.exp(p)))
+    got = np.stack([np.asarray(log_exp(p)) for p in phi])
+    np.testing.assert_allclose(got, phi, rtol=0, atol=1e-12 if dtype == np.float64 else 2e-6)

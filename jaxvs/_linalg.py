@@ -9,8 +9,9 @@ scalars (unrolled at trace time), which XLA fuses into one vectorised loop over 
 One problem at a time (a robot's loop, ``jaxvs serve``) is a different machine: there the
 arithmetic is negligible and XLA:CPU's price per kernel is what counts, above all the price of a
 reduction (:func:`by_batching`). :func:`matmul`, :func:`matvec`, :func:`small_sum` and
-:func:`small_all` therefore compile to elementwise kernels on one problem and to the plain
-reductions under ``vmap``, where a batch of trials computes bit for bit what it did before.
+:func:`small_all` and :func:`small_argmax` therefore compile to elementwise kernels on one
+problem and to the plain reductions under ``vmap``, where a batch of trials computes bit for bit
+what it did before.
 """
 
 from __future__ import annotations
@@ -76,6 +77,13 @@ def by_batching(single, batched):
         out = jax.vmap(batched, in_axes=tuple(0 if b else None for b in in_batched))(*args)
         return out, jax.tree.map(lambda _: True, out)
 
+    return functools.wraps(single)(_derivatives_of(f, batched))
+
+
+def _derivatives_of(f, plain):
+    """``f`` (a ``custom_vmap``, which has no differentiation rule of its own) with the
+    derivatives of ``plain``, a function of the same value: ``jax.jvp(plain)``, zero tangents kept
+    symbolic (a constant operand's zero tangent never meets an inf of the other as ``inf * 0``)."""
     g = jax.custom_jvp(lambda *args: f(*args))
 
     def _jvp(primals, tangents):
@@ -83,7 +91,7 @@ def by_batching(single, batched):
 
         def of_live(*xs):
             it = iter(xs)
-            return batched(*(next(it) if lv else p for p, lv in zip(primals, live, strict=True)))
+            return plain(*(next(it) if lv else p for p, lv in zip(primals, live, strict=True)))
 
         return jax.jvp(
             of_live,
@@ -92,7 +100,7 @@ def by_batching(single, batched):
         )
 
     g.defjvp(_jvp, symbolic_zeros=True)
-    return functools.wraps(single)(g)
+    return g
 
 
 def _matmul_sum(a, b):
@@ -319,10 +327,7 @@ def _one_matrix_at_a_time(fn):
         out = jax.lax.map(lambda xs: f(*xs), args)
         return out, jax.tree.map(lambda _: True, out)
 
-    # custom_vmap has no differentiation rule of its own: derivatives are fn's (batched as usual).
-    g = jax.custom_jvp(lambda *args: f(*args))
-    g.defjvp(lambda primals, tangents: jax.jvp(fn, primals, tangents))
-    return g
+    return _derivatives_of(f, fn)  # fn's derivatives, batched as usual
 
 
 def _several_cpu_devices() -> bool:

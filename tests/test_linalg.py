@@ -337,12 +337,14 @@ def test_by_batching_routines_have_the_derivatives_of_the_plain_operations(dtype
 
 
 def test_a_constant_operand_does_not_enter_the_derivative():
-    # Symbolic zeros stay symbolic: differentiating through the finite operand only, an inf in
-    # the other (constant) operand gives the plain product's derivative, not 0 * inf = NaN.
-    a = jnp.array([[1.0, jnp.inf], [0.0, 1.0]])
-    jac = jax.jacfwd(lambda m: la.matmul(m, a))(jnp.eye(2))
-    ref = jax.jacfwd(lambda m: la._matmul_sum(m, a))(jnp.eye(2))
-    np.testing.assert_array_equal(np.isnan(np.asarray(jac)), np.isnan(np.asarray(ref)))
+    # Symbolic zeros stay symbolic: differentiating m @ a in m only, where m holds an inf, the
+    # constant a's zero tangent must not add m @ 0 (inf * 0 = NaN) to the derivative.
+    m = jnp.array([[1.0, jnp.inf], [0.0, 1.0]])
+    a = jnp.array([[2.0, 0.5], [1.0, 3.0]])
+    ref = np.asarray(jax.jacfwd(lambda x: la._matmul_sum(x, a))(m))
+    assert np.all(np.isfinite(ref)), "premise: the plain derivative is finite"
+    for d in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_array_equal(np.asarray(d(lambda x: la.matmul(x, a))(m)), ref)
 
 
 def test_small_sum_keeps_jnp_sums_dtypes_and_edge_cases():

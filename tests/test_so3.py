@@ -669,11 +669,9 @@ def test_log_inverts_exp_in_one_program_at_the_series_boundary(dtype):
     # the last bit of |phi|^2. Compiled in one program with log, every consumer must see the
     # same |phi|^2: a sum recomputed in each consumer (and contracted into FMAs differently)
     # once mixed the series' t = 1 with the closed forms, a 15 % error in the angle.
-    from jaxvs.so3 import _small_angle
-
     rng = np.random.default_rng(0)
     u = np.array([0.00276213, 0.70710408, 0.70710408]) + rng.normal(size=(400, 3)) * 1e-8
-    phi = (u / np.linalg.norm(u, axis=1, keepdims=True) * _small_angle(dtype)).astype(dtype)
+    phi = (u / np.linalg.norm(u, axis=1, keepdims=True) * so3._small_angle(dtype)).astype(dtype)
     log_exp = jax.jit(lambda p: so3.log(so3.exp(p)))
     got = np.stack([np.asarray(log_exp(p)) for p in phi])
     np.testing.assert_allclose(got, phi, rtol=0, atol=1e-12 if dtype == np.float64 else 2e-6)

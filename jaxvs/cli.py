@@ -262,6 +262,14 @@ def cmd_evaluate(args) -> int:
     if args.v_tol_lin is not None and not args.v_tol_lin > 0:
         print(f"error: --v-tol-lin must be > 0 m/s, got {args.v_tol_lin}", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.te_max) and args.te_max > 0):
+        print(
+            f"error: --te-max must be a finite number > 0 (m), got {args.te_max}", file=sys.stderr
+        )
+        return 2
+    if not 0 < args.re_max <= 180:
+        print(f"error: --re-max must be in (0, 180] degrees, got {args.re_max}", file=sys.stderr)
+        return 2
     cfg = servo.EpisodeConfig(steps=args.steps, desired=args.desired)
     if args.v_tol_lin is not None:
         cfg = dataclasses.replace(cfg, v_tol_lin=float(args.v_tol_lin))
@@ -316,6 +324,8 @@ def cmd_evaluate(args) -> int:
             K=K,
             detectors=detectors,
             detector=detector,
+            te_max=args.te_max,
+            re_max_deg=args.re_max,
         )
     elapsed = time.perf_counter() - t0
     if detectors is not None:
@@ -442,6 +452,20 @@ def build_parser() -> argparse.ArgumentParser:
         "or teach-by-showing (taught: each controller's own estimate from 10 images taken at "
         "the desired pose, servo.EpisodeConfig.teach_frames; it cancels a detector's error that "
         "repeats at the same view); success is judged against the given pose either way",
+    )
+    e.add_argument(
+        "--te-max",
+        type=float,
+        default=0.010,
+        help="camera-pose success (SR cam, beside the paper's ADD rule): the final camera's "
+        "largest distance from the desired one, m (default 0.010)",
+    )
+    e.add_argument(
+        "--re-max",
+        type=float,
+        default=5.0,
+        help="camera-pose success: the final camera's largest rotation from the desired one, "
+        "degrees in (0, 180] (default 5)",
     )
     e.add_argument("--gain", type=float, default=1.0, help="control gain lambda, 1/s")
     e.add_argument("--seed", type=int, default=0, help="seed of the trials and their noise")

@@ -23,6 +23,7 @@ from jaxvs._checks import as_float, bool_mask, int_at_least, real_number
 
 __all__ = [
     "Measurement",
+    "Prior",
     "SyntheticNoise",
     "synthetic",
     "project_model",
@@ -63,6 +64,35 @@ class Measurement:
         n = z.shape[0]
         mask = bool_mask(mask, n)
         return Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """What the estimator predicts for the frame about to be measured (a pytree), for a detector
+    that uses it to know where to look (:attr:`Detector.measure_guided`).
+
+    Attributes:
+      T_co: (4, 4) the predicted object pose in the camera frame at that frame.
+      P: (6, 6) its covariance over the filter's error state ``[dt, dphi]`` (m, rad), left
+        perturbation: the true pose is about ``(t + dt, exp(dphi^) C)`` (CONVENTIONS.md).
+      ok: () bool, False when there is no prediction (the episode's first frame, a strategy
+        without a pose, an estimator that lost the part); ``T_co`` and ``P`` are then
+        arbitrary finite values (consumers ignore them).
+
+    Under ``vmap`` each field has a leading trial axis.
+    """
+
+    T_co: jax.Array
+    P: jax.Array
+    ok: jax.Array
+
+    @staticmethod
+    def none(dtype) -> Prior:
+        """No prediction: the identity pose, ``P = I`` (6, 6), ``ok`` False, in ``dtype``."""
+        return Prior(
+            T_co=jnp.eye(4, dtype=dtype), P=jnp.eye(6, dtype=dtype), ok=jnp.zeros((), bool)
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,16 +227,32 @@ class Detector(NamedTuple):
 
     ``measure_active`` (optional): ``measure_active(state, key, T_co, active) -> (state,
     Measurement)``, the same as ``measure`` where ``active`` (a bool scalar; under ``vmap``, one
-    per trial) is True. The episode engine (:func:`jaxvs.servo.episode`) calls it instead of
-    ``measure`` and passes False once the episode has stopped: from then on the measurement
-    and the new state are discarded, so a costly detector (one that renders an image on the
-    host) may skip the work and return anything of the right shapes.
+    per trial) is True. The episode engine passes False once the episode has stopped: from then
+    on the measurement and the new state are discarded, so a costly detector (one that renders
+    an image on the host) may skip the work and return anything of the right shapes.
+
+    ``measure_guided`` (optional): ``measure_guided(state, key, T_co, prior, active) -> (state,
+    Measurement)``, ``measure_active`` told the estimator's prediction for this frame, a
+    :class:`Prior` (perception guided by control: a refinement or a crop around the predicted
+    pose, within its covariance). ``T_co`` is still the TRUE pose (4, 4), at which a simulated
+    detector renders or projects; ``prior`` is what the estimator believes, and its ``ok`` is
+    False where there is none (then the detector must search the whole image as ``measure``
+    does).
+
+    Which one the episode engine (:func:`jaxvs.servo.episode`) calls for each step's frame:
+    ``measure_guided`` if present (with the controller's :attr:`jaxvs.servo.Controller.prior`
+    of the previous step; :meth:`Prior.none` at the first step), else ``measure_active``, else
+    ``measure``. The frame that initialises the controller, and teach-by-showing's frames at
+    the desired pose, go through ``measure`` (there is no prediction for them).
     """
 
     init: Callable[[jax.Array, Any], Any]
     measure: Callable[[Any, jax.Array, jax.Array], tuple[Any, Measurement]]
     measure_active: (
         Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, Measurement]] | None
+    ) = None
+    measure_guided: (
+        Callable[[Any, jax.Array, jax.Array, Prior, jax.Array], tuple[Any, Measurement]] | None
     ) = None
 
 
@@ -248,8 +294,9 @@ def isotropic(meas: Measurement) -> Measurement:
 
 
 def map_measurements(det: Detector, fn: Callable[[Measurement], Measurement]) -> Detector:
-    """``det`` with ``fn`` applied to every :class:`Measurement` it returns (``measure`` and
-    ``measure_active`` alike; its state is untouched): e.g. ``map_measurements(det, isotropic)``.
+    """``det`` with ``fn`` applied to every :class:`Measurement` it returns (``measure``,
+    ``measure_active`` and ``measure_guided`` alike; its state is untouched): e.g.
+    ``map_measurements(det, isotropic)``.
     """
 
     def measure(state, key, T_co):
@@ -263,7 +310,14 @@ def map_measurements(det: Detector, fn: Callable[[Measurement], Measurement]) ->
             state, meas = det.measure_active(state, key, T_co, on)
             return state, fn(meas)
 
-    return Detector(init=det.init, measure=measure, measure_active=active)
+    guided = None
+    if det.measure_guided is not None:
+
+        def guided(state, key, T_co, prior, on):
+            state, meas = det.measure_guided(state, key, T_co, prior, on)
+            return state, fn(meas)
+
+    return Detector(init=det.init, measure=measure, measure_active=active, measure_guided=guided)
 
 
 @dataclasses.dataclass(frozen=True)

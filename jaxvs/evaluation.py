@@ -272,11 +272,14 @@ def _trial_fn(method, world, cfg: servo.EpisodeConfig, K, gain: float, options: 
     family, preset = METHODS[method]
     opts = {**preset, **options}
 
-    def one(key, b: Batch, args):
+    def one(key, b: Batch, args, camera_rule):
+        te_max, re_max_deg = camera_rule  # traced: any thresholds, one compile
         det = factory(b, K, args)
         ctrl = servo.make_controller(family, b.X_o, K, cfg.dt, gain=gain, **opts)
         ep = servo.episode(key, b.scenario, world, det, ctrl, cfg)
-        sc = servo.score(ep, b.scenario, b.points, b.diameter, cfg)
+        sc = servo.score(
+            ep, b.scenario, b.points, b.diameter, cfg, te_max=te_max, re_max_deg=re_max_deg
+        )
         sc.update(_uncertainty_stats(ep, gain))
         return ep, sc
 
@@ -309,12 +312,12 @@ def _shard(tree, mesh):
 def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep, factory):
     """The jitted ``vmap`` of one method's trial over a chunk, built once per configuration (so
     repeated evaluations in one process compile once). Returns the first ``keep`` episodes in
-    full and every trial's scores."""
+    full and every trial's scores; the camera rule's ``(te_max, re_max_deg)`` is an argument."""
     K = jnp.asarray(K_key, dtype_name)
     one = _trial_fn(method, make_world(world, cfg.dt), cfg, K, gain, dict(opts_key), factory)
 
-    def run(keys, b, args):
-        ep, sc = jax.vmap(one, in_axes=(0, 0, None))(keys, b, args)
+    def run(keys, b, args, camera_rule):
+        ep, sc = jax.vmap(one, in_axes=(0, 0, None, None))(keys, b, args, camera_rule)
         return jax.tree.map(lambda x: x[:keep], ep), sc
 
     return jax.jit(run, compiler_options=xla_options.compiler_options())
@@ -352,6 +355,8 @@ def run_method(
     progress=None,
     detector=None,
     detector_args=None,
+    te_max: float = 0.010,
+    re_max_deg: float = 5.0,
 ):
     """Run ``method`` on every trial of ``batch``; returns ``(scores, examples)``.
 
@@ -363,7 +368,10 @@ def run_method(
     ``keypoint_net.closed_loop.NetworkDetector`` for rendered images; ``detector_args`` its
     runtime arguments. Each trial's episode runs on its own key, ``trial_keys(key,
     batch.trial_id)``, so a trial's noise is the same in any batch that holds it.
+    ``te_max`` (m) and ``re_max_deg`` (degrees): the camera-pose rule of the ``success_camera``
+    score (:func:`jaxvs.metrics.camera_success`).
     """
+    te_max, re_max_deg = _camera_rule(te_max, re_max_deg)
     if method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
     if world not in WORLDS:
@@ -392,7 +400,7 @@ def run_method(
         k = keys[idx]
         if mesh is not None:
             b, k = _shard(b, mesh), _shard(k, mesh)
-        ep, sc = run_chunk(k, b, detector_args)
+        ep, sc = run_chunk(k, b, detector_args, (te_max, re_max_deg))
         n = stop - start
         for name, val in sc.items():
             out.setdefault(name, []).append(np.asarray(val)[:n])
@@ -419,6 +427,8 @@ def evaluate(
     detectors: dict | None = None,
     detector=None,
     run_objects: Sequence[str] | None = None,
+    te_max: float = 0.010,
+    re_max_deg: float = 5.0,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
 
@@ -434,7 +444,12 @@ def evaluate(
     evaluation's (every trial is the one it has in any batch: :func:`trial_keys`), but only the
     trials of ``run_objects`` are run; the summary covers them, and the other trials' scores
     are zeros. :func:`summarize_scores` merges the per-trial scores of shards that together ran
-    every object."""
+    every object.
+
+    ``te_max`` (m) and ``re_max_deg`` (degrees): the camera-pose success rule
+    (:func:`jaxvs.metrics.camera_success`, beside the paper's ADD rule) whose rate each entry
+    reports as ``sr_camera``; the summary records both."""
+    te_max, re_max_deg = _camera_rule(te_max, re_max_deg)
     if detectors is not None and detector is not None:
         raise ValueError("give detectors (one per object) or detector (one for all), not both")
     _part_names(object_names)  # as make_batch checks them, before run_objects is derived
@@ -465,6 +480,8 @@ def evaluate(
         "objects": list(object_names),
         "conditions": list(conditions),
         "trials": trials,
+        "te_max": te_max,
+        "re_max_deg": re_max_deg,
     }
     if not whole:
         summary["run_objects"] = run_objects
@@ -482,6 +499,7 @@ def evaluate(
     for m in methods:
         # The same run key for every method: identical measurement noise streams per trial.
         kw = dict(world=world, cfg=cfg, gain=gain, chunk=chunk, progress=progress, K=K)
+        kw.update(te_max=te_max, re_max_deg=re_max_deg)
         if detectors is None:
             sc, ex = run_method(m, batch, k_run, detector=detector, **kw)
         else:
@@ -505,7 +523,9 @@ def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ra
 
     Returns ``{condition: {method: entry}}``, each entry :func:`jaxvs.metrics.summarize`'s dict
     plus ``converged``, ``pearson_unc_mean``, ``teach_failed`` (trials whose teach-by-showing
-    found no pose, aborted; absent for scores without ``teach_ok``) and ``per_object`` (the
+    found no pose, aborted; absent for scores without ``teach_ok``), ``sr_camera`` and
+    ``sr_camera_ci`` (the rate of ``success_camera`` and its Wilson interval, computed as ``sr``
+    and ``sr_ci`` are; absent for scores without ``success_camera``) and ``per_object`` (the
     same per object name).
     """
     object_id, adverse = np.asarray(object_id), np.asarray(adverse).astype(bool)
@@ -552,11 +572,27 @@ def _summarize(sc, sel):
     s["pearson_unc_mean"] = float(np.mean(r)) if sel.any() else None
     if "teach_ok" in sc:  # shards written before the flag existed have none
         s["teach_failed"] = int(np.sum(~sc["teach_ok"][sel].astype(bool)))
+    if "success_camera" in sc:  # nor those written before the camera rule
+        cam = metrics.summarize(
+            sc["success_camera"][sel], sc["te"][sel], sc["re"][sel], sc["lr"][sel]
+        )
+        s["sr_camera"], s["sr_camera_ci"] = cam["sr"], cam["sr_ci"]
     return s
 
 
+def _camera_rule(te_max, re_max_deg) -> tuple[float, float]:
+    """``(te_max, re_max_deg)`` as Python floats, checked as :func:`jaxvs.metrics.camera_success`
+    checks them (a ValueError naming the argument)."""
+    for name, value in (("te_max", te_max), ("re_max_deg", re_max_deg)):
+        if isinstance(value, jax.core.Tracer) or np.ndim(value) != 0:
+            raise ValueError(f"{name} must be a number, got {value!r}")
+    metrics._camera_limits(te_max, re_max_deg)
+    return float(te_max), float(re_max_deg)
+
+
 def format_table(summary) -> str:
-    """The paper's Table I layout: SR (95 % CI), TE mm, RE deg, LR, per condition and method."""
+    """The paper's Table I layout: SR (95 % CI), TE mm, RE deg, LR, per condition and method,
+    with the camera-pose rule's SR (95 % CI) beside SR (``n/a`` for summaries without it)."""
     lines = []
     reach = summary.get("reachable", {})
     for cond, res in summary["results"].items():
@@ -567,14 +603,18 @@ def format_table(summary) -> str:
             note += f" ({n_out} trial{'s' * (n_out != 1)} start with keypoints out of view)"
         lines.append(f"{cond} conditions{note}")
         lines.append(
-            f"  {'method':<12} {'SR % [95% CI]':<22} {'TE (mm)':<16} {'RE (deg)':<16} {'LR':<14}"
+            f"  {'method':<12} {'SR % [95% CI]':<22} {'SR cam % [95% CI]':<22} {'TE (mm)':<16} "
+            f"{'RE (deg)':<16} {'LR':<14}"
         )
         for m, s in res.items():
-            sr = (
-                "n/a"
-                if s["sr"] is None
-                else f"{100 * s['sr']:5.1f} [{100 * s['sr_ci'][0]:4.1f}, {100 * s['sr_ci'][1]:4.1f}]"
-            )
+
+            def rate(p, ci):
+                if p is None:
+                    return "n/a"
+                return f"{100 * p:5.1f} [{100 * ci[0]:4.1f}, {100 * ci[1]:4.1f}]"
+
+            sr = rate(s["sr"], s["sr_ci"])
+            sr_cam = rate(s.get("sr_camera"), s.get("sr_camera_ci"))
 
             def pm(mean, std, scale=1.0):
                 if mean is None:
@@ -584,7 +624,7 @@ def format_table(summary) -> str:
             te = pm(s["te_mean"], s["te_std"], 1000.0)
             re = pm(s["re_mean"], s["re_std"], 180.0 / math.pi)
             lr = pm(s["lr_mean"], s["lr_std"])
-            lines.append(f"  {m:<12} {sr:<22} {te:<16} {re:<16} {lr:<14}")
+            lines.append(f"  {m:<12} {sr:<22} {sr_cam:<22} {te:<16} {re:<16} {lr:<14}")
         lines.append("  per-object SR %: " + ", ".join(summary["objects"]))
         for m, s in res.items():
             cells = [

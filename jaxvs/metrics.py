@@ -11,10 +11,12 @@ batch dimensions; lengths are in metres, angles in radians, velocities in m/s an
   (the camera-centre path of the geodesic PBVS law of CONVENTIONS.md is that straight line).
 - ``SR``: a trial succeeds when its final velocity is near zero and
   ``ADD(T_co_final, T_cdo) < add_frac * diameter``; SR comes with a Wilson score interval.
+  :func:`camera_success` is a rule on the camera pose alone beside it: ``TE <= te_max`` and
+  ``RE <= re_max_deg``.
 
 Everything but :func:`summarize` (which builds a JSON-friendly dict of Python floats) is
 jittable and returns no NaN for finite inputs; a non-finite pose or point gives a non-finite
-metric (NaN or inf, never a silent 0) and a failed :func:`success`.
+metric (NaN or inf, never a silent 0) and a failed :func:`success` and :func:`camera_success`.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import _precision, se3, so3
-from jaxvs._checks import as_float, bool_mask, same_dim
+from jaxvs._checks import as_float, bool_mask, concrete_values, same_dim
 
 __all__ = [
     "add",
@@ -38,6 +40,7 @@ __all__ = [
     "path_length",
     "length_ratio",
     "success",
+    "camera_success",
     "wilson_interval",
     "pearson",
     "summarize",
@@ -179,6 +182,41 @@ def success(
     lin = _norm(v_final[..., :3])
     ang = _norm(v_final[..., 3:])
     return (lin < v_tol_lin) & (ang < v_tol_ang) & (add_err < add_frac * diameter)
+
+
+def _camera_limits(te_max, re_max_deg):
+    """Check the thresholds of :func:`camera_success` where they are concrete: ``te_max`` finite
+    and > 0 (m), ``re_max_deg`` in ``(0, 180]`` (degrees), or a ValueError naming the argument.
+    Traced values pass unchecked."""
+    te = concrete_values(te_max, "te_max")
+    if te is not None and not np.all(np.isfinite(te) & (te > 0.0)):
+        raise ValueError(f"te_max must be a finite number > 0 (m), got {te_max!r}")
+    re = concrete_values(re_max_deg, "re_max_deg")
+    if re is not None and not np.all((re > 0.0) & (re <= 180.0)):
+        raise ValueError(f"re_max_deg must be in (0, 180] (degrees), got {re_max_deg!r}")
+
+
+def camera_success(T_co_final, T_cdo, te_max=0.010, re_max_deg=5.0):
+    """Camera-pose success (...,) bool: the final camera is within ``te_max`` and ``re_max_deg``
+    of the desired camera.
+
+    ``TE <= te_max`` (m) and ``RE <= re_max_deg`` (degrees), with TE and RE of
+    ``T_cdc = T_cdo T_co_final^-1`` (:func:`translation_error`, :func:`rotation_error`).
+    ``T_co_final`` and ``T_cdo`` (..., 4, 4) broadcast against each other. Unlike
+    :func:`success` it asks nothing of the velocity and does not depend on the object's size.
+    A non-finite entry anywhere in either pose gives False.
+
+    Raises:
+      ValueError: a concrete ``te_max`` that is not finite and > 0, or ``re_max_deg`` outside
+        ``(0, 180]`` (traced thresholds are not checked).
+    """
+    _camera_limits(te_max, re_max_deg)
+    te = translation_error(T_co_final, T_cdo)
+    re = rotation_error(T_co_final, T_cdo)
+    finite = jnp.all(jnp.isfinite(jnp.asarray(T_co_final)), axis=(-2, -1)) & jnp.all(
+        jnp.isfinite(jnp.asarray(T_cdo)), axis=(-2, -1)
+    )
+    return finite & (te <= te_max) & (re <= re_max_deg * (math.pi / 180.0))
 
 
 def _normal_quantile(confidence):

@@ -35,7 +35,7 @@ import numpy as np
 from jaxvs import _linalg as la
 from jaxvs import _precision, control, ekf, ibvs, metrics, pnp, se3, so3
 from jaxvs._checks import choice, concrete_values, finite_positive, int_at_least, real_number
-from jaxvs.detector import Detector, Measurement, stateless
+from jaxvs.detector import Detector, Measurement, Prior, stateless
 from jaxvs.worlds import World
 
 __all__ = [
@@ -74,12 +74,21 @@ class Controller(NamedTuple):
     executed for the command ``step`` just returned (after a world's or a robot's limits,
     :attr:`jaxvs.worlds.World.limit`); :func:`ekf_controller` makes it the motion prior of its
     next prediction. Strategies without a motion model have none.
+
+    ``prior`` (optional): ``prior(state) -> Prior``, the strategy's prediction of the object
+    pose at the NEXT frame (a :class:`jaxvs.detector.Prior`: ``T_co`` (4, 4), its covariance
+    ``P`` (6, 6) over ``[dt, dphi]``, ``ok``), from its state after ``step`` and ``applied``.
+    :func:`episode` hands it to a detector with
+    :attr:`jaxvs.detector.Detector.measure_guided` for the next step's frame (perception
+    guided by control); a strategy without one gives such a detector
+    :meth:`jaxvs.detector.Prior.none` at every frame. Each factory documents its prediction.
     """
 
     init: Callable[[jax.Array, Measurement], Any]
     step: Callable[[Any, Measurement], tuple[Any, jax.Array, Extras]]
     teach: Callable[[Measurement], tuple[jax.Array, jax.Array]] | None = None
     applied: Callable[[Any, jax.Array], Any] | None = None
+    prior: Callable[[Any], Prior] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -143,6 +152,17 @@ def _velocity_and_covariance(t, C, P, T_cdo, gain, jacobian):
     state = ekf.EKFState(t=t, C=C, P=P)
     v, Sigma = control.velocity_and_covariance(state, T_cdo, gain, jacobian=jacobian)
     return v, Sigma, control.entropy(Sigma)
+
+
+def _checked_prior(T_co, P, ok) -> Prior:
+    """A :class:`jaxvs.detector.Prior` of a prediction ``T_co`` (4, 4), ``P`` (6, 6) that is
+    ``ok`` (() bool) where it is finite; elsewhere :meth:`jaxvs.detector.Prior.none`'s values,
+    so that a prior without a prediction is always finite."""
+    none = Prior.none(T_co.dtype)
+    ok = jnp.asarray(ok, bool) & jnp.all(jnp.isfinite(T_co)) & jnp.all(jnp.isfinite(P))
+    return Prior(
+        T_co=jnp.where(ok, T_co, none.T_co), P=jnp.where(ok, P.astype(T_co.dtype), none.P), ok=ok
+    )
 
 
 def _only_where(need, fn, x, data):
@@ -257,6 +277,11 @@ def ekf_controller(
 
     These PnPs (and the lockout restart's) run only in the frames that need one, and under
     ``vmap`` only in the steps in which some trial needs one (:func:`_only_where`).
+
+    ``prior`` (:attr:`Controller.prior`): the filter's prediction for the next frame, the
+    :func:`jaxvs.ekf.predict` of its posterior with the executed twist (``applied``) over
+    ``dt``, the very prediction its next ``step`` starts from; ``ok`` False while the filter
+    has no pose or is locked out (``bad_frames`` > 0, counted only with ``reinit_after``).
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     # As ekf.predict and ekf.update check them when the step is traced: here, at once.
@@ -413,7 +438,11 @@ def ekf_controller(
     def applied(cs: EKFControllerState, v_c):
         return dataclasses.replace(cs, v_prev=jnp.asarray(v_c, cs.v_prev.dtype))
 
-    return Controller(init=init, step=step, teach=teach, applied=applied)
+    def prior(cs: EKFControllerState) -> Prior:
+        pred = ekf.predict(cs.filter, cs.v_prev, dt, sigma_v, sigma_w, propagation)
+        return _checked_prior(ekf.pose(pred), pred.P, cs.initialised & (cs.bad_frames == 0))
+
+    return Controller(init=init, step=step, teach=teach, applied=applied, prior=prior)
 
 
 # --------------------------------------------------------------------------------------------
@@ -423,9 +452,26 @@ def ekf_controller(
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PnPControllerState:
+    """A per-frame PnP controller's carry: ``T_prev`` (4, 4) the last pose its PnP found (the
+    next frame's warm start), the desired pose, ``aux`` (the strategy's own constants), and
+    ``pose_ok`` (() bool) whether the latest frame's PnP found a pose, ``P`` (6, 6) that PnP's
+    covariance over ``[dt, dphi]`` (arbitrary where not ``pose_ok``): the strategy's
+    :attr:`Controller.prior` (:func:`_pnp_prior`). A state built without them has no
+    prediction (``pose_ok`` False, ``P = I``)."""
+
     T_prev: jax.Array
     T_cdo: jax.Array
     aux: Any
+    pose_ok: jax.Array = dataclasses.field(default_factory=lambda: jnp.zeros((), bool))
+    P: jax.Array = dataclasses.field(default_factory=lambda: jnp.eye(6))
+
+
+def _pnp_prior(cs: PnPControllerState) -> Prior:
+    """A per-frame PnP controller's prediction for the next frame: its latest frame's PnP pose
+    and that fit's covariance (inverse Gauss-Newton Hessian), ``ok`` where that PnP found a
+    pose. Not propagated: with no motion model, the camera's motion over one frame period
+    (``|v| dt``, e.g. 3 mm at 0.1 m/s and 30 Hz) is in neither the pose nor ``P``."""
+    return _checked_prior(cs.T_prev, cs.P, cs.pose_ok)
 
 
 def _pnp_init(X_o, K, robust):
@@ -528,7 +574,8 @@ def pbvs_controller(
     frame's pose is still estimated from that frame's keypoints alone. The velocity covariance is
     the PnP covariance pushed through the law (not in the paper; reported, and used only if a
     ``slowdown`` is given; ``velocity_jacobian`` as in :func:`ekf_controller`). A frame where
-    PnP fails gives zero velocity.
+    PnP fails gives zero velocity. ``prior`` (:attr:`Controller.prior`): the latest frame's PnP
+    pose and covariance, ``ok`` where that PnP succeeded (:func:`_pnp_prior`).
     """
     choice(velocity_jacobian, "velocity_jacobian", control.VELOCITY_JACOBIANS)
     finite_positive(gain, "gain")
@@ -539,8 +586,9 @@ def pbvs_controller(
     scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
 
     def init(T_cdo, meas):
-        T, _ = first(meas)
-        return PnPControllerState(T_prev=T, T_cdo=jnp.asarray(T_cdo, X_o.dtype), aux=())
+        T, info = first(meas)
+        T_cdo = jnp.asarray(T_cdo, X_o.dtype)
+        return PnPControllerState(T_prev=T, T_cdo=T_cdo, aux=(), pose_ok=info.ok, P=info.cov)
 
     def step(cs: PnPControllerState, meas):
         T, info = track(cs.T_prev, meas)
@@ -552,9 +600,11 @@ def pbvs_controller(
         extras = Extras(
             Sigma_v=Sigma, entropy=h, scale=s, T_co_est=T, ok=info.ok, n_used=info.n_valid
         )
-        return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=()), v, extras
+        new = dataclasses.replace(cs, T_prev=T_keep, pose_ok=info.ok, P=info.cov)
+        return new, v, extras
 
-    return Controller(init=init, step=step, teach=pnp_teacher(X_o, K, robust))
+    teach = pnp_teacher(X_o, K, robust)
+    return Controller(init=init, step=step, teach=teach, prior=_pnp_prior)
 
 
 # --------------------------------------------------------------------------------------------
@@ -574,6 +624,10 @@ def ibvs_controller(
 
     ``s*`` projects the model keypoints with ``T_cdo``; the current depths (modes ``"current"``
     and ``"mean"``) come from the per-frame PnP pose, the desired ones from ``T_cdo``.
+
+    ``prior`` (:attr:`Controller.prior`): as :func:`pbvs_controller`'s, the latest frame's PnP
+    pose and covariance (:func:`_pnp_prior`); mode ``"desired"`` runs no PnP after the first
+    frame and so has no prediction (``ok`` False).
     """
     choice(mode, "mode", ibvs.MODES)
     finite_positive(gain, "gain")
@@ -586,8 +640,11 @@ def ibvs_controller(
     def init(T_cdo, meas):
         T_cdo = jnp.asarray(T_cdo, X_o.dtype)
         uv_star, Z_star = ibvs.desired_pixels(T_cdo, X_o, K)
-        T, _ = first(meas)
-        return PnPControllerState(T_prev=T, T_cdo=T_cdo, aux=(uv_star, Z_star))
+        T, info = first(meas)
+        ok = info.ok if need_depth else jnp.zeros((), bool)
+        return PnPControllerState(
+            T_prev=T, T_cdo=T_cdo, aux=(uv_star, Z_star), pose_ok=ok, P=info.cov
+        )
 
     def step(cs: PnPControllerState, meas):
         uv_star, Z_star = cs.aux
@@ -595,9 +652,10 @@ def ibvs_controller(
             T, pinfo = track(cs.T_prev, meas)
             Z = ibvs.depths(T, X_o)
             T_keep = jnp.where(pinfo.ok, T, cs.T_prev)
-            depth_ok = pinfo.ok
+            depth_ok, pose_ok, P = pinfo.ok, pinfo.ok, pinfo.cov
         else:
             T, T_keep, Z, depth_ok = cs.T_prev, cs.T_prev, Z_star, jnp.array(True)
+            pose_ok, P = cs.pose_ok, cs.P  # no PnP: no prediction (init's pose_ok is False)
         v, info = ibvs.velocity_pixels(meas.z, uv_star, Z, Z_star, K, gain, mode, meas.mask)
         ok = info.ok & depth_ok
         v = jnp.where(ok, v, 0.0)
@@ -610,9 +668,11 @@ def ibvs_controller(
             ok=ok,
             n_used=info.n_used,
         )
-        return PnPControllerState(T_prev=T_keep, T_cdo=cs.T_cdo, aux=cs.aux), v, extras
+        new = dataclasses.replace(cs, T_prev=T_keep, pose_ok=pose_ok, P=P)
+        return new, v, extras
 
-    return Controller(init=init, step=step, teach=pnp_teacher(X_o, K, robust))
+    teach = pnp_teacher(X_o, K, robust)
+    return Controller(init=init, step=step, teach=teach, prior=_pnp_prior)
 
 
 def make_controller(method: str, X_o, K, dt: float, **kwargs) -> Controller:
@@ -728,6 +788,11 @@ def episode(
       world: a :class:`jaxvs.worlds.World`.
       detect: a :class:`jaxvs.detector.Detector` (``init(key, trial)`` sees the whole trial or
         scenario), or a stateless ``detect(key, T_co) -> Measurement`` of the true pose.
+        Each step's frame goes to its ``measure_guided`` if it has one, told the controller's
+        prediction for that frame (:attr:`Controller.prior` of the previous step's state,
+        :meth:`jaxvs.detector.Prior.none` at the first step and for a controller without
+        one), else to ``measure_active``, else to ``measure``
+        (:class:`jaxvs.detector.Detector`).
       controller: a :class:`Controller`.
       cfg: :class:`EpisodeConfig`.
     """
@@ -754,11 +819,21 @@ def episode(
     cs0 = controller.init(T_cdo, meas0)
     dtype = trial.T_co.dtype
     zero6 = jnp.zeros((6,), dtype)
+    guided = det.measure_guided is not None
+
+    def predicted(cs) -> Prior:
+        """The controller's prediction for the next frame, in the episode's dtype."""
+        if controller.prior is None:
+            return Prior.none(dtype)
+        p = controller.prior(cs)
+        return Prior(T_co=p.T_co.astype(dtype), P=p.P.astype(dtype), ok=jnp.asarray(p.ok, bool))
 
     def body(carry, k):
-        w, ds, cs, count, done, buf = carry
+        w, ds, cs, count, done, buf, prior = carry
         T_true = world.T_co(w)
-        if det.measure_active is None:
+        if guided:  # told the prediction, and that a stopped episode's frame is discarded
+            ds_n, meas = det.measure_guided(ds, k, T_true, prior, ~done)
+        elif det.measure_active is None:
             ds_n, meas = det.measure(ds, k, T_true)
         else:  # told that a stopped episode's measurement is discarded (carry_n below)
             ds_n, meas = det.measure_active(ds, k, T_true, ~done)
@@ -767,6 +842,8 @@ def episode(
         v_exec = v if world.limit is None else world.limit(v)
         if controller.applied is not None:
             cs_n = controller.applied(cs_n, v_exec)
+        # Only a guided detector's program computes a prediction (else the carry's () stays).
+        prior_n = _tree_where(done, prior, predicted(cs_n)) if guided else prior
         buf_n = jnp.concatenate([buf[1:], v[None]], 0)
         v_mean = buf_n.mean(0)
         small = (jnp.linalg.norm(v_mean[:3]) < cfg.v_tol_lin) & (
@@ -782,6 +859,7 @@ def episode(
             jnp.where(done, count, count_n),
             stop,
             jnp.where(done, buf, buf_n),
+            prior_n,
         )
         C_est, t_est = se3.to_rt(ex.T_co_est)
         C_true, t_true = se3.to_rt(T_true)
@@ -801,8 +879,9 @@ def episode(
 
     buf0 = jnp.zeros((cfg.window, 6), dtype)
     # A failed teach starts the episode stopped: nothing moves, nothing is run.
-    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), ~teach_ok, buf0)
-    (w, _, _, _, done, buf), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
+    prior0 = Prior.none(dtype) if guided else ()  # no prediction for the first step's frame
+    init = (w0, ds0, cs0, jnp.zeros((), jnp.int32), ~teach_ok, buf0, prior0)
+    (w, _, _, _, done, buf, _), rec = jax.lax.scan(body, init, jax.random.split(k_run, cfg.steps))
     return Episode(
         **rec,
         T_co_final=world.T_co(w),
@@ -828,12 +907,24 @@ def run(
     return jax.vmap(lambda k, tr: episode(k, tr, world, detect, controller, cfg))(keys, trials)
 
 
-def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConfig(), add_frac=0.1):
+def score(
+    ep: Episode,
+    trial,
+    points,
+    diameter,
+    cfg: EpisodeConfig = EpisodeConfig(),
+    add_frac=0.1,
+    *,
+    te_max=0.010,
+    re_max_deg=5.0,
+):
     """Per-trial metrics of one episode (vmap for a batch): a dict of scalars.
 
-    ``success`` (stopped and ADD < ``add_frac`` x diameter), ``te`` (m) and ``re`` (rad) of the
-    final ``T_cdc``, ``lr`` (camera-centre path over the straight line from start to desired),
-    ``add`` (m), ``path`` (m), ``converged``, ``steps``, ``teach_ok``.
+    ``success`` (stopped and ADD < ``add_frac`` x diameter), ``success_camera`` (converged, and
+    the final camera within ``te_max`` m and ``re_max_deg`` degrees of the desired one:
+    :func:`jaxvs.metrics.camera_success`), ``te`` (m) and ``re`` (rad) of the final ``T_cdc``,
+    ``lr`` (camera-centre path over the straight line from start to desired), ``add`` (m),
+    ``path`` (m), ``converged``, ``steps``, ``teach_ok``.
     """
     positions = metrics.camera_centre(ep.T_co)
     p_final = metrics.camera_centre(ep.T_co_final)
@@ -854,6 +945,8 @@ def score(ep: Episode, trial, points, diameter, cfg: EpisodeConfig = EpisodeConf
     )
     return dict(
         success=ok & ep.converged,
+        success_camera=metrics.camera_success(ep.T_co_final, trial.T_cdo, te_max, re_max_deg)
+        & ep.converged,
         te=metrics.translation_error(ep.T_co_final, trial.T_cdo),
         re=metrics.rotation_error(ep.T_co_final, trial.T_cdo),
         lr=lr,

@@ -59,3 +59,46 @@ def test_evaluate_refuses_a_covariance_without_the_network_detector(covariance, 
 def test_demo_refuses_bad_keypoint_noise_naming_the_flag(flag, value, capsys):
     assert cli.main(["demo", "--steps", "2", flag, value]) == 2
     assert capsys.readouterr().err.startswith(f"error: {flag} must be")
+
+
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [
+        ("--te-max", "-1", "--te-max must be a finite number > 0 (m)"),
+        ("--te-max", "0", "--te-max must be a finite number > 0 (m)"),
+        ("--te-max", "nan", "--te-max must be a finite number > 0 (m)"),
+        ("--te-max", "inf", "--te-max must be a finite number > 0 (m)"),
+        ("--re-max", "0", "--re-max must be in (0, 180] degrees"),
+        ("--re-max", "-5", "--re-max must be in (0, 180] degrees"),
+        ("--re-max", "181", "--re-max must be in (0, 180] degrees"),
+        ("--re-max", "nan", "--re-max must be in (0, 180] degrees"),
+    ],
+)
+def test_evaluate_refuses_bad_camera_thresholds_naming_the_flag(
+    flag, value, message, tmp_path, capsys
+):
+    assert _evaluate(tmp_path, flag, value) == 2
+    assert capsys.readouterr().err.startswith(f"error: {message}, got ")
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize(
+    "argv, te_max, re_max_deg",
+    [([], 0.010, 5.0), (["--te-max", "0.002", "--re-max", "180"], 0.002, 180.0)],
+)
+def test_evaluate_passes_the_camera_thresholds_on(argv, te_max, re_max_deg, tmp_path, monkeypatch):
+    from jaxvs import evaluation
+
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen.update(kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(evaluation, "evaluate", fake)
+    with pytest.raises(_Stop):
+        _evaluate(tmp_path, *argv)
+    assert (seen["te_max"], seen["re_max_deg"]) == (te_max, re_max_deg)

@@ -349,7 +349,49 @@ def test_map_measurements_applies_to_measure_and_measure_active():
     plain = detector.map_measurements(
         detector.stateless(lambda k, T: base.measure(0, k, T)[1]), detector.isotropic
     )
-    assert plain.measure_active is None
+    assert plain.measure_active is None and plain.measure_guided is None
+    assert det.measure_guided is None
+
+
+def test_map_measurements_applies_to_measure_guided_and_passes_the_prior_on():
+    """The mapped ``measure_guided`` gets the prior (here: a frame whose variances say whether
+    it was told a prediction) and returns ``fn`` of its frame."""
+    base = detector.Detector(
+        init=lambda key, scenario: jnp.zeros((), jnp.int32),
+        measure=lambda s, key, T: (s + 1, _frame([[1.0, 1.0], [3.0, 3.0]], [True, True])),
+        measure_guided=lambda s, key, T, prior, on: (
+            s + 3,
+            _frame(jnp.where(prior.ok & on, 9.0, 5.0) * jnp.ones((2, 2)), [True, True]),
+        ),
+    )
+    det = detector.map_measurements(base, detector.isotropic)
+    assert det.measure_active is None
+    s0 = det.init(None, None)
+    told = dataclasses.replace(detector.Prior.none(jnp.float32), ok=jnp.array(True))
+    s1, m1 = det.measure_guided(s0, None, None, told, True)
+    _, m2 = det.measure_guided(s0, None, None, detector.Prior.none(jnp.float32), True)
+    assert int(s1) == 3
+    np.testing.assert_allclose(np.asarray(m1.Q)[:, 0, 0], [9.0, 9.0])
+    np.testing.assert_allclose(np.asarray(m2.Q)[:, 0, 0], [5.0, 5.0])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_prior_none_is_no_prediction_with_finite_values(dtype):
+    p = detector.Prior.none(dtype)
+    assert not bool(p.ok) and p.ok.shape == () and p.ok.dtype == jnp.bool_
+    np.testing.assert_array_equal(np.asarray(p.T_co), np.eye(4))
+    np.testing.assert_array_equal(np.asarray(p.P), np.eye(6))
+    assert p.T_co.dtype == p.P.dtype == dtype
+
+
+def test_prior_is_a_pytree_that_vmaps():
+    p = detector.Prior.none(jnp.float32)
+    assert len(jax.tree.leaves(p)) == 3
+    batch = jax.vmap(lambda x: dataclasses.replace(p, T_co=p.T_co * x, ok=x > 1.0))(jnp.arange(3.0))
+    assert isinstance(batch, detector.Prior)
+    assert batch.T_co.shape == (3, 4, 4) and batch.P.shape == (3, 6, 6)
+    np.testing.assert_array_equal(np.asarray(batch.ok), [False, False, True])
+    assert "Prior" in detector.__all__
 
 
 @pytest.mark.parametrize(

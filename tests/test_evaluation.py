@@ -5,6 +5,7 @@ Sizes are tiny (a few trials, short episodes); each configuration compiles once 
 """
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvs import cli, evaluation, servo
+from jaxvs import cli, evaluation, metrics, servo
 
 STEPS = 150
 CFG = servo.EpisodeConfig(steps=STEPS)
@@ -415,3 +416,113 @@ def test_the_ekf_method_is_initialised_robustly_and_ekf_plain_init_is_the_old_fi
     # The ablation pairs differ from ekf in one option each.
     assert evaluation.METHODS["ekf-nogate"][1] == {**opts, "gate": None}
     assert evaluation.METHODS["ekf-paper"][1] == {**opts, "gate": None, "propagation": "paper"}
+
+
+# The camera-pose rule beside the ADD rule
+
+
+def _camera_rate(sc, sel, te_max, re_max_deg):
+    """``(successes, trials)`` of the camera rule among ``sel``, counted by hand from the
+    per-trial TE, RE and convergence."""
+    ok = sc["converged"].astype(bool) & (sc["te"] <= te_max)
+    ok &= sc["re"] <= math.radians(re_max_deg)
+    return int(np.sum(ok & sel)), int(np.sum(sel))
+
+
+def _without_camera(entry: dict) -> dict:
+    """A summary entry (and its per-object entries) without ``sr_camera`` and its interval."""
+    out = {k: v for k, v in entry.items() if not k.startswith("sr_camera")}
+    if "per_object" in out:
+        out["per_object"] = {o: _without_camera(e) for o, e in out["per_object"].items()}
+    return out
+
+
+@pytest.fixture(scope="module")
+def camera_rule(shards):
+    """The whole evaluation of ``shards`` again (no new compile: the thresholds are arguments),
+    with thresholds between the trials' own errors: ``te_max`` halfway between the two largest
+    TEs (trial ``i`` has the largest), ``re_max_deg`` halfway between the two largest REs of the
+    other trials (trial ``j`` has the largest), so only ``i`` and ``j`` fail, ``j`` on RE alone."""
+    (_, scores, _, _), _ = shards
+    te, re = scores["ekf"]["te"].astype(float), scores["ekf"]["re"].astype(float)
+    by_te = np.argsort(te)
+    i = int(by_te[-1])
+    te_max = float(0.5 * (te[by_te[-1]] + te[by_te[-2]]))
+    by_re = [int(k) for k in np.argsort(re) if k != i]
+    j = by_re[-1]
+    re_max_deg = math.degrees(0.5 * (re[by_re[-1]] + re[by_re[-2]]))
+    kw = dict(cfg=CFG, chunk=4, detectors=_per_object_detectors(["gear", "pipe"]))
+    args = (jax.random.PRNGKey(3), ["gear", "pipe"], ["ekf"], ["normal", "adverse"], 2)
+    out = evaluation.evaluate(*args, te_max=te_max, re_max_deg=re_max_deg, **kw)
+    return out, te_max, re_max_deg, (i, j)
+
+
+def _check_camera_rates(summary, sc, batch, te_max, re_max_deg):
+    obj_id, adverse = np.asarray(batch.object_id), np.asarray(batch.adverse)
+    for cond in ("normal", "adverse"):
+        sel = adverse == (cond == "adverse")
+        entry = summary["results"][cond]["ekf"]
+        k, n = _camera_rate(sc, sel, te_max, re_max_deg)
+        assert entry["sr_camera"] == k / n
+        lo, hi = metrics.wilson_interval(k, n)
+        assert entry["sr_camera_ci"] == [pytest.approx(float(lo)), pytest.approx(float(hi))]
+        for o, name in enumerate(["gear", "pipe"]):
+            k, n = _camera_rate(sc, sel & (obj_id == o), te_max, re_max_deg)
+            assert entry["per_object"][name]["sr_camera"] == k / n
+            assert entry["per_object"][name]["sr_camera_ci"] == [
+                pytest.approx(float(x)) for x in metrics.wilson_interval(k, n)
+            ]
+
+
+def test_sr_camera_is_the_count_of_trials_within_the_default_thresholds(shards):
+    (whole, scores, _, batch), _ = shards
+    assert whole["te_max"] == 0.010 and whole["re_max_deg"] == 5.0
+    _check_camera_rates(whole, scores["ekf"], batch, 0.010, 5.0)
+
+
+def test_sr_camera_follows_the_thresholds_given_and_nothing_else_does(shards, camera_rule):
+    (whole, scores, _, batch), _ = shards
+    (summary, cam_scores, _, _), te_max, re_max_deg, (i, j) = camera_rule
+    assert summary["te_max"] == te_max and summary["re_max_deg"] == re_max_deg
+    sc = cam_scores["ekf"]
+    # The same episodes: every other score is the default run's.
+    for key in scores["ekf"]:
+        if key != "success_camera":
+            np.testing.assert_array_equal(sc[key], scores["ekf"][key], err_msg=key)
+    # Trials i (TE) and j (RE alone) fail; the rest pass.
+    assert sc["converged"].all() and sc["te"][j] <= te_max
+    expected = np.ones(len(sc["te"]), bool)
+    expected[[i, j]] = False
+    np.testing.assert_array_equal(sc["success_camera"], expected)
+    _check_camera_rates(summary, sc, batch, te_max, re_max_deg)
+    # Only the camera rule's rates move; SR (the ADD rule) and the rest are the default run's.
+    for cond in ("normal", "adverse"):
+        entry, before = summary["results"][cond]["ekf"], whole["results"][cond]["ekf"]
+        assert _without_camera(entry) == _without_camera(before)
+    table = evaluation.format_table(summary)
+    assert "SR cam % [95% CI]" in table
+    entry = summary["results"]["normal"]["ekf"]
+    sr, (lo, hi) = 100 * entry["sr"], (100 * x for x in entry["sr_ci"])
+    cam, (c_lo, c_hi) = 100 * entry["sr_camera"], (100 * x for x in entry["sr_camera_ci"])
+    assert f" {sr:5.1f} [{lo:4.1f}, {hi:4.1f}]" in table
+    assert f" {cam:5.1f} [{c_lo:4.1f}, {c_hi:4.1f}]" in table
+
+
+def test_the_table_shows_no_camera_rate_for_summaries_without_it(shards):
+    (whole, *_), _ = shards
+    results = {
+        cond: {m: _without_camera(e) for m, e in res.items()}
+        for cond, res in whole["results"].items()
+    }
+    row = evaluation.format_table({**whole, "results": results}).splitlines()[2].split()
+    assert row[0] == "ekf" and row[4] == "n/a", row  # ekf, SR and its two bounds, then SR cam
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [(dict(te_max=-1.0), r"^te_max must be"), (dict(te_max=float("nan")), r"^te_max must be"),
+     (dict(re_max_deg=0.0), r"^re_max_deg must be"), (dict(re_max_deg=200.0), r"^re_max_deg must be")],
+)  # fmt: skip
+def test_evaluate_refuses_bad_camera_thresholds_before_running(kw, match):
+    with pytest.raises(ValueError, match=match):
+        evaluation.evaluate(jax.random.PRNGKey(0), ["gear"], ["ekf"], ["normal"], 1, cfg=CFG, **kw)

@@ -338,3 +338,118 @@ def test_summarize_takes_zeros_and_ones_as_booleans():
 def test_wilson_interval_refuses_counts_outside_zero_to_trials(k, n):
     with pytest.raises(ValueError, match=r"^successes must lie in \[0, trials\]"):
         metrics.wilson_interval(k, n)
+
+
+# Camera-pose success: TE <= te_max and RE <= re_max_deg
+
+
+def _camera_case(te, re_deg, seed=0):
+    """``(T_co, T_cdo)`` (4, 4) float64 whose ``T_cdc = T_cdo T_co^-1`` has a translation of norm
+    ``te`` (m) and a rotation of ``re_deg`` (degrees), both along random axes, with the desired
+    camera 15 cm from a turned object (so ``|t_co - t_cdo|`` is not TE)."""
+    rng = np.random.default_rng(seed)
+    axis, direction = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
+    T_cdc = np.asarray(se3.from_rt(so3.exp(np.deg2rad(re_deg) * axis), te * direction))
+    T_cdo = np.asarray(
+        se3.from_rt(so3.exp(np.array([0.3, -0.2, 0.5])), np.array([0.02, -0.01, 0.15]))
+    )
+    return np.linalg.inv(T_cdc) @ T_cdo, T_cdo
+
+
+# (te_max, re_max_deg) and, per case, (TE m, RE deg, expected). Margins: 2 um and 0.002 deg,
+# hundreds of times what float32 rounds TE and RE by at these sizes.
+_CAMERA_CASES = {
+    (0.010, 5.0): [
+        (0.010 - 2e-6, 5.0 - 2e-3, True),
+        (0.010 + 2e-6, 4.9, False),
+        (0.009, 5.0 + 2e-3, False),
+        (0.010 + 2e-6, 5.0 + 2e-3, False),
+        (0.0, 0.0, True),
+    ],
+    (0.002, 1.0): [
+        (0.002 - 2e-6, 1.0 - 2e-3, True),
+        (0.002 + 2e-6, 0.5, False),
+        (0.001, 1.0 + 2e-3, False),
+        (0.005, 3.0, False),  # inside the defaults: the thresholds given must be used
+    ],
+    (0.05, 180.0): [(0.03, 179.0, True), (0.05 + 2e-6, 10.0, False)],
+}
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("limits", list(_CAMERA_CASES), ids=str)
+def test_camera_success_just_inside_and_outside_each_threshold(limits, dtype):
+    cases = _CAMERA_CASES[limits]
+    pairs = [_camera_case(te, re, seed=i) for i, (te, re, _) in enumerate(cases)]
+    T_co = np.stack([p[0] for p in pairs]).astype(dtype)
+    T_cdo = np.stack([p[1] for p in pairs]).astype(dtype)
+    expected = [ok for *_, ok in cases]
+    # The cases are what they say: TE and RE as built, to far below the margins.
+    np.testing.assert_allclose(_te(T_co, T_cdo), [c[0] for c in cases], atol=2e-7)
+    np.testing.assert_allclose(np.rad2deg(_re(T_co, T_cdo)), [c[1] for c in cases], atol=2e-4)
+    eager = metrics.camera_success(T_co, T_cdo, *limits)
+    assert eager.dtype == bool and eager.shape == (len(cases),)
+    np.testing.assert_array_equal(eager, expected)
+    traced = jax.jit(metrics.camera_success)(T_co, T_cdo, *limits)  # thresholds as tracers
+    np.testing.assert_array_equal(traced, expected)
+    one = [bool(metrics.camera_success(a, b, *limits)) for a, b in zip(T_co, T_cdo, strict=True)]
+    assert one == expected
+    if limits == (0.010, 5.0):  # the defaults
+        np.testing.assert_array_equal(metrics.camera_success(T_co, T_cdo), expected)
+
+
+def test_camera_success_broadcasts_one_desired_pose_over_a_batch():
+    T_co, T_cdo = _camera_case(0.004, 2.0)
+    far, _ = _camera_case(0.02, 2.0)
+    out = metrics.camera_success(np.stack([[T_co, far], [far, T_co]]), T_cdo)
+    np.testing.assert_array_equal(out, [[True, False], [False, True]])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_camera_success_of_a_non_finite_pose_is_false(dtype):
+    T_co, T_cdo = _camera_case(0.0, 0.0)  # the very pose: True when finite
+    rows = []
+    for which, (i, j), value in [
+        ("T_co", (0, 3), np.nan),  # translation
+        ("T_co", (1, 2), np.inf),  # rotation
+        ("T_co", (3, 0), np.nan),  # the bottom row, which TE and RE never read
+        ("T_co", (3, 3), np.inf),
+        ("T_cdo", (2, 1), -np.inf),
+        ("T_cdo", (3, 1), np.nan),
+    ]:
+        a, b = T_co.copy(), T_cdo.copy()
+        (a if which == "T_co" else b)[i, j] = value
+        rows.append((a, b))
+    rows.append((T_co, T_cdo))
+    a, b = (np.stack(x).astype(dtype) for x in zip(*rows, strict=True))
+    expected = [False] * (len(rows) - 1) + [True]
+    np.testing.assert_array_equal(metrics.camera_success(a, b), expected)
+    np.testing.assert_array_equal(jax.jit(metrics.camera_success)(a, b), expected)
+    np.testing.assert_array_equal(metrics.camera_success(a, b, 1e9, 180.0), expected)
+
+
+@pytest.mark.parametrize(
+    "name, te_max, re_max_deg",
+    [
+        ("te_max", 0.0, 5.0),
+        ("te_max", -0.01, 5.0),
+        ("te_max", np.nan, 5.0),
+        ("te_max", np.inf, 5.0),
+        ("re_max_deg", 0.01, 0.0),
+        ("re_max_deg", 0.01, -5.0),
+        ("re_max_deg", 0.01, 180.5),
+        ("re_max_deg", 0.01, np.nan),
+        ("re_max_deg", 0.01, np.inf),
+        ("re_max_deg", 0.01, np.float32(-1.0)),
+        ("te_max", jnp.asarray(-1.0), 5.0),  # a concrete JAX array is checked too
+    ],
+)
+def test_camera_success_refuses_bad_thresholds_naming_them(name, te_max, re_max_deg):
+    T_co, T_cdo = _camera_case(0.0, 0.0)
+    _raises_naming(name, metrics.camera_success, T_co, T_cdo, te_max, re_max_deg)
+
+
+def test_camera_success_accepts_a_half_turn_limit():
+    T_co, T_cdo = _camera_case(0.0, 179.9)
+    assert bool(metrics.camera_success(T_co, T_cdo, 0.01, 180))
+    assert not bool(metrics.camera_success(T_co, T_cdo, 0.01, 179.8))

@@ -222,6 +222,205 @@ def test_engine_tells_a_detector_which_steps_it_discards():
         np.testing.assert_array_equal(getattr(ep_told, name), getattr(ep_plain, name), name)
 
 
+# --------------------------------------------------------------------------------------------
+# Perception guided by control (Detector.measure_guided, Controller.prior)
+# --------------------------------------------------------------------------------------------
+
+GUIDED_CFG = dataclasses.replace(CFG, steps=12)  # too short to converge: every frame active
+
+
+def _exact(T_co):
+    """The model keypoints' true projections at ``T_co`` (no noise), each reported with a 1 px^2
+    covariance."""
+    uv, _ = detector.project_model(T_co, X32, K32)
+    n = uv.shape[0]
+    Q = jnp.broadcast_to(jnp.eye(2, dtype=F32), (n, 2, 2))
+    return detector.Measurement(z=uv, Q=Q, mask=jnp.ones(n, bool), frame_ok=jnp.array(True))
+
+
+@functools.cache
+def guided_episode(method):
+    """``method`` on the moderate trial (``GUIDED_CFG``) with exact keypoints, from a detector
+    whose ``measure_guided`` records what it is given: ``(episode, rows)``, one row per frame in
+    frame order, ``(frame, active, true T_co, prior)`` (the prior as NumPy arrays)."""
+    rows = []
+
+    def record(frame, active, T_co, prior):
+        rows.append((int(frame), bool(active), np.asarray(T_co), jax.tree.map(np.asarray, prior)))
+
+    def measure_guided(frame, key, T_co, prior, active):  # state: the frame counter
+        jax.debug.callback(record, frame, active, T_co, prior)
+        return frame + 1, _exact(T_co)
+
+    det = detector.Detector(
+        init=lambda key, trial: jnp.zeros((), jnp.int32),
+        measure=lambda frame, key, T_co: (frame, _exact(T_co)),
+        measure_guided=measure_guided,
+    )
+    ctrl, tr = controller(method), trial_at(MODERATE)
+    ep = jax.jit(lambda k: servo.episode(k, tr, WORLD, det, ctrl, GUIDED_CFG))(KEY)
+    ep = jax.device_get(ep)
+    rows.sort(key=lambda r: r[0])
+    assert [r[0] for r in rows] == list(range(GUIDED_CFG.steps))
+    assert all(r[1] for r in rows) and not bool(ep.converged)
+    return ep, rows
+
+
+def _pose_gap(T_a, T_b):
+    """Translation (m) and rotation (deg) between two poses (NumPy/SciPy)."""
+    C = T_a[:3, :3] @ T_b[:3, :3].T
+    return np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]), np.rad2deg(np.linalg.norm(rotvec(C)))
+
+
+def _assert_spd(P):
+    np.testing.assert_array_equal(P, P.T)
+    assert np.all(np.isfinite(P)) and np.linalg.eigvalsh(P.astype(np.float64)).min() > 0.0
+
+
+@pytest.mark.parametrize("method", ["ekf", "pbvs"])
+def test_a_guided_detector_is_told_no_prediction_at_the_first_frame(method):
+    _, rows = guided_episode(method)
+    none = rows[0][3]
+    assert not none.ok
+    np.testing.assert_array_equal(none.T_co, np.eye(4))
+    np.testing.assert_array_equal(none.P, np.eye(6))
+    assert none.T_co.dtype == none.P.dtype == F32
+    assert all(bool(r[3].ok) for r in rows[1:])
+
+
+def test_the_ekf_tells_a_guided_detector_its_prediction_of_the_next_frame():
+    """With exact keypoints of a static object, the EKF's prior for frame k (its posterior at
+    frame k - 1 propagated with the executed twist) is within 1 mm and 0.1 deg of the true pose
+    at frame k. The camera moves about 2 mm and 0.7 deg a frame, so the posterior itself (not
+    propagated), a prior one frame late, or one propagated with zero twist would be off by
+    that."""
+    _, rows = guided_episode("ekf")
+    for (_, _, T_before, _), (_, _, T_true, prior) in zip(rows[3:], rows[4:], strict=False):
+        assert _pose_gap(T_true, T_before)[0] > 1.5e-3  # the camera does move
+        te, re = _pose_gap(T_true, prior.T_co)
+        assert te < 1e-3 and re < 0.1, (te, re)
+    for _, _, _, prior in rows[1:]:
+        _assert_spd(prior.P)
+    # The filter's uncertainty shrinks frame after frame (exact keypoints, 1 px^2 reported).
+    logdet = [np.linalg.slogdet(r[3].P.astype(np.float64))[1] for r in rows[1:]]
+    assert np.all(np.diff(logdet) < 0.0), logdet
+    assert np.trace(rows[-1][3].P) < 0.5 * np.trace(rows[1][3].P)
+
+
+def test_pbvs_tells_a_guided_detector_its_last_pnp_pose_not_propagated():
+    """PBVS has no motion model: the prior for frame k is the PnP pose of frame k - 1 (here,
+    of exact keypoints, that frame's true pose) with the fit's covariance."""
+    _, rows = guided_episode("pbvs")
+    for (_, _, T_before, _), (_, _, T_true, prior) in zip(rows[:-1], rows[1:], strict=True):
+        te, re = _pose_gap(T_before, prior.T_co)
+        assert te < 1e-5 and re < 1e-3, (te, re)
+        assert _pose_gap(T_true, prior.T_co)[0] > 1.5e-3
+        _assert_spd(prior.P)
+
+
+@pytest.mark.parametrize("method", servo.METHODS)
+def test_a_guided_episode_vmaps_over_trials(method):
+    det = detector.stateless(detect)._replace(
+        measure_guided=lambda s, k, T_co, prior, active: (s, detect(k, T_co))
+    )
+    trs = jax.tree.map(lambda x: x[:2], batch_trials())
+    ctrl = controller(method)
+    ep = jax.eval_shape(lambda k: servo.run(k, trs, WORLD, det, ctrl, CFG), KEY)
+    assert ep.T_co.shape == (2, CFG.steps, 4, 4)
+
+
+def _refuses_to_predict(state):
+    raise AssertionError("the engine asked for a prediction that no detector takes")
+
+
+@pytest.mark.parametrize("active", [False, True])
+def test_a_detector_without_measure_guided_is_never_given_a_prediction(active):
+    """The engine asks the controller for its prior only for a detector that takes one: for
+    the others (``measure`` or ``measure_active``) the episode is the program it was without
+    priors."""
+    ctrl, tr = controller("ekf"), trial_at(MODERATE)
+    det = detector.stateless(detect)
+    if active:
+        det = det._replace(measure_active=lambda s, k, T_co, on: (s, detect(k, T_co)))
+
+    def program(prior):
+        c = ctrl._replace(prior=prior)
+        return str(jax.make_jaxpr(lambda k: servo.episode(k, tr, WORLD, det, c, CFG))(KEY))
+
+    assert program(_refuses_to_predict) == program(None)
+
+
+def test_a_guided_detector_that_ignores_the_prior_gives_the_plain_episode():
+    """``measure_guided`` gets the true pose, the frame's key and ``active`` as
+    ``measure_active`` does: one that ignores the prior (and returns keypoints 50 px off once
+    told the episode stopped) gives the plain detector's episode, bit for bit over the steps it
+    ran (the extras of the stopped steps are of discarded frames)."""
+    seen = []
+
+    def measure_guided(state, key, T_co, prior, active):
+        jax.debug.callback(lambda a: seen.append(bool(a)), active)
+        m = detect(key, T_co)
+        z = jnp.where(active, m.z, m.z + 50.0)
+        return state, dataclasses.replace(m, z=z)
+
+    plain = detector.stateless(detect)
+    guided = plain._replace(measure_guided=measure_guided)
+    tr, ctrl = trial_at(MODERATE), controller("ekf")
+    run = lambda det: jax.device_get(  # noqa: E731
+        jax.jit(lambda k: servo.episode(k, tr, WORLD, det, ctrl, CFG))(KEY)
+    )
+    ep_plain, ep_guided = run(plain), run(guided)
+    assert bool(ep_plain.converged) and int(ep_plain.steps_run) < CFG.steps
+    np.testing.assert_array_equal(seen, np.asarray(ep_plain.active))
+    on = np.asarray(ep_plain.active)
+    for f in dataclasses.fields(servo.Episode):
+        a, b = np.asarray(getattr(ep_guided, f.name)), np.asarray(getattr(ep_plain, f.name))
+        if a.shape[:1] == on.shape:  # per step: the stopped steps' extras are discarded data
+            a, b = a[on], b[on]
+        np.testing.assert_array_equal(a, b, f.name)
+
+
+def _no_keypoints(meas):
+    return dataclasses.replace(meas, mask=jnp.zeros_like(meas.mask), frame_ok=jnp.array(False))
+
+
+@pytest.mark.parametrize(
+    "method, kw, first_seen, ok_after_good",
+    [
+        ("ekf", {}, False, True),  # no first pose; a frame with keypoints starts the filter
+        ("pbvs", {}, True, True),
+        ("ibvs", {}, True, True),
+        ("ibvs", {"mode": "desired"}, True, False),  # no PnP after the first frame
+    ],
+)
+def test_a_controller_without_a_pose_predicts_nothing_and_finite(
+    method, kw, first_seen, ok_after_good
+):
+    """``Controller.prior`` after a frame with keypoints and after one without: ``ok`` says
+    whether there is a prediction, whose values are finite either way; a per-frame PnP
+    strategy's prediction is the pose its law used."""
+    T_co, T_cdo = (jnp.asarray(T, F32) for T in _moderate_trial())
+    ctrl = servo.make_controller(method, X32, K32, CFG.dt, **kw)
+
+    def f():
+        good = _exact(T_co)
+        none = _no_keypoints(good)
+        cs0 = ctrl.init(T_cdo, good if first_seen else none)
+        cs_good, _, ex = ctrl.step(cs0, good)
+        cs_none, _, _ = ctrl.step(cs0, none)
+        return ctrl.prior(cs_good), ex, ctrl.prior(cs_none)
+
+    good, ex, none = jax.device_get(jax.jit(f)())
+    assert bool(good.ok) == ok_after_good and not bool(none.ok)
+    for p in (good, none):
+        assert np.all(np.isfinite(p.T_co)) and np.all(np.isfinite(p.P))
+        assert p.T_co.dtype == p.P.dtype == F32 and p.ok.shape == ()
+    if ok_after_good:
+        _assert_spd(good.P)
+        if method != "ekf":
+            np.testing.assert_array_equal(good.T_co, ex.T_co_est)
+
+
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_episode_that_never_sees_the_object_does_not_converge(method):
     ep = ep_at(batch_episodes(method), BEHIND)

@@ -1,0 +1,198 @@
+"""Edge refinement alone (``jaxvs.edges.refine``) on held-out renders: accuracy, basin, calibration.
+
+For each part and condition (normal renders, occluded renders), ``--n`` cases of
+:mod:`benchmarks.edge_cases` (640 x 480, 0.1-0.3 m, start poses 3-8 px RMS keypoint error from
+the truth) are refined from the start alone (``jitter 0``) and from the start plus jittered
+starts (``--jitter``); with ``--visp`` ViSP 3.5's ``vpMbEdgeTracker`` runs on the same cases
+(:mod:`benchmarks.visp_mbt`). Printed per row: the median final keypoint error (RMS over all model
+keypoints, px), the share converged (< 1 px), the share ``info.ok``, the share ``ok`` but not
+converged (a wrong pose reported as good), and the median time of one jitted call.
+
+``--basin N`` adds N cases per part from starts of 6-40 px (the network's PnP range) and prints
+the share converged per bin of start error. Calibration: over the ``ok`` cases, the share of model
+keypoints whose true projection lies inside the 95 % ellipse of ``edges.keypoints(...,
+inflate=1)`` (the marginal of ``info.cov``), and the factor on ``cov`` that would make it 95 %.
+
+Run: ``python -m benchmarks.bench_edges --n 200 --basin 100 --visp --out
+experiments/results/edges/refine.json`` (a few minutes per part on a 2-core CPU: rendering is
+most of it). ``l_bracket`` (:func:`benchmarks.visp_mbt.l_bracket`) is a user's STL that nothing
+was tuned on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import edge_cases
+
+_BINS = (6, 10, 15, 20, 30, 40)
+
+
+def _refiner(obj, K, jitter: int):
+    import jax
+
+    from jaxvs import edges
+
+    em = edges.model(obj)
+    cfg = edges.RefineConfig(jitter=jitter)
+    return jax.jit(lambda img, T: edges.refine(img, T, em, K, cfg))
+
+
+def _run(cases, obj, jitter: int):
+    """Refined poses (n, 4, 4), ok (n,), cov (n, 6, 6), ms per call (n,)."""
+    import jax
+
+    K = np.asarray(cases[0].K, np.float64)
+    f = _refiner(obj, K, jitter)
+    jax.block_until_ready(f(cases[0].rgb, cases[0].T_start))  # compile
+    poses, oks, covs, ms, used = [], [], [], [], []
+    for c in cases:
+        t0 = time.perf_counter()
+        T, info = jax.block_until_ready(f(c.rgb, c.T_start))
+        ms.append(1e3 * (time.perf_counter() - t0))
+        poses.append(np.asarray(T, np.float64))
+        oks.append(bool(info.ok))
+        covs.append(np.asarray(info.cov, np.float64))
+        used.append(int(info.n_used))
+    _run.n_used = np.array(used)
+    return np.stack(poses), np.array(oks), np.stack(covs), np.array(ms)
+
+
+def _coverage(cases, poses, oks, covs, X, K):
+    """Share of keypoints inside their marginal 95 % ellipse over the ``ok`` cases, and the
+    factor on ``cov`` that makes it 95 % (None without ``ok`` cases)."""
+    import jax.numpy as jnp
+
+    from jaxvs import edges
+
+    d2 = []
+    for c, T, ok, cov in zip(cases, poses, oks, covs, strict=True):
+        if not ok:
+            continue
+        z, Q = edges.keypoints(jnp.asarray(T), jnp.asarray(cov), jnp.asarray(X), jnp.asarray(K),
+                               inflate=1.0, floor_px=1e-3)  # fmt: skip
+        e = edge_cases.project(c.T_true, X, K) - np.asarray(z)
+        d2.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(np.asarray(Q)), e))
+    if not d2:
+        return None, None
+    d2 = np.concatenate(d2)
+    chi2_95 = 5.991464547107979
+    return float(np.mean(d2 <= chi2_95)), float(np.quantile(d2, 0.95) / chi2_95)
+
+
+def _row(name, cond, method, final, start, oks, ms):
+    conv = final < 1.0
+    return {
+        "part": name,
+        "condition": cond,
+        "method": method,
+        "n": int(len(final)),
+        "median_start_px": float(np.median(start)),
+        "median_px": float(np.median(final)),
+        "converged_pct": float(100 * conv.mean()),
+        "ok_pct": None if oks is None else float(100 * oks.mean()),
+        "ok_not_converged_pct": None if oks is None else float(100 * (oks & ~conv).mean()),
+        "median_ms": float(np.median(ms)),
+    }
+
+
+def _print(r):
+    ok = "" if r["ok_pct"] is None else f"{r['ok_pct']:6.1f} {r['ok_not_converged_pct']:6.1f}"
+    print(
+        f"{r['part']:<10} {r['condition']:<8} {r['method']:<10} {r['n']:>4} "
+        f"{r['median_start_px']:6.2f} {r['median_px']:7.3f} {r['converged_pct']:6.1f} "
+        f"{ok:>13} {r['median_ms']:7.2f}",
+        flush=True,
+    )
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--parts", default="zigzag,pipe,gear,cat,connector,l_bracket")
+    ap.add_argument("--n", type=int, default=200, help="cases per part and condition")
+    ap.add_argument("--conditions", default="normal,occluded")
+    ap.add_argument("--jitter", type=int, default=8, help="jittered starts of the second row")
+    ap.add_argument("--basin", type=int, default=0, help="cases per part from 6-40 px starts")
+    ap.add_argument("--visp", action="store_true", help="ViSP's tracker on the same cases")
+    ap.add_argument("--out", default=None, help="JSON of every row")
+    args = ap.parse_args(argv)
+
+    from benchmarks import visp_mbt
+
+    binary = visp_mbt.build(visp_mbt.ROOT / "build" / "visp_mbt") if args.visp else None
+    print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"{'part':<10} {'cond':<8} {'method':<10} {'n':>4} {'start':>6} {'px':>7} {'<1px%':>6} "
+          f"{'ok%':>6} {'okbad%':>6} {'ms':>7}")  # fmt: skip
+    rows, calib, basin = [], [], []
+    for name in args.parts.split(","):
+        obj = visp_mbt.load_part(name)
+        X = np.asarray(obj.keypoints, np.float64)
+        dist = (0.15, 0.3) if name == "l_bracket" else (0.1, 0.3)
+        for cond in args.conditions.split(","):
+            cs = edge_cases.cases(obj, args.n, occluded=cond == "occluded", distance=dist)
+            K = cs[0].K
+            T_true = np.stack([c.T_true for c in cs])
+            start = np.array([c.start_px for c in cs])
+            for jitter in sorted({0, args.jitter}):
+                poses, oks, covs, ms = _run(cs, obj, jitter)
+                final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
+                r = _row(name, cond, f"edges+j{jitter}", final, start, oks, ms)
+                rows.append(r)
+                _print(r)
+                cover, factor = _coverage(cs, poses, oks, covs, X, K)
+                _, alt = _coverage(cs, poses, oks, covs * _run.n_used[:, None, None] / 100.0, X, K)
+                print(f"   coverage {cover} factor {factor} (x n_used/100: {alt})")
+                calib.append({"part": name, "condition": cond, "jitter": jitter,
+                              "coverage_95": cover, "cov_factor_for_95": factor})  # fmt: skip
+            if binary is not None:
+                with visp_mbt.tempfile.TemporaryDirectory() as tmp:
+                    res = visp_mbt.run_job(cs, obj, visp_mbt.ROOT / "build" / "visp_mbt",
+                                           Path(tmp), 1)  # fmt: skip
+                vp = np.stack([q["T_co"] for q in res])
+                vms = np.array([q["ms"].mean() if q["ms"].size else np.nan for q in res])
+                final = edge_cases.keypoint_rms_px(vp, T_true, X, K)
+                r = _row(name, cond, "visp", final, start, None, vms)
+                rows.append(r)
+                _print(r)
+        if args.basin:
+            cs = edge_cases.cases(obj, args.basin, start_px=(6.0, 40.0), distance=dist,
+                                  seed=edge_cases.SEED + 1)  # fmt: skip
+            T_true = np.stack([c.T_true for c in cs])
+            start = np.array([c.start_px for c in cs])
+            for jitter in sorted({0, args.jitter}):
+                poses, oks, _, _ = _run(cs, obj, jitter)
+                final = edge_cases.keypoint_rms_px(poses, T_true, X, cs[0].K)
+                for lo, hi in zip(_BINS[:-1], _BINS[1:], strict=True):
+                    sel = (start >= lo) & (start < hi)
+                    basin.append({"part": name, "jitter": jitter, "start_lo": lo, "start_hi": hi,
+                                  "n": int(sel.sum()),
+                                  "converged_pct": float(100 * np.mean(final[sel] < 1.0))
+                                  if sel.any() else None})  # fmt: skip
+                under20 = start < 20
+                print(f"  basin {name} j{jitter}: converged from <20 px "
+                      f"{100 * np.mean(final[under20] < 1):.1f} % of {int(under20.sum())}; per "
+                      "bin " + ", ".join(f"{b['start_lo']}-{b['start_hi']}: "
+                                         f"{b['converged_pct'] if b['converged_pct'] is None else round(b['converged_pct'])}"
+                                         for b in basin[-5:]), flush=True)  # fmt: skip
+    print(
+        "calibration (ok cases): share of keypoints in their 95 % ellipse; factor on cov for 95 %"
+    )
+    for c in calib:
+        print(f"  {c['part']:<10} {c['condition']:<8} j{c['jitter']}: {c['coverage_95']}, "
+              f"{c['cov_factor_for_95']}")  # fmt: skip
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"rows": rows, "calibration": calib, "basin": basin,
+                                   "args": vars(args)}, indent=1))  # fmt: skip
+        print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,844 @@
+"""Model-based edge refinement of a pose: ViSP's moving edges, in JAX, for any CAD part.
+
+A textureless part has sharp edges whose 3D position is known exactly. Given a predicted pose
+``T_co`` (an EKF's prior, or PnP on a network's keypoints), :func:`refine` projects the part's
+edge points, searches along each projected edge normal for the image edge (ViSP's moving edges,
+``vpMe``), and solves the pose by robust iteratively reweighted Gauss-Newton on SE(3), coarse to
+fine over an image pyramid, from one or several starts.
+
+The edge model (:func:`model`, host side, once per part) samples points along
+
+- **crease edges**: mesh edges whose dihedral angle (between the two faces' normals) exceeds
+  ``crease_deg``; visible when at least one of the two faces turns towards the camera;
+- **silhouette candidates**: smoother edges (a tessellated cylinder's facets), visible only where
+  one face turns towards the camera and the other away (the occluding contour),
+
+with their tangents and both face normals. Self-occlusion (a concave part hiding its own edges)
+is precomputed by ray casting from ``n_views`` directions around the part at ``ref_distance``;
+at run time the table row of the nearest direction applies.
+
+Refinement, per pyramid level ``l`` (image scale ``2^-l``, coarsest first), ``iterations``
+times:
+
+1. project the visible edge points ``x_i`` and the unit normal ``n_i`` of each projected edge;
+2. sample the image gradient (per colour channel, averaged along the edge) along ``x_i + k
+   n_i``, ``k = -R..R`` level pixels (``R = search_px``), and keep the nearest strong local
+   maximum whose direction is within 45 degrees of ``n_i`` (a sub-pixel peak by a parabola
+   through the neighbours): the signed distance ``e_i`` from ``x_i`` to the edge, in
+   full-resolution pixels. The coarser levels use only the occluding contour;
+3. one Gauss-Newton step on ``sum_i w_i (e_i - n_i^T H_i dx)^2`` (``H_i = dx_i/d[dt, dphi]``,
+   :func:`jaxvs.ekf.measurement_jacobian`) with Tukey or Cauchy weights ``w_i`` at a scale from
+   the residuals' median absolute deviation, injected as the filter's error state:
+   ``t + dt``, ``exp(dphi^) C``.
+
+A search range of ``R`` level pixels is ``R 2^l`` full-resolution pixels: three levels and
+``R = 6`` reach 24 px. From several starts (given, or ``jitter`` ones about ``T_co``) the pose
+with the lowest final robust residual wins.
+
+``info.cov`` is ``s^2 (sum_i w_i a_i^T a_i)^-1 n_used / n_ind`` (``a_i = n_i^T H_i``, ``s^2`` the
+weighted residual variance): neighbouring edge points share their errors (blur, the model's
+tessellation, shading), so the points are counted as ``n_ind`` independent ones
+(:attr:`RefineConfig.independent_points`, calibrated on held-out renders, BENCHMARKS.md).
+:func:`keypoints` turns the refined pose into keypoints and covariances for the EKF.
+
+Images are ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8``; pixel ``(u, v)`` is the centre of
+column ``u``, row ``v`` (OpenCV's convention, :mod:`jaxvs.camera`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvs import _linalg as la
+from jaxvs import _precision, ekf, se3, so3
+from jaxvs._checks import as_float, choice, finite_positive, int_at_least
+
+__all__ = [
+    "EdgeModel",
+    "RefineConfig",
+    "RefineInfo",
+    "model",
+    "refine",
+    "keypoints",
+    "prepare",
+    "KERNELS",
+]
+
+SELECT = ("nearest", "strongest")
+"""How the moving-edge search picks among the edges on a search line (:class:`RefineConfig`)."""
+COARSE = ("contour", "all")
+"""Which edge points the coarser pyramid levels use (:class:`RefineConfig`)."""
+KERNELS = ("tukey", "cauchy")
+"""The robust kernels of :class:`RefineConfig`."""
+
+_TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
+_CAUCHY_C = 2.385
+_MAD = 1.4826  # median absolute deviation -> standard deviation at the Gaussian
+
+
+# --------------------------------------------------------------------------------------------
+# The edge model
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class EdgeModel:
+    """A part's edge points and what decides their visibility (a pytree of arrays).
+
+    Attributes:
+      points: (M, 3) object-frame points on edges, m.
+      tangents: (M, 3) unit edge directions.
+      normals: (M, 2, 3) unit outward normals of the two faces that meet at the edge.
+      crease: (M,) bool: True for a crease (visible when either face turns towards the
+        camera), False for a silhouette candidate (visible when exactly one face does).
+      valid: (M,) bool, False for padding.
+      view_dirs: (V, 3) unit directions, object frame, from ``centre`` towards the camera
+        positions of the self-occlusion table.
+      unoccluded: (V, M) bool: point ``m`` is not hidden by the part itself, seen from
+        ``centre + ref_distance * view_dirs[v]``.
+      centre: (3,) the bounding-box centre, m.
+      priority: (M,) a fixed random order in [0, 1): where more points are visible than
+        :attr:`RefineConfig.n_active`, the refinement uses the visible ones of highest priority
+        (a uniform random subset, spread over the part).
+      radius: () half the part's diameter, m (scales the jittered starts).
+    """
+
+    points: jax.Array
+    tangents: jax.Array
+    normals: jax.Array
+    crease: jax.Array
+    valid: jax.Array
+    view_dirs: jax.Array
+    unoccluded: jax.Array
+    centre: jax.Array
+    priority: jax.Array
+    radius: jax.Array
+
+    @property
+    def size(self) -> int:
+        """``M``, the number of edge points (padding included)."""
+        return self.points.shape[-2]
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _unoccluded_table(obj, points, dirs, centre, ref_distance) -> np.ndarray:
+    """(V, P) bool: ``points`` (P, 3) seen unobstructed from ``centre + ref_distance * dirs[v]``
+    (MuJoCo's ray casting against the part's mesh, the triangles themselves)."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(obj.mjcf_model())
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    out = np.ones((len(dirs), len(points)), bool)
+    geom = np.zeros(len(points), np.int32)
+    dist = np.zeros(len(points))
+    for v, dv in enumerate(dirs):
+        origin = centre + ref_distance * dv
+        vec = points - origin
+        length = np.linalg.norm(vec, axis=1)
+        vec = np.ascontiguousarray((vec / length[:, None]).ravel())
+        mujoco.mj_multiRay(m, d, origin, vec, None, 1, -1, geom, dist, None, len(points), 1e3)
+        # Hidden: the ray meets the part more than 0.1 mm before the point.
+        out[v] = ~((dist >= 0) & (dist < length - 1e-4))
+    return out
+
+
+def _sample_edges(segments, spacing):
+    """Points at the centres of equal pieces (about ``spacing`` long) of each segment (E, 2, 3);
+    returns the points (P, 3) and the index of their segment (P,)."""
+    a, b = segments[:, 0], segments[:, 1]
+    length = np.linalg.norm(b - a, axis=1)
+    n = np.maximum(1, np.round(length / spacing).astype(int))
+    seg = np.repeat(np.arange(len(segments)), n)
+    start = np.cumsum(n) - n
+    frac = (np.arange(n.sum()) - np.repeat(start, n) + 0.5) / np.repeat(n, n)
+    return a[seg] + frac[:, None] * (b - a)[seg], seg
+
+
+@functools.lru_cache(maxsize=32)
+def _model_cached(obj, crease_deg, smooth_deg, max_points, n_views, ref_distance, dtype_name):
+    mesh = obj.mesh
+    verts = np.asarray(mesh.vertices, np.float64)
+    fn = np.asarray(mesh.face_normals, np.float64)
+    angle = np.degrees(np.asarray(mesh.face_adjacency_angles))
+    crease = angle > crease_deg
+    keep = crease | (angle > smooth_deg)
+    segs = verts[np.asarray(mesh.face_adjacency_edges)[keep]]  # (E, 2, 3)
+    faces = np.asarray(mesh.face_adjacency)[keep]  # (E, 2)
+    kind = crease[keep]
+    centre = 0.5 * (verts.min(0) + verts.max(0))
+    dirs = _fibonacci_sphere(n_views)
+    m = int(max_points)
+    pts, tan, nrm = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 2, 3))
+    crs, valid = np.zeros((m,), bool), np.zeros((m,), bool)
+    unocc = np.ones((n_views, m), bool)
+    length = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
+    if length.sum() > 0:
+        # Sample densely, drop the points no view of the table sees (a bore's inside, a
+        # tube's generators hidden behind the bend), then thin evenly to the budget.
+        spacing = max(length.sum() / (4 * m), obj.diameter / 300.0)
+        p, seg = _sample_edges(segs, spacing)
+        n2 = fn[faces[seg]]  # (P, 2, 3)
+        # Rays aim just off the edge, on the camera side of both faces, so that the two faces
+        # meeting there do not count as occluders.
+        table = _unoccluded_table(obj, p + 2e-5 * n2.sum(1), dirs, centre, ref_distance)
+        cams = centre + ref_distance * dirs  # (V, 3)
+        facing = np.einsum("pkj,vpj->vpk", n2, cams[:, None, :] - p[None]) > 0  # (V, P, 2)
+        seen = np.where(
+            kind[seg][None], facing[..., 0] | facing[..., 1], facing[..., 0] != facing[..., 1]
+        )
+        useful = np.flatnonzero((seen & table).any(0))
+        if len(useful) > m:
+            useful = useful[np.round(np.linspace(0, len(useful) - 1, m)).astype(int)]
+        k = len(useful)
+        d = segs[seg[useful], 1] - segs[seg[useful], 0]
+        pts[:k] = p[useful]
+        tan[:k] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        nrm[:k] = n2[useful]
+        crs[:k] = kind[seg[useful]]
+        valid[:k] = True
+        unocc[:, :k] = table[:, useful]
+    # A fixed random order: the points a view keeps when more are visible than it uses.
+    priority = np.random.default_rng(0).permutation(m) / m
+    dt = jnp.dtype(dtype_name)
+    return EdgeModel(
+        points=jnp.asarray(pts, dt),
+        tangents=jnp.asarray(tan, dt),
+        normals=jnp.asarray(nrm, dt),
+        crease=jnp.asarray(crs),
+        valid=jnp.asarray(valid),
+        view_dirs=jnp.asarray(dirs, dt),
+        unoccluded=jnp.asarray(unocc),
+        centre=jnp.asarray(centre, dt),
+        priority=jnp.asarray(priority, dt),
+        radius=jnp.asarray(0.5 * obj.diameter, dt),
+    )
+
+
+def model(
+    obj,
+    *,
+    crease_deg: float = 30.0,
+    smooth_deg: float = 2.0,
+    max_points: int = 4096,
+    n_views: int = 320,
+    ref_distance: float = 0.2,
+    dtype=jnp.float32,
+) -> EdgeModel:
+    """The edge model of a part (host side; cached per part and options).
+
+    Args:
+      obj: a :class:`jaxvs.objects.ObjectModel` (a built-in part or what
+        :func:`jaxvs.objects.load` returns).
+      crease_deg: dihedral angle (degrees, between the faces' normals) above which an edge is
+        a crease.
+      smooth_deg: edges between ``smooth_deg`` and ``crease_deg`` are silhouette candidates;
+        flatter ones (coplanar triangles) are never seen.
+      max_points: ``M``, the fixed number of edge points (padded with ``valid`` False): the
+        spacing along the edges is chosen to fill it.
+      n_views: directions of the self-occlusion table.
+      ref_distance: camera distance of the self-occlusion table, m (the servo's working range).
+      dtype: floating dtype of the arrays.
+
+    A part without creases or silhouette candidates (a perfectly flat mesh) gets an all-invalid
+    model, and :func:`refine` reports ``ok`` False for it.
+
+    Raises:
+      ValueError: an angle outside (0, 180) or ``smooth_deg >= crease_deg``, ``max_points`` or
+        ``n_views`` not an int >= 1, ``ref_distance`` not a finite number > 0, ``obj`` without
+        a mesh.
+    """
+    for name, x in (("crease_deg", crease_deg), ("smooth_deg", smooth_deg)):
+        finite_positive(x, name)
+        if not x < 180.0:
+            raise ValueError(f"{name} must be in (0, 180) degrees, got {x!r}")
+    if not smooth_deg < crease_deg:
+        raise ValueError(f"smooth_deg must be < crease_deg, got {smooth_deg!r} >= {crease_deg!r}")
+    int_at_least(max_points, "max_points", 1)
+    int_at_least(n_views, "n_views", 1)
+    finite_positive(ref_distance, "ref_distance")
+    if not hasattr(obj, "mesh") or not hasattr(obj, "diameter"):
+        raise ValueError(f"obj must be a jaxvs.objects.ObjectModel, got {type(obj).__name__}")
+    return _model_cached(
+        obj,
+        float(crease_deg),
+        float(smooth_deg),
+        int(max_points),
+        int(n_views),
+        float(ref_distance),
+        jnp.dtype(dtype).name,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and result
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Static settings of :func:`refine` (hashable; validated when made).
+
+    The defaults are what measured best on held-out domain-randomised renders of the five
+    built-in parts (``benchmarks/bench_edges.py``, BENCHMARKS.md); a user's part starts from them.
+
+    Attributes:
+      levels: image pyramid levels (1: full resolution only).
+      search_px: ``R``, the search half-range along each edge normal, in pixels of each level.
+      iterations: search + Gauss-Newton iterations per level, coarsest first (one entry per
+        level, or one int for all).
+      kernel: ``"tukey"`` or ``"cauchy"`` weights.
+      min_scale_px, max_scale_px: bounds of the robust scale (from the residuals' median
+        absolute deviation), full-resolution px at level 0, ``2^l`` times that at level ``l``.
+      min_contrast: smallest gradient along the normal taken for an edge, grey levels per pixel.
+      relative_contrast: of the local maxima on a search line, only those at least this share
+        of the line's strongest count as edges.
+      select: ``"nearest"`` (the nearest such edge, as an ICP match; the default) or
+        ``"strongest"`` (the strongest, mildly preferring the near ones).
+      blur: standard deviation of the Gaussian applied at every level before the gradient, px.
+      colour: search the gradient of each of R, G and B (the strongest per sample) rather than
+        of the grey level: a part can differ from its background in hue alone.
+      mask_px: the gradient is averaged over ``2 mask_px + 1`` samples along the projected
+        edge (ViSP's oriented masks do the same), which damps noise and texture.
+      coarse: ``"contour"``: the coarser levels use only the occluding contour (edges where
+        one face turns away), which blurs less into its neighbours than inner creases do;
+        ``"all"``: every visible edge at every level.
+      n_active: edge points searched per iteration (the visible ones of highest priority).
+      margin_px: edge points closer than this to the border are not used, px.
+      jitter: extra starts about ``T_co`` (0-12; :func:`refine`), each ``jitter_px`` away.
+      min_points: fewest edge points with an accepted edge for ``ok``.
+      max_rms_px: largest weighted RMS residual for ``ok``, px.
+      max_score: largest final score (the share of the visible points left unexplained, a
+        Tukey-weighted count) for ``ok``.
+      independent_points: the edge points' errors are correlated along each edge (blur, the
+        mesh's tessellation, shading), so the covariance is computed as if they carried the
+        information of this many independent points (calibrated on held-out renders).
+      cov_scale: a further factor on the covariance.
+    """
+
+    levels: int = 3
+    search_px: int = 6
+    iterations: tuple[int, ...] | int = (4, 4, 5)
+    kernel: str = "tukey"
+    min_scale_px: float = 0.5
+    max_scale_px: float = 0.6
+    min_contrast: float = 4.0
+    blur: float = 0.5
+    min_points: int = 20
+    max_rms_px: float = 2.0
+    cov_scale: float = 1.0
+    independent_points: float = 15.0
+    margin_px: float = 4.0
+    select: str = "nearest"
+    relative_contrast: float = 0.3
+    n_active: int = 512
+    colour: bool = True
+    mask_px: int = 2
+    coarse: str = "contour"
+    jitter: int = 0
+    jitter_px: float = 6.0
+    max_score: float = 0.35
+
+    def __post_init__(self):
+        int_at_least(self.levels, "levels", 1)
+        int_at_least(self.search_px, "search_px", 1)
+        its = self.iterations
+        its = (its,) * self.levels if isinstance(its, int | np.integer) else tuple(its)
+        if len(its) != self.levels:
+            raise ValueError(
+                f"iterations must be one int or one per level ({self.levels}), got "
+                f"{self.iterations!r}"
+            )
+        for i in its:
+            int_at_least(i, "iterations", 0)
+        object.__setattr__(self, "iterations", tuple(int(i) for i in its))
+        choice(self.kernel, "kernel", KERNELS)
+        choice(self.select, "select", SELECT)
+        choice(self.coarse, "coarse", COARSE)
+        int_at_least(self.jitter, "jitter", 0)
+        if self.jitter > 12:
+            raise ValueError(
+                f"jitter must be at most 12 (the +-axes of a twist), got {self.jitter}"
+            )
+        finite_positive(self.jitter_px, "jitter_px")
+        finite_positive(self.max_score, "max_score")
+        for name in ("min_scale_px", "min_contrast", "max_rms_px", "cov_scale",
+                     "independent_points"):  # fmt: skip
+            finite_positive(getattr(self, name), name)
+        int_at_least(self.min_points, "min_points", 7)
+        int_at_least(self.n_active, "n_active", self.min_points)
+        int_at_least(self.mask_px, "mask_px", 0)
+        if not (math.isfinite(self.blur) and self.blur >= 0):
+            raise ValueError(f"blur must be a finite number >= 0, got {self.blur!r}")
+        if not isinstance(self.colour, bool | np.bool_):
+            raise ValueError(f"colour must be True or False, got {self.colour!r}")
+        if not (math.isfinite(self.margin_px) and self.margin_px >= 0):
+            raise ValueError(f"margin_px must be a finite number >= 0, got {self.margin_px!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RefineInfo:
+    """What :func:`refine` found (a pytree).
+
+    Attributes:
+      ok: the refined pose is trusted: enough edge points found their edge, the fit is well
+        posed and its weighted RMS residual is below ``max_rms_px``, the part is in front.
+      cov: (6, 6) pose covariance over ``[dt, dphi]`` (identity when not ``ok``).
+      rms_px: weighted RMS of the final point-to-edge distances, px (inf when none).
+      n_used: edge points with an accepted edge and a robust weight >= 1/2 at the end.
+      n_visible: edge points visible at the refined pose.
+      score: the final robust residual (lower is better) that chose among the starts.
+      start: index of the start that won (0: the ``T_co`` argument, then the jittered ones,
+        then ``starts``).
+    """
+
+    ok: jax.Array
+    cov: jax.Array
+    rms_px: jax.Array
+    n_used: jax.Array
+    n_visible: jax.Array
+    score: jax.Array
+    start: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# Images
+
+
+def _check_image(image, K):
+    shape = tuple(image.shape)
+    if image.dtype != jnp.uint8 or not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)):
+        raise ValueError(
+            f"image must be (H, W) grey or (H, W, 3) RGB uint8, got {image.dtype} {shape}"
+        )
+    h, w = shape[:2]
+    if not isinstance(K, jax.core.Tracer):
+        Kn = np.asarray(K, np.float64)
+        cx, cy = Kn[0, 2], Kn[1, 2]
+        if not (0.25 * w <= cx <= 0.75 * w and 0.25 * h <= cy <= 0.75 * h):
+            raise ValueError(
+                f"image of {w} x {h} px does not match K's principal point ({cx:g}, {cy:g}): "
+                "K must be the intrinsics of this image's size"
+            )
+
+
+def _channels(image, colour: bool):
+    """(C, H, W) float32 channels: the grey level, or R, G and B."""
+    x = image.astype(jnp.float32)
+    if x.ndim == 2:
+        return x[None]
+    if colour:
+        return jnp.moveaxis(x, -1, 0)
+    return (x @ jnp.array([0.299, 0.587, 0.114], jnp.float32))[None]
+
+
+def _blur(x, sigma: float):
+    """Separable Gaussian blur of (C, H, W) channels, edges replicated."""
+    r = max(1, int(math.ceil(2.5 * sigma)))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k = jnp.asarray(k / k.sum(), jnp.float32)
+    pad = jnp.pad(x, ((0, 0), (r, r), (r, r)), mode="edge")
+    h, w = x.shape[1:]
+    rows = sum(k[i] * pad[:, :, i : i + w] for i in range(2 * r + 1))
+    return sum(k[i] * rows[:, i : i + h, :] for i in range(2 * r + 1))
+
+
+def _gradient(x):
+    """(H, W, 2C): ``d/du`` then ``d/dv`` of each of the (C, H, W) channels (central)."""
+    p = jnp.pad(x, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    gx = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
+    gy = 0.5 * (p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
+    return jnp.moveaxis(jnp.concatenate([gx, gy], axis=0), 0, -1)
+
+
+def prepare(image, levels: int, blur: float = 1.0, colour: bool = False):
+    """The gradient pyramid of an image: a tuple of ``levels`` arrays ``(H_l, W_l, 2C)``
+    (``d/du`` of the ``C`` channels, then ``d/dv``, of the blurred image, grey levels per pixel
+    of that level; ``C = 3`` for an RGB image with ``colour``, else 1, the grey level), level
+    ``l`` at scale ``2^-l`` (2x2 averages; odd sizes drop the last row or column)."""
+    g = _channels(jnp.asarray(image), colour)
+    out = []
+    for level in range(levels):
+        if level:
+            h, w = (g.shape[1] // 2) * 2, (g.shape[2] // 2) * 2
+            g = g[:, :h, :w].reshape(-1, h // 2, 2, w // 2, 2).mean((2, 4))
+        out.append(_gradient(_blur(g, blur) if blur > 0 else g))
+    return tuple(out)
+
+
+def _bilinear(img, uv):
+    """Bilinear samples of ``img`` (H, W, C) at ``uv`` (..., 2); 0 outside the image."""
+    h, w = img.shape[:2]
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    u = jnp.clip(u, 0, w - 1.001)
+    v = jnp.clip(v, 0, h - 1.001)
+    u0 = jnp.floor(u).astype(jnp.int32)
+    v0 = jnp.floor(v).astype(jnp.int32)
+    fu = (u - u0)[..., None]
+    fv = (v - v0)[..., None]
+    flat = img.reshape(h * w, -1)
+    i = v0 * w + u0
+
+    def at(j):
+        return jnp.take(flat, j, axis=0, mode="clip")
+
+    val = (1 - fv) * ((1 - fu) * at(i) + fu * at(i + 1)) + fv * (
+        (1 - fu) * at(i + w) + fu * at(i + w + 1)
+    )
+    return jnp.where(inside[..., None], val, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Refinement
+
+
+def _visibility(t, C, em: EdgeModel, K, width, height, margin, n_active, contour_only=False):
+    """The edge points used at a pose: ``(vis (A,), uv (A, 2), normal (A, 2), H (A, 2, 6))``
+    for ``A = n_active`` points, ``vis`` False for the unused rows."""
+    uv, p_c, H = ekf.measurement_jacobian(t, C, em.points, K)
+    dtype = t.dtype
+    to_cam = -p_c  # point -> camera, camera frame
+    n_c = jnp.einsum("ij,mkj->mki", C, em.normals)  # (M, 2, 3)
+    facing = jnp.einsum("mki,mi->mk", n_c, to_cam) > 0
+    contour = facing[:, 0] != facing[:, 1]  # the occluding contour: one face turns away
+    front = contour if contour_only else (em.crease & (facing[:, 0] | facing[:, 1])) | contour
+    cam_o = -C.T @ t  # camera centre, object frame
+    d = cam_o - em.centre
+    d = d / jnp.maximum(jnp.linalg.norm(d), 1e-12)
+    row = jnp.argmax(em.view_dirs @ d)
+    unocc = em.unoccluded[row]
+    # Projected tangent -> image normal.
+    J = H[:, :, :3]  # d uv / d p_c
+    tan_img = jnp.einsum("mij,mj->mi", J, em.tangents @ C.T)
+    tn = jnp.linalg.norm(tan_img, axis=-1)
+    nrm = jnp.stack([-tan_img[:, 1], tan_img[:, 0]], -1) / jnp.maximum(tn, 1e-12)[:, None]
+    inside = (
+        (uv[:, 0] >= margin)
+        & (uv[:, 0] <= width - 1 - margin)
+        & (uv[:, 1] >= margin)
+        & (uv[:, 1] <= height - 1 - margin)
+    )
+    vis = (
+        em.valid
+        & front
+        & unocc
+        & (p_c[:, 2] > 1e-3)
+        & inside
+        & (tn > 1e-6)
+        & jnp.all(jnp.isfinite(uv), -1)
+    )
+    # The n_active visible points of highest priority (then invisible ones, masked).
+    _, idx = jax.lax.top_k(jnp.where(vis, em.priority, em.priority - 2.0), n_active)
+    vis, uv, nrm, H = vis[idx], uv[idx], nrm[idx], H[idx]
+    uv = jnp.where(vis[:, None], uv, 0.0).astype(dtype)
+    return vis, uv, nrm.astype(dtype), H
+
+
+def _search(grad, uv, nrm, vis, level: int, cfg: RefineConfig):
+    """Moving-edge search at one level: signed distance (M,) full-res px and ``found`` (M,)."""
+    s = 0.5**level
+    R = cfg.search_px
+    k = jnp.arange(-R, R + 1, dtype=jnp.float32)
+    uv_l = (uv.astype(jnp.float32) + 0.5) * s - 0.5
+    n32 = nrm.astype(jnp.float32)
+    pos = uv_l[:, None, :] + k[None, :, None] * n32[:, None, :]  # (A, 2R+1, 2)
+    if cfg.mask_px:  # average along the edge, as vpMe's oriented masks do
+        tau = jnp.stack([n32[:, 1], -n32[:, 0]], -1)  # (A, 2) the projected edge direction
+        j = jnp.arange(-cfg.mask_px, cfg.mask_px + 1, dtype=jnp.float32)
+        pos = pos[:, :, None, :] + j[None, None, :, None] * tau[:, None, None, :]
+        g = _bilinear(grad, pos).mean(axis=2)  # (A, 2R+1, 2C)
+    else:
+        g = _bilinear(grad, pos)  # (A, 2R+1, 2C)
+    c = g.shape[-1] // 2
+    gu, gv = g[..., :c], g[..., c:]
+    gn_c = gu * n32[:, None, 0:1] + gv * n32[:, None, 1:2]  # (A, 2R+1, C) along the normal
+    aligned_c = gn_c * gn_c >= 0.5 * (gu * gu + gv * gv)  # within 45 degrees of the normal
+    # Per sample the channel with the strongest aligned gradient.
+    gn_abs = jnp.max(jnp.where(aligned_c, jnp.abs(gn_c), 0.0), axis=-1)
+    gn = gn_abs
+    aligned = gn_abs > 0
+    strength = jnp.where(aligned, jnp.abs(gn), 0.0)
+    if cfg.select == "strongest":
+        best = jnp.argmax(strength * (1.0 - 0.25 * (k / R) ** 2), axis=-1)
+    else:  # the nearest local maximum among the strong ones
+        left = jnp.pad(strength[:, :-1], ((0, 0), (1, 0)))
+        right = jnp.pad(strength[:, 1:], ((0, 0), (0, 1)))
+        top = jnp.max(strength, axis=-1, keepdims=True)
+        cand = (
+            (strength >= left)
+            & (strength >= right)
+            & (strength >= jnp.maximum(cfg.min_contrast, cfg.relative_contrast * top))
+        )
+        best = jnp.argmin(jnp.where(cand, jnp.abs(k), jnp.inf) + 1e-3 * k, axis=-1)
+    peak = jnp.take_along_axis(jnp.abs(gn), best[:, None], -1)[:, 0]
+    a = jnp.take_along_axis(jnp.abs(gn), jnp.maximum(best - 1, 0)[:, None], -1)[:, 0]
+    c = jnp.take_along_axis(jnp.abs(gn), jnp.minimum(best + 1, 2 * R)[:, None], -1)[:, 0]
+    den = a - 2.0 * peak + c
+    delta = jnp.where(den < -1e-6, 0.5 * (a - c) / jnp.where(den < -1e-6, den, -1.0), 0.0)
+    delta = jnp.clip(delta, -0.5, 0.5)
+    found = (
+        vis
+        & (jnp.take_along_axis(strength, best[:, None], -1)[:, 0] > 0)
+        & (peak >= cfg.min_contrast)
+        & (best > 0)
+        & (best < 2 * R)
+    )
+    r = (best.astype(jnp.float32) - R + delta) / s
+    return jnp.where(found, r, 0.0).astype(uv.dtype), found
+
+
+def _masked_median(x, mask):
+    n = jnp.sum(mask)
+    srt = jnp.sort(jnp.where(mask, x, jnp.inf))
+    return jnp.where(n > 0, srt[jnp.maximum(n - 1, 0) // 2], 0.0)
+
+
+def _weights(e, found, scale, kernel: str):
+    u = e / scale
+    if kernel == "tukey":
+        c = _TUKEY_C
+        w = jnp.where(jnp.abs(u) < c, (1.0 - (u / c) ** 2) ** 2, 0.0)
+    else:
+        c = _CAUCHY_C
+        w = 1.0 / (1.0 + (u / c) ** 2)
+    return jnp.where(found, w, 0.0)
+
+
+def _normal_equations(e, found, nrm, H, w):
+    a = jnp.einsum("mi,mij->mj", nrm, H)  # (M, 6)
+    w = jnp.where(found, w, 0.0)
+    A = jnp.einsum("m,mi,mj->ij", w, a, a)
+    b = jnp.einsum("m,mi,m->i", w, a, e)
+    return A, b
+
+
+def _solve(A, b, lam=1e-3):
+    """The damped Gauss-Newton step ``(A + lam diag(A))^-1 b``, at most 0.2 rad and 2 cm."""
+    dtype = A.dtype
+    d = jnp.diagonal(A)
+    reg = A + jnp.diag(lam * d + 1e-9 * (jnp.max(d) + 1.0))
+    low = la.cholesky(reg)
+    good = jnp.all(jnp.isfinite(low)) & jnp.all(jnp.diagonal(low) > 0)
+    li = la.tril_inverse(jnp.where(good, low, jnp.eye(6, dtype=dtype)))
+    dx = li.T @ (li @ b)
+    dx = jnp.where(good & jnp.all(jnp.isfinite(dx)), dx, 0.0)
+    # At most 0.2 rad and 2 cm a step.
+    dx = dx.at[3:].multiply(jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dx[3:]), 1e-12)))
+    return dx.at[:3].multiply(jnp.minimum(1.0, 0.02 / jnp.maximum(jnp.linalg.norm(dx[:3]), 1e-12)))
+
+
+def _residuals(pyr, t, C, em, K, level, cfg, size):
+    width, height = size
+    contour_only = cfg.coarse == "contour" and level > 0
+    vis, uv, nrm, H = _visibility(
+        t, C, em, K, width, height, cfg.margin_px, min(cfg.n_active, em.size), contour_only
+    )
+    e, found = _search(pyr[level], uv, nrm, vis, level, cfg)
+    return vis, e, found, nrm, H
+
+
+def _scale(e, found, level, cfg):
+    floor = cfg.min_scale_px * 2.0**level
+    ceil = cfg.max_scale_px * 2.0**level
+    return jnp.clip(_MAD * _masked_median(jnp.abs(e), found), floor, ceil)
+
+
+def _refine_from(pyr, t, C, em, K, cfg: RefineConfig, size):
+    """Coarse-to-fine refinement from one start: the final ``(t, C)``."""
+    for level in reversed(range(cfg.levels)):
+
+        def body(_, tc, level=level):
+            t, C = tc
+            vis, e, found, nrm, H = _residuals(pyr, t, C, em, K, level, cfg, size)
+            w = _weights(e, found, _scale(e, found, level, cfg), cfg.kernel)
+            A, b = _normal_equations(e, found, nrm, H, w)
+            dx = jnp.where(jnp.sum(found) >= 7, _solve(A, b), 0.0)
+            return t + dx[:3], so3.exp(dx[3:]) @ C
+
+        t, C = jax.lax.fori_loop(0, cfg.iterations[cfg.levels - 1 - level], body, (t, C))
+    return t, C
+
+
+def _assess(pyr, t, C, em, K, cfg: RefineConfig, size):
+    """Score, covariance and diagnostics of a pose from a full-resolution search."""
+    dtype = t.dtype
+    vis, e, found, nrm, H = _residuals(pyr, t, C, em, K, 0, cfg, size)
+    scale = _scale(e, found, 0, cfg)
+    w = _weights(e, found, scale, cfg.kernel)
+    A, _ = _normal_equations(e, found, nrm, H, w)
+    sw = jnp.sum(w)
+    rms = jnp.sqrt(jnp.sum(w * e * e) / jnp.maximum(sw, 1e-12))
+    n_used = jnp.sum(found & (w >= 0.5))
+    n_vis = jnp.sum(vis)
+    # The score: a normalised Tukey cost at a fixed 3 px, 1 for a visible point without an
+    # edge, averaged over the visible points.
+    u = jnp.clip(e / 3.0, -1.0, 1.0)
+    rho = jnp.where(found, 1.0 - (1.0 - u * u) ** 3, 1.0)
+    score = jnp.where(
+        n_vis >= cfg.min_points, jnp.sum(jnp.where(vis, rho, 0.0)) / jnp.maximum(n_vis, 1), 2.0
+    )
+    dof = jnp.maximum(sw - 6.0, 1.0)
+    s2 = jnp.sum(w * e * e) / dof
+    scaled = A / jnp.maximum(jnp.trace(A), 1e-30)  # the pivot test on a unit-trace matrix
+    low = la.cholesky(scaled + 1e-12 * jnp.eye(6, dtype=dtype))
+    well = jnp.all(jnp.isfinite(low)) & (jnp.min(jnp.diagonal(low)) > 1e-4)
+    li = la.tril_inverse(jnp.where(well, low, jnp.eye(6, dtype=dtype)))
+    # Correlated along the edges, the points carry the information of about
+    # cfg.independent_points independent ones, not of n_used.
+    n_eff = jnp.maximum(n_used, 1) / cfg.independent_points
+    cov = (li.T @ li) / jnp.maximum(jnp.trace(A), 1e-30) * s2 * n_eff * cfg.cov_scale
+    ok = (
+        well
+        & (n_used >= cfg.min_points)
+        & (rms <= cfg.max_rms_px)
+        & (score <= cfg.max_score)
+        & jnp.all(jnp.isfinite(cov))
+        & jnp.all(jnp.isfinite(t))
+        & jnp.all(jnp.isfinite(C))
+        & (t[2] > 0)
+    )
+    return ok, cov, rms, n_used, n_vis, score
+
+
+def _jittered(T_co, em: EdgeModel, K, cfg: RefineConfig):
+    """``cfg.jitter`` starts (J, 4, 4) about ``T_co``: the part turned about its centre (camera
+    axes x, y, z) and moved (x, y, z), each signed, by about ``jitter_px`` at the part's depth
+    (out-of-plane turns first, the moves that edges recover worst)."""
+    dtype = T_co.dtype
+    C, t = se3.to_rt(T_co)
+    centre = C @ em.centre + t
+    z = jnp.maximum(centre[2], 1e-3)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    r = jnp.maximum(em.radius, 1e-4)
+    ang = cfg.jitter_px * z / (f * r)  # rad: the part's rim moves jitter_px
+    lat = cfg.jitter_px * z / f  # m, in the image plane
+    dep = lat * z / r  # m, along the optical axis: the part's size changes by jitter_px
+    eye = jnp.eye(3, dtype=dtype)
+    order = [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]  # (turn / move, axis)
+    out = []
+    for i in range(cfg.jitter):
+        kind, axis = order[(i // 2) % 6]
+        sign = 1.0 if i % 2 == 0 else -1.0
+        if kind == 0:
+            R = so3.exp(sign * ang * eye[axis])
+            C_j, t_j = R @ C, R @ (t - centre) + centre
+        else:
+            step = jnp.where(axis == 2, dep, lat)
+            C_j, t_j = C, t + sign * step * eye[axis]
+        out.append(se3.from_rt(C_j, t_j))
+    return jnp.stack(out)
+
+
+def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConfig(), starts=None):
+    """Refine a pose on an image by the part's edges; returns ``(T_co (4, 4), RefineInfo)``.
+
+    Args:
+      image: (H, W) grey or (H, W, 3) RGB, uint8.
+      T_co: (4, 4) the predicted pose (the first start).
+      edge_model: the part's :class:`EdgeModel` (:func:`model`).
+      K: (3, 3) intrinsics of ``image``'s size.
+      cfg: :class:`RefineConfig` (static).
+      starts: optional (S, 4, 4) more starting poses (e.g. PnP on the network's keypoints and
+        on subsets of them); each is refined and the lowest final ``score`` wins.
+
+    Jittable and vmappable (over images and poses). When the refinement is not trusted
+    (:attr:`RefineInfo.ok` False: no edges, a part without creases, too few edges found, a large
+    residual, a pose behind the camera), the pose returned is ``T_co`` unchanged; never NaN.
+
+    Raises:
+      ValueError: ``image`` not (H, W) or (H, W, 3) uint8, or (for a concrete ``K``) its size
+        does not match ``K``'s principal point; a pose or ``K`` of the wrong shape;
+        ``cfg`` not a :class:`RefineConfig`.
+    """
+    if not isinstance(cfg, RefineConfig):
+        raise ValueError(f"cfg must be a RefineConfig, got {type(cfg).__name__}")
+    image = jnp.asarray(image)
+    _check_image(image, K)
+    T_co = as_float(T_co, "T_co", (4, 4))
+    dtype = T_co.dtype
+    K = as_float(K, "K", (3, 3)).astype(dtype)
+    em = jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                      edge_model)  # fmt: skip
+    all_T = T_co[None]
+    if cfg.jitter:
+        all_T = jnp.concatenate([all_T, _jittered(T_co, em, K, cfg)])
+    if starts is not None:
+        starts = as_float(starts, "starts", ("S", 4, 4)).astype(dtype)
+        all_T = jnp.concatenate([all_T, starts])
+    size = (image.shape[1], image.shape[0])
+    pyr = prepare(image, cfg.levels, cfg.blur, cfg.colour)
+    # A start that is not a finite pose in front of the camera is not refined.
+    C0, t0 = se3.to_rt(all_T)
+    usable = jnp.all(jnp.isfinite(all_T), (-1, -2)) & (t0[:, 2] > 0)
+    t0 = jnp.where(usable[:, None], t0, jnp.array([0.0, 0.0, 1.0], dtype))
+    C0 = jnp.where(usable[:, None, None], C0, jnp.eye(3, dtype=dtype))
+
+    def one(t, C):
+        t, C = _refine_from(pyr, t, C, em, K, cfg, size)
+        C = so3.exp(so3.log(C))  # re-orthonormalise
+        return (t, C), _assess(pyr, t, C, em, K, cfg, size)
+
+    (ts, Cs), (oks, covs, rmss, nus, nvs, scores) = jax.vmap(one)(t0, C0)
+    scores = jnp.where(usable & jnp.isfinite(scores), scores, jnp.inf)
+    best = jnp.argmin(scores)
+    # A part without sharp edges (a ball, a smooth blob) is not trusted whatever its outline
+    # says: the outline alone leaves turns of such a part unobserved.
+    ok = oks[best] & usable[best] & jnp.any(em.crease & em.valid)
+    T_new = se3.from_rt(Cs[best], ts[best])
+    T_out = jnp.where(ok, T_new, T_co)
+    info = RefineInfo(
+        ok=ok,
+        cov=jnp.where(ok, covs[best], jnp.eye(6, dtype=dtype)),
+        rms_px=jnp.where(nus[best] > 0, rmss[best], jnp.inf),
+        n_used=nus[best],
+        n_visible=nvs[best],
+        score=scores[best],
+        start=best,
+    )
+    return T_out, info
+
+
+def keypoints(T_co, cov, X_o, K, *, inflate=None, floor_px: float = 0.1):
+    """Model keypoints projected at a refined pose, with covariances from the pose's.
+
+    Args:
+      T_co: (4, 4) the refined pose; ``cov`` (6, 6) its covariance over ``[dt, dphi]``
+        (:attr:`RefineInfo.cov`).
+      X_o: (N, 3) model keypoints, m; ``K`` (3, 3).
+      inflate: factor on each keypoint's covariance (default ``N / 3``): the N keypoints share
+        one pose error of rank 6, and a filter that takes them as independent would count the
+        pose's information about ``N / 3`` times (the sum of N rank-2 projections in 6
+        dimensions); inflated, the information it receives matches ``cov``.
+      floor_px: a standard deviation added in quadrature to each axis, px.
+
+    Returns ``(z (N, 2), Q (N, 2, 2))``: ``z_i = proj(C X_i + t)``, ``Q_i = inflate H_i cov
+    H_i^T + floor_px^2 I``.
+    """
+    T_co = as_float(T_co, "T_co", (4, 4))
+    dtype = T_co.dtype
+    cov = as_float(cov, "cov", (6, 6)).astype(dtype)
+    X_o = as_float(X_o, "X_o", ("N", 3)).astype(dtype)
+    K = as_float(K, "K", (3, 3)).astype(dtype)
+    C, t = se3.to_rt(T_co)
+    uv, _, H = ekf.measurement_jacobian(t, C, X_o, K)
+    f = X_o.shape[0] / 3.0 if inflate is None else inflate
+    Q = f * jnp.einsum("nij,jk,nlk->nil", H, cov, H)
+    Q = la.symmetrize(Q) + floor_px**2 * jnp.eye(2, dtype=dtype)
+    return uv, Q
+
+
+_precision.wrap_public(globals())

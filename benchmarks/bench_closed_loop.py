@@ -86,15 +86,15 @@ def bench(n, steps, workers, calls, weights=None):
     ]
     T = np.asarray(sc.T_co, np.float64)
     frames = np.arange(n)
-    rc = factory.render_cfg
+    rc = factory.image_cfg  # the controller-size renders the loop makes
     imgs = closed_loop.render_batch(OBJECT, rc, T, frames, params, workers)
     t0 = time.perf_counter()
     for f in range(3):
         imgs = closed_loop.render_batch(OBJECT, rc, T, frames + f, params, workers)
     render_s = (time.perf_counter() - t0) / 3
-    p, cs = args
+    p, cs = args[:2]
     det = jax.jit(lambda x, k: voting.detect(p, x, k, factory.model_cfg, factory.vote_cfg, cs))
-    x = jnp.asarray(imgs)
+    x = closed_loop.network_view(imgs, closed_loop.SCALE)
     jax.block_until_ready(det(x, keys[0]))
     det_best, _ = _best(lambda: det(x, keys[0]), max(calls, 3))
     closed_loop.close_pools()

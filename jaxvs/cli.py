@@ -286,6 +286,18 @@ def cmd_evaluate(args) -> int:
     if args.covariance is not None and args.detector != "network":
         print("error: --covariance applies to --detector network only", file=sys.stderr)
         return 2
+    if args.refine is not None and args.detector != "network":
+        print("error: --refine applies to --detector network only", file=sys.stderr)
+        return 2
+    modal = [m for m in methods if m in evaluation.DETECTOR_MODES]
+    if modal and args.detector != "network":
+        print(
+            f"error: --methods {','.join(modal)} needs --detector network (the edge tracker is "
+            "initialised by the keypoint network and tracks the rendered images)",
+            file=sys.stderr,
+        )
+        return 2
+    refine = "none" if args.refine is None else args.refine
     if args.persistent:
         detector = evaluation.SceneDetector(persistent=args.persistent)
     if args.detector == "network":
@@ -298,7 +310,10 @@ def cmd_evaluate(args) -> int:
         try:
             workers = 1 if args.render_workers is None else args.render_workers
             cov = "reported" if args.covariance is None else args.covariance
-            detectors, K = closed_loop.detectors(objects_, workers=workers, covariance=cov)
+            detectors, K = closed_loop.detectors(
+                objects_, workers=workers, covariance=cov, refine=refine,
+                with_edges=refine == "edges" or bool(modal),
+            )  # fmt: skip
         except (WeightsNotFoundError, ValueError) as err:
             print(f"error: --detector network: {err}", file=sys.stderr)
             return 2
@@ -334,6 +349,7 @@ def cmd_evaluate(args) -> int:
         seed=args.seed,
         world=world,
         detector=args.detector,
+        refine=refine if args.detector == "network" else None,
         persistent=args.persistent,
         steps=args.steps,
         v_tol_lin=cfg.v_tol_lin,
@@ -396,7 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--methods",
         default="ibvs,pbvs,ekf",
         help="comma-separated names of jaxvs.evaluation.METHODS, e.g. ekf-plain-init, "
-        "pbvs-cauchy (an unknown name lists them all; default: Table I's three)",
+        "pbvs-cauchy, mbt (PBVS on a model-based edge tracker initialised by the network; "
+        "--detector network only) (an unknown name lists them all; default: Table I's three)",
     )
     e.add_argument(
         "--conditions", default="normal,adverse", help="normal and/or adverse (comma-separated)"
@@ -435,6 +452,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="--detector network: the keypoints' covariances, the voting's (reported: the "
         "paper's) or one per frame (jaxvs.detector.isotropic)",
+    )
+    e.add_argument(
+        "--refine",
+        choices=["none", "edges"],  # keypoint_net.closed_loop.REFINES (no jax import here)
+        default=None,
+        help="--detector network: report the network's keypoints (none, the default) or refine "
+        "the pose on the image's edges from the controller's prediction and PnP on them and "
+        "report the refined pose's keypoints (edges: jaxvs.edges.refine)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(

@@ -24,6 +24,7 @@ from jaxvs.trials import TrialConfig
 
 __all__ = [
     "METHODS",
+    "DETECTOR_MODES",
     "Batch",
     "make_batch",
     "trial_keys",
@@ -56,6 +57,7 @@ METHODS: dict[str, tuple[str, dict]] = {
     "ekf-paper": ("ekf", dict(gate=None, propagation="paper", init_robust="cauchy")),
     "ekf-plain-init": ("ekf", dict(gate=0.99)),
     "ekf-reinit": ("ekf", dict(gate=0.99, init_robust="cauchy", reinit_after=15)),
+    "mbt": ("pbvs", dict(robust="none")),
 }
 """Named strategies. ``ekf`` is our default EKF-PBVS (consistent propagation, 99 % Mahalanobis
 gate, initialised by a Cauchy-robust PnP); ``ekf-paper`` is the paper's literal filter (its
@@ -65,7 +67,16 @@ initialised by the plain PnP (our ``ekf`` until 2026-12-15); ``ekf-reinit`` is `
 lockout recovery of :func:`jaxvs.servo.ekf_controller` (``reinit_after=15``, as ``jaxvs serve``'s
 ``lost_frames``); the baselines ``ibvs`` and ``pbvs``
 are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-huber`` and
-``pbvs-cauchy`` the same PBVS on a robust per-frame PnP."""
+``pbvs-cauchy`` the same PBVS on a robust per-frame PnP. ``mbt`` is the model-based-tracker
+baseline (ViSP's classic pipeline for textureless parts): PBVS on the pose of an edge tracker
+initialised once from the network, which needs a detector with that mode
+(:data:`DETECTOR_MODES`)."""
+
+DETECTOR_MODES: dict[str, str] = {"mbt": "mbt"}
+"""Methods whose detector runs in a mode of its own: method -> the mode. :func:`run_method` asks
+the detector factory for it with ``factory.with_mode(mode)`` (e.g.
+:meth:`keypoint_net.closed_loop.NetworkDetector.with_mode`, ``jaxvs evaluate --detector
+network``); a factory without ``with_mode`` cannot run the method."""
 
 
 @jax.tree_util.register_dataclass
@@ -323,6 +334,21 @@ def _chunk_runner(method, world, cfg, K_key, dtype_name, gain, opts_key, keep, f
     return jax.jit(run, compiler_options=xla_options.compiler_options())
 
 
+def _detector_for(method: str, factory):
+    """``factory`` in the mode ``method`` needs (:data:`DETECTOR_MODES`), or as it is."""
+    mode = DETECTOR_MODES.get(method)
+    if mode is None:
+        return factory
+    with_mode = getattr(factory, "with_mode", None)
+    if with_mode is None:
+        raise ValueError(
+            f"method {method!r} needs a detector with a {mode!r} mode (a factory with "
+            f"with_mode, e.g. keypoint_net.closed_loop's: jaxvs evaluate --detector network), "
+            f"got {factory!r}"
+        )
+    return with_mode(mode)
+
+
 def _option_key(name: str, value):
     """``value`` as part of the compile cache's key: a list or an array (e.g. ``P0_floor``)
     becomes the tuple of its elements, which the controller factories read alike."""
@@ -366,7 +392,9 @@ def run_method(
     memory bounded; ``progress`` is called with the number of trials done after each chunk.
     ``detector``: a detector factory (see :func:`scene_detector`, the default), e.g.
     ``keypoint_net.closed_loop.NetworkDetector`` for rendered images; ``detector_args`` its
-    runtime arguments. Each trial's episode runs on its own key, ``trial_keys(key,
+    runtime arguments. A method of :data:`DETECTOR_MODES` (``"mbt"``) runs with
+    ``detector.with_mode(mode)`` (a ValueError for a factory without it, such as the synthetic
+    scene detector's). Each trial's episode runs on its own key, ``trial_keys(key,
     batch.trial_id)``, so a trial's noise is the same in any batch that holds it.
     ``te_max`` (m) and ``re_max_deg`` (degrees): the camera-pose rule of the ``success_camera``
     score (:func:`jaxvs.metrics.camera_success`).
@@ -379,7 +407,7 @@ def run_method(
     dtype = jnp.dtype(batch.X_o.dtype)
     K_key = tuple(tuple(float(x) for x in row) for row in np.asarray(K))
     opts_key = tuple(sorted((k, _option_key(k, v)) for k, v in (options or {}).items()))
-    factory = scene_detector if detector is None else detector
+    factory = _detector_for(method, scene_detector if detector is None else detector)
     run_chunk = _chunk_runner(
         method, world, cfg, K_key, dtype.name, float(gain), opts_key, max(int(keep), 0), factory
     )
@@ -471,6 +499,14 @@ def evaluate(
         missing = [o for o in run_objects if o not in detectors]
         if missing:
             raise ValueError(f"detectors has no entry for objects {missing}")
+    factories = (
+        [scene_detector if detector is None else detector]
+        if detectors is None
+        else [detectors[o][0] for o in run_objects]
+    )
+    for m in methods:  # before any method runs: a mode no detector has
+        for f in factories:
+            _detector_for(m, f)
     k_batch, k_run = jax.random.split(key)
     batch = make_batch(k_batch, object_names, conditions, trials, K=K)
     obj_id = np.asarray(batch.object_id)

@@ -4,22 +4,31 @@
 (:func:`jaxvs.servo.episode`, ``lax.scan`` over time, ``vmap`` over trials) runs on pixels. At
 every frame of every trial it
 
-1. renders the eye-in-hand image of the trial's scene at the true camera pose
-   (:class:`keypoint_net.scene.ServoScene`, MuJoCo, on the host through ``jax.pure_callback``;
-   with ``vmap`` the callback receives the whole batch and spreads it over a process pool;
-   trials whose episode has stopped are not rendered, since the engine discards their
-   measurement: :attr:`jaxvs.detector.Detector.measure_active`);
+1. renders the eye-in-hand image of the trial's scene at the true camera pose, at the
+   controller's resolution (:class:`keypoint_net.scene.ServoScene`, MuJoCo, on the host through
+   ``jax.pure_callback``; with ``vmap`` the callback receives the whole batch and spreads it
+   over a process pool; trials whose episode has stopped are not rendered, since the engine
+   discards their measurement: :attr:`jaxvs.detector.Detector.measure_active`);
 2. runs the network and RANSAC voting (:func:`keypoint_net.voting.detect`) on the accelerator,
-   batched over trials;
-3. maps the keypoints and covariances from the render's pixels to the controller's camera and
-   hands them to the controller as a :class:`jaxvs.detector.Measurement`.
+   batched over trials, on the image's box average at the network's size
+   (:func:`network_view`);
+3. maps the keypoints and covariances from the network's pixels to the controller's camera;
+4. optionally (``refine="edges"``) refines the pose on the full image's edges from the
+   controller's prediction and PnP on the keypoints (:func:`jaxvs.edges.refine`) and reports
+   the keypoints of the refined pose;
+
+and hands them to the controller as a :class:`jaxvs.detector.Measurement`. Mode ``"mbt"`` is
+the model-based-tracker baseline instead: the network initialises the pose once, the edges
+track it from then on (:func:`network_detector`).
 
 The EKF's motion prior stays the velocity actually commanded (the engine's coupling); the images
 follow the motion the controller caused.
 
 Cameras. The network works at its weights' image size (240 x 320, the D435 colour camera at half
-resolution, ``K_r``). The controllers run in the full 480 x 640 image of :func:`controller_K`:
-``u = s u_r + (s - 1) / 2`` with ``s = 2`` (pixel centres), covariances times ``s^2``.
+resolution, ``K_r``). The scene is rendered, and the controllers and the edge refinement run, in
+the full 480 x 640 image of :func:`controller_K` (:func:`image_config`: the same field of view):
+``u = s u_r + (s - 1) / 2`` with ``s = 2`` (pixel centres), covariances times ``s^2``. MuJoCo's
+principal point is ``((W - 1) / 2, (H - 1) / 2)`` at either size, which is that map exactly.
 
 Host resources. Render pools are kept per (part, image settings, workers) in a module-level
 cache, like compiled programs; :func:`close_pools` frees them.
@@ -37,13 +46,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import camera, detector
+from jaxvs import camera, detector, edges, objects, pnp
 from keypoint_net import render, scene, voting
 from keypoint_net import weights as _weights
 
 __all__ = [
     "NetworkDetector",
+    "NetworkDetectorState",
     "network_detector",
+    "network_view",
+    "image_config",
+    "REFINES",
+    "MODES",
     "controller_K",
     "detectors",
     "render_batch",
@@ -52,7 +66,8 @@ __all__ = [
 ]
 
 SCALE = 2
-"""Controller pixels per render pixel (640 x 480 controller image, 320 x 240 renders)."""
+"""Controller pixels per network pixel (640 x 480 controller image and renders, 320 x 240 network
+input)."""
 
 
 def controller_K(K_render, scale: int = SCALE) -> np.ndarray:
@@ -164,32 +179,75 @@ def _host_render(
 # Device side: the detector
 
 
+REFINES = ("none", "edges")
+"""What the network detector does with the network's keypoints (:class:`NetworkDetector`):
+reports them (``"none"``) or refines the pose on the image's edges (``"edges"``,
+:func:`jaxvs.edges.refine`) and reports the keypoints of the refined pose."""
+
+MODES = ("network", "mbt")
+"""The network detector's modes (:meth:`NetworkDetector.with_mode`): ``"network"`` detects in
+every frame; ``"mbt"`` is a model-based edge tracker initialised once from the network."""
+
+_REFINE_CFG = edges.RefineConfig()
+
+_NOT_A_POSE = np.array(
+    [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1.0], [0, 0, 0, 1.0]]
+)  # behind the camera: a start that jaxvs.edges.refine leaves out
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NetworkDetectorState:
+    """The network detector's carry.
+
+    Attributes:
+      frame: () int32, the next frame's index (the scene's events and noise).
+      seed: () int32, the trial's appearance seed.
+      occluders, distractor, adverse: the trial's scene (:class:`jaxvs.scenarios.Scenario`).
+      T_track: (4, 4) the latest trusted edge-refined pose (``"mbt"``: the tracked pose, or the
+        PnP pose it was initialised at when the first refinement failed); arbitrary where not
+        ``tracking``.
+      tracking: () bool, ``T_track`` holds a pose.
+      refine_ok: () bool, the latest frame's refinement was trusted (False without one).
+      refine_rms: () the latest refinement's weighted RMS edge residual, px (inf without one).
+    """
+
     frame: jax.Array
     seed: jax.Array
     occluders: object
     distractor: jax.Array
     adverse: jax.Array
+    T_track: jax.Array
+    tracking: jax.Array
+    refine_ok: jax.Array
+    refine_rms: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
 class NetworkDetector:
     """A hashable detector factory for :func:`jaxvs.evaluation.run_method`.
 
-    ``factory(batch, K, (params, cov_scale)) -> jaxvs.detector.Detector``: the weights' arrays
-    are runtime arguments (not constants baked into the program); everything here is static.
+    ``factory(batch, K, (params, cov_scale, edge_model)) -> jaxvs.detector.Detector``: the
+    weights' arrays and the part's :class:`jaxvs.edges.EdgeModel` (None where no refinement
+    needs it) are runtime arguments (not constants baked into the program); everything here
+    is static.
 
     Attributes:
       name: the part (its render scene).
       model_cfg, vote_cfg: the weights' configurations.
-      render_cfg: the weights' :class:`keypoint_net.render.RenderConfig` (image size, fovy).
+      render_cfg: the weights' :class:`keypoint_net.render.RenderConfig` (image size, fovy):
+        the network's input; the scene is rendered at ``width`` x ``height``
+        (:attr:`image_cfg`).
       workers: render processes (1: render in the calling process).
-      width, height: the controller image, px.
-      covariance: the keypoints' covariances: ``"reported"`` (the voting's, scaled; the
-        paper's) or ``"isotropic"`` (:func:`jaxvs.detector.isotropic`: the frame's mean, no
-        per-keypoint weights).
+      width, height: the controller image, px (an integer multiple of the weights' size).
+      covariance: the network keypoints' covariances: ``"reported"`` (the voting's, scaled;
+        the paper's) or ``"isotropic"`` (:func:`jaxvs.detector.isotropic`: the frame's mean,
+        no per-keypoint weights).
+      refine: one of :data:`REFINES` (:func:`network_detector`).
+      mode: one of :data:`MODES` (:meth:`with_mode`).
+      refine_cfg: the edge refinement's :class:`jaxvs.edges.RefineConfig`.
+      pnp_subsets: the refinement's extra starts: PnP on each of this many fixed subsets of
+        the network's keypoints (:func:`network_detector`).
     """
 
     name: str
@@ -200,13 +258,35 @@ class NetworkDetector:
     width: int = 640
     height: int = 480
     covariance: str = "reported"
+    refine: str = "none"
+    mode: str = "network"
+    refine_cfg: edges.RefineConfig = _REFINE_CFG
+    pnp_subsets: int = 3
 
     def __post_init__(self):
-        _check_covariance(self.covariance)
+        _check_options(self.covariance, self.refine, self.mode)
+
+    @property
+    def needs_edges(self) -> bool:
+        """Whether the runtime arguments must hold the part's edge model."""
+        return self.refine == "edges" or self.mode == "mbt"
+
+    @property
+    def image_cfg(self) -> render.RenderConfig:
+        """The :class:`keypoint_net.render.RenderConfig` the scene is rendered with: the
+        weights' at ``width`` x ``height``, the same field of view."""
+        return image_config(self.render_cfg, self.width, self.height)
+
+    def with_mode(self, mode: str) -> NetworkDetector:
+        """This factory in ``mode`` (one of :data:`MODES`): what
+        :func:`jaxvs.evaluation.run_method` asks of a detector factory for a method of
+        :data:`jaxvs.evaluation.DETECTOR_MODES` (``"mbt"``)."""
+        return dataclasses.replace(self, mode=mode)
 
     def __call__(self, batch, K, args) -> detector.Detector:
         """Raises ``ValueError`` when a concrete ``K`` is not the controller camera the keypoints
-        are reported in (:func:`controller_K` of the render's; a traced ``K`` is not checked)."""
+        are reported in (:func:`controller_K` of the render's; a traced ``K`` is not checked),
+        or when the refinement or the mode needs an edge model that ``args`` lacks."""
         if not isinstance(K, jax.core.Tracer):
             want = controller_K(
                 render.camera_matrix(self.render_cfg), self.width / self.render_cfg.width
@@ -217,17 +297,72 @@ class NetworkDetector:
                     f"{want.tolist()} (closed_loop.detectors returns it), got "
                     f"{np.asarray(K).tolist()}"
                 )
-        params, cov_scale = args
+        params, cov_scale, *rest = args
+        edge_model = rest[0] if rest else None
+        if self.needs_edges and edge_model is None:
+            raise ValueError(
+                f"refine={self.refine!r}, mode={self.mode!r} needs the part's edge model in the "
+                "runtime arguments (closed_loop.detectors(..., with_edges=True))"
+            )
         return network_detector(
             self.name, params, cov_scale, self.model_cfg, self.vote_cfg, self.render_cfg,
             workers=self.workers, width=self.width, height=self.height,
-            covariance=self.covariance,
+            covariance=self.covariance, refine=self.refine, mode=self.mode,
+            edge_model=edge_model, refine_cfg=self.refine_cfg, pnp_subsets=self.pnp_subsets,
         )  # fmt: skip
 
 
-def _check_covariance(covariance) -> None:
+def _check_options(covariance, refine="none", mode="network") -> None:
     if covariance not in detector.COVARIANCES:
         raise ValueError(f"covariance must be one of {detector.COVARIANCES}, got {covariance!r}")
+    if refine not in REFINES:
+        raise ValueError(f"refine must be one of {REFINES}, got {refine!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+
+
+def image_config(render_cfg: render.RenderConfig, width: int, height: int) -> render.RenderConfig:
+    """``render_cfg`` (the network's input) at ``width`` x ``height``, the same field of view:
+    the camera of the controller image, whose intrinsics are :func:`controller_K` of the
+    network's.
+
+    Raises:
+      ValueError: ``width`` x ``height`` is not one integer multiple of the render's size, or
+        (a check of the camera model) the intrinsics differ from :func:`controller_K` by more
+        than 1e-6.
+    """
+    H, W = render_cfg.height, render_cfg.width
+    s = int(width) // W
+    if s < 1 or s * W != width or s * H != height:
+        raise ValueError(
+            f"width, height = {width}, {height} must be one integer multiple of the render's "
+            f"{W} x {H}"
+        )
+    cfg = dataclasses.replace(render_cfg, width=int(width), height=int(height))
+    # MuJoCo puts the principal point at ((W - 1) / 2, (H - 1) / 2) at any size, which is
+    # controller_K's (s - 1) / 2 shift of the pixel centres.
+    want = controller_K(render.camera_matrix(render_cfg), s)
+    if not np.allclose(render.camera_matrix(cfg), want, rtol=0.0, atol=1e-6):
+        raise ValueError(
+            f"the {width} x {height} render's camera {render.camera_matrix(cfg).tolist()} is not "
+            f"controller_K of the network's, {want.tolist()}"
+        )
+    return cfg
+
+
+def network_view(image, scale: int) -> jax.Array:
+    """The network's input from a controller-size image: ``image`` (..., H, W, 3) uint8
+    averaged over ``scale`` x ``scale`` boxes, (..., H / scale, W / scale, 3) float32 in [0, 1]
+    (grey levels / 255, not rounded). Box ``(i, j)`` covers rows ``s i .. s i + s - 1`` and
+    columns ``s j .. s j + s - 1``: its centre is the full image's pixel ``s j + (s - 1) / 2``,
+    as :func:`keypoint_net.voting.upscale` maps it back."""
+    x = jnp.asarray(image).astype(jnp.float32)
+    *lead, H, W, C = x.shape
+    s = int(scale)
+    if H % s or W % s:
+        raise ValueError(f"image of {W} x {H} px is not a multiple of scale {s}")
+    x = x.reshape(*lead, H // s, s, W // s, s, C).mean(axis=(-4, -2))
+    return x / 255.0
 
 
 def network_detector(
@@ -242,73 +377,230 @@ def network_detector(
     width: int = 640,
     height: int = 480,
     covariance: str = "reported",
+    refine: str = "none",
+    mode: str = "network",
+    edge_model: edges.EdgeModel | None = None,
+    refine_cfg: edges.RefineConfig = _REFINE_CFG,
+    pnp_subsets: int = 3,
 ) -> detector.Detector:
     """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`).
 
+    Every frame is rendered at the controller's ``width`` x ``height`` (:func:`image_config`:
+    the intrinsics :func:`controller_K` of ``render_cfg``'s); the network sees its
+    ``render_cfg`` size, the :func:`network_view` box average, and its keypoints are mapped
+    back to the controller image (:func:`keypoint_net.voting.upscale`).
+
     ``init(key, scenario)`` takes a :class:`jaxvs.scenarios.Scenario` (occluders, distractor,
-    condition); ``measure(state, key, T_co)`` renders frame ``state.frame`` at ``T_co`` (4, 4),
-    detects, and returns keypoints ``z`` (N, 2) and ``Q`` (N, 2, 2) in the controller image
-    (``width`` x ``height``, intrinsics :func:`controller_K`), ``mask`` the keypoints the voting
-    accepted that land in the image. A frame where none does has ``frame_ok`` False.
-    ``covariance="isotropic"`` replaces each frame's ``Q`` by :func:`jaxvs.detector.isotropic`.
+    condition). Every measurement has keypoints ``z`` (N, 2) and ``Q`` (N, 2, 2) in the
+    controller image (px, px^2); a frame whose ``mask`` is empty has ``frame_ok`` False.
+
+    ``mode="network"``, ``refine="none"``: ``measure(state, key, T_co)`` renders frame
+    ``state.frame`` at ``T_co`` (4, 4) and detects; ``mask`` is the keypoints the voting
+    accepted that land in the image. ``covariance="isotropic"`` replaces the network's ``Q``
+    by :func:`jaxvs.detector.isotropic`.
+
+    ``refine="edges"``: also ``measure_guided(state, key, T_co, prior, active)``. The pose is
+    refined on the image's edges (:func:`jaxvs.edges.refine` with ``edge_model`` and
+    ``refine_cfg``) from the starts: the ``prior``'s pose (where ``prior.ok``), a Cauchy-robust
+    PnP (:func:`jaxvs.pnp.solve`, the :func:`jaxvs.detector.isotropic` covariances) on the
+    network's keypoints, and the same PnP on each of ``pnp_subsets`` fixed subsets (subset
+    ``j`` leaves out the keypoints ``i`` with ``i % pnp_subsets == j``; 0: none, 1 is refused);
+    without a prior the full PnP is the first start. Where the refinement is trusted
+    (:attr:`jaxvs.edges.RefineInfo.ok`) the measurement is :func:`jaxvs.edges.keypoints` of the
+    refined pose, every keypoint in front of the camera and in the image; elsewhere the
+    network's. ``measure`` is ``measure_guided`` without a prior.
+
+    ``mode="mbt"`` (needs ``edge_model``; ``refine`` is unused): a model-based edge tracker,
+    ViSP's classic pipeline for textureless parts. ``measure`` (the episode's first frame, a
+    teach-by-showing's frames) initialises it: the network, PnP and edge refinement as above,
+    the tracked pose (where ``state.tracking``) one more start. ``measure_active`` (every later
+    frame) refines from the tracked pose alone, without the network. The tracked pose becomes
+    the refined one where the refinement is trusted and stays otherwise (at initialisation a
+    failed refinement starts the track at the PnP pose, where PnP found one); the
+    measurement is :func:`jaxvs.edges.keypoints` of the refined pose, every keypoint in front
+    and in the image, or none (``frame_ok`` False) where the refinement failed.
+
+    The state records the latest refinement's ``refine_ok`` and ``refine_rms``
+    (:class:`NetworkDetectorState`). Everything is fixed-shape and jittable; ``vmap`` renders
+    a batch of trials in one host call.
+
+    Raises:
+      ValueError: an unknown ``covariance``, ``refine`` or ``mode``; ``refine="edges"`` or
+        ``mode="mbt"`` without ``edge_model``; ``width`` x ``height`` not an integer multiple
+        of the render's size; ``pnp_subsets`` neither 0 nor an int >= 2.
     """
-    _check_covariance(covariance)
-    H, W = render_cfg.height, render_cfg.width
-    s = float(width) / W
-    if abs(s * H - height) > 1e-6:
-        raise ValueError(
-            f"width, height = {width}, {height} must be one scale of the render's {W} x {H}"
-        )
-    host = functools.partial(_host_render, name, render_cfg, int(workers))
-    out_type = jax.ShapeDtypeStruct((H, W, 3), jnp.uint8)
+    _check_options(covariance, refine, mode)
+    if (refine == "edges" or mode == "mbt") and edge_model is None:
+        raise ValueError(f"refine={refine!r}, mode={mode!r} needs an edge_model (edges.model)")
+    is_int = isinstance(pnp_subsets, int) and not isinstance(pnp_subsets, bool)
+    if not (is_int and (pnp_subsets == 0 or pnp_subsets >= 2)):
+        raise ValueError(f"pnp_subsets must be 0 or an int >= 2, got {pnp_subsets!r}")
+    full = image_config(render_cfg, width, height)
+    s = width // render_cfg.width
+    K_np = render.camera_matrix(full)
+    X_np = np.asarray(objects.get(name).keypoints, np.float64)
+    n = X_np.shape[0]
+    subsets = np.stack([np.arange(n) % pnp_subsets != j for j in range(pnp_subsets)])
+    host = functools.partial(_host_render, name, full, int(workers))
+    out_type = jax.ShapeDtypeStruct((height, width, 3), jnp.uint8)
 
     def init(key, scenario):
+        dtype = jnp.asarray(scenario.T_co).dtype
         return NetworkDetectorState(
             frame=jnp.zeros((), jnp.int32),
             seed=jax.random.randint(key, (), 0, 2**31 - 1, jnp.int32),
             occluders=scenario.occluders,
             distractor=scenario.distractor,
             adverse=jnp.asarray(scenario.adverse, bool),
+            T_track=jnp.eye(4, dtype=dtype),
+            tracking=jnp.zeros((), bool),
+            refine_ok=jnp.zeros((), bool),
+            refine_rms=jnp.full((), jnp.inf, dtype),
         )
 
-    def measure_active(st: NetworkDetectorState, key, T_co, active):
+    def image_of(st: NetworkDetectorState, T_co, active):
         o = st.occluders
-        image = jax.pure_callback(
+        return jax.pure_callback(
             host, out_type, T_co, st.frame, st.seed, o.centre, o.half, o.C, o.valid,
             st.distractor, st.adverse, jnp.asarray(active, bool), vmap_method="broadcast_all",
         )  # fmt: skip
-        kp = voting.detect(params, image, key, model_cfg, vote_cfg, cov_scale)
-        dtype = T_co.dtype
+
+    def from_network(image, key, dtype) -> detector.Measurement:
+        kp = voting.detect(params, network_view(image, s), key, model_cfg, vote_cfg, cov_scale)
         z, Q = voting.upscale(kp.uv, kp.cov, s)
         z, Q = z.astype(dtype), Q.astype(dtype)
         ok = kp.ok & jnp.all(jnp.isfinite(z), -1) & camera.in_image(z, width, height)
         z = jnp.where(ok[:, None], z, 0.0)
         Q = jnp.where(ok[:, None, None], Q, jnp.eye(2, dtype=dtype))
         meas = detector.Measurement(z=z, Q=Q, mask=ok, frame_ok=jnp.any(ok))
+        return detector.isotropic(meas) if covariance == "isotropic" else meas
+
+    def pnp_starts(meas: detector.Measurement, K, X_o):
+        """PnP on all the network's keypoints (4, 4) and on each subset (pnp_subsets, 4, 4);
+        a failed PnP is a pose behind the camera (not refined)."""
+        Q = detector.isotropic(meas).Q
+        bad = jnp.asarray(_NOT_A_POSE, K.dtype)
+
+        def solve(mask):
+            T, info = pnp.solve(meas.z, Q, X_o, K, mask=mask, robust="cauchy")
+            return jnp.where(info.ok, T, bad), info.ok
+
+        T_all, ok_all = solve(meas.mask)
+        if pnp_subsets:
+            T_sub, _ = jax.vmap(solve)(meas.mask[None] & jnp.asarray(subsets))
+        else:
+            T_sub = jnp.zeros((0, 4, 4), K.dtype)
+        return T_all, ok_all, T_sub
+
+    def from_pose(T, cov, ok, K, X_o) -> detector.Measurement:
+        z, Q = edges.keypoints(T, cov, X_o, K)
+        _, depth = detector.project_model(T, X_o, K)
+        finite = jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(Q), (-1, -2))
+        m = ok & finite & (depth > 1e-3) & camera.in_image(jnp.where(finite[:, None], z, -1.0),
+                                                           width, height)  # fmt: skip
+        z = jnp.where(m[:, None], z, 0.0)
+        Q = jnp.where(m[:, None, None], Q, jnp.eye(2, dtype=K.dtype))
+        return detector.Measurement(z=z, Q=Q, mask=m, frame_ok=jnp.any(m))
+
+    def consts(dtype):
+        return jnp.asarray(K_np, dtype), jnp.asarray(X_np, dtype)
+
+    def refine_with_network(image, key, dtype, T_first, first_ok):
+        """Network, PnP starts and one refinement; ``T_first`` (where ``first_ok``) is the
+        first start, the full PnP the next."""
+        K, X_o = consts(dtype)
+        meas_n = from_network(image, key, dtype)
+        T_pnp, pnp_ok, T_sub = pnp_starts(meas_n, K, X_o)
+        bad = jnp.asarray(_NOT_A_POSE, dtype)
+        start0 = jnp.where(first_ok, T_first, T_pnp)
+        others = jnp.concatenate([jnp.where(first_ok, T_pnp, bad)[None], T_sub])
+        T_ref, info = edges.refine(image, start0, edge_model, K, refine_cfg, starts=others)
+        return meas_n, T_pnp, pnp_ok, T_ref, info
+
+    def recorded(st, info, T_track, tracking):
+        return dataclasses.replace(
+            st, frame=st.frame + 1, T_track=T_track, tracking=tracking, refine_ok=info.ok,
+            refine_rms=info.rms_px.astype(st.refine_rms.dtype),
+        )  # fmt: skip
+
+    def measure_active(st: NetworkDetectorState, key, T_co, active):
+        image = image_of(st, T_co, active)
+        meas = from_network(image, key, T_co.dtype)
         return dataclasses.replace(st, frame=st.frame + 1), meas
+
+    def measure_guided(st: NetworkDetectorState, key, T_co, prior, active):
+        dtype = T_co.dtype
+        image = image_of(st, T_co, active)
+        first = prior.T_co.astype(dtype)
+        meas_n, _, _, T_ref, info = refine_with_network(image, key, dtype, first, prior.ok)
+        K, X_o = consts(dtype)
+        meas_e = from_pose(T_ref, info.cov, info.ok, K, X_o)
+        meas = jax.tree.map(lambda a, b: jnp.where(info.ok, a, b), meas_e, meas_n)
+        T_track = jnp.where(info.ok, T_ref, st.T_track)
+        return recorded(st, info, T_track, st.tracking | info.ok), meas
+
+    def measure_refined(st: NetworkDetectorState, key, T_co):
+        return measure_guided(st, key, T_co, detector.Prior.none(T_co.dtype), True)
+
+    def mbt_init(st: NetworkDetectorState, key, T_co):
+        dtype = T_co.dtype
+        image = image_of(st, T_co, True)
+        T_prev = st.T_track.astype(dtype)
+        _, T_pnp, pnp_ok, T_ref, info = refine_with_network(image, key, dtype, T_prev, st.tracking)
+        K, X_o = consts(dtype)
+        T_track = jnp.where(info.ok, T_ref, jnp.where(pnp_ok, T_pnp, T_prev))
+        st_n = recorded(st, info, T_track, st.tracking | info.ok | pnp_ok)
+        return st_n, from_pose(T_ref, info.cov, info.ok, K, X_o)
+
+    def mbt_track(st: NetworkDetectorState, key, T_co, active):
+        dtype = T_co.dtype
+        image = image_of(st, T_co, active)
+        K, X_o = consts(dtype)
+        T_prev = st.T_track.astype(dtype)
+        start = jnp.where(st.tracking, T_prev, jnp.asarray(_NOT_A_POSE, dtype))
+        T_ref, info = edges.refine(image, start, edge_model, K, refine_cfg)
+        T_track = jnp.where(info.ok, T_ref, T_prev)
+        return recorded(st, info, T_track, st.tracking), from_pose(T_ref, info.cov, info.ok, K, X_o)
+
+    if mode == "mbt":
+        return detector.Detector(init=init, measure=mbt_init, measure_active=mbt_track)
+    if refine == "edges":
+        return detector.Detector(
+            init=init, measure=measure_refined, measure_active=None, measure_guided=measure_guided
+        )
 
     def measure(st: NetworkDetectorState, key, T_co):
         return measure_active(st, key, T_co, True)
 
-    det = detector.Detector(init=init, measure=measure, measure_active=measure_active)
-    return detector.map_measurements(det, detector.isotropic) if covariance == "isotropic" else det
+    return detector.Detector(init=init, measure=measure, measure_active=measure_active)
 
 
 def detectors(
-    object_names, workers: int = 1, weights: dict | None = None, covariance: str = "reported"
+    object_names,
+    workers: int = 1,
+    weights: dict | None = None,
+    covariance: str = "reported",
+    refine: str = "none",
+    with_edges: bool | None = None,
 ) -> tuple[dict, np.ndarray]:
     """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, and
     the controller intrinsics ``K`` (3, 3) they report in.
 
     ``weights`` maps a part to a weights file (default: the shipped weights). All parts' weights
     must share one camera (``K`` and image size), since one controller image serves them all.
-    ``covariance``: one of :data:`jaxvs.detector.COVARIANCES` (:class:`NetworkDetector`).
+    ``covariance``: one of :data:`jaxvs.detector.COVARIANCES`; ``refine``: one of
+    :data:`REFINES` (:class:`NetworkDetector`). ``args`` is ``(params, cov_scale,
+    edge_model)``; ``with_edges`` (default: ``refine == "edges"``) builds each part's
+    :func:`jaxvs.edges.model` (host side, seconds for a fine mesh, cached), which the edge
+    refinement and the ``"mbt"`` mode need; without it ``edge_model`` is None.
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: a part has no weights.
-      ValueError: the weights disagree on the camera, or an unknown ``covariance``.
+      ValueError: the weights disagree on the camera, or an unknown ``covariance`` or
+        ``refine``.
     """
-    _check_covariance(covariance)
+    _check_options(covariance, refine)
+    with_edges = refine == "edges" if with_edges is None else bool(with_edges)
     weights = weights or {}
     out, K_r, size = {}, None, None
     for name in object_names:
@@ -325,6 +617,7 @@ def detectors(
                 f"{object_names[0]!r}'s {K_r.tolist()} at {size}"
             )
         factory = NetworkDetector(name, w.model_cfg, w.vote_cfg, cfg, int(workers),
-                                  SCALE * size[1], SCALE * size[0], covariance)  # fmt: skip
-        out[name] = (factory, (w.params, jnp.float32(w.cov_scale)))
+                                  SCALE * size[1], SCALE * size[0], covariance, refine)  # fmt: skip
+        em = edges.model(objects.get(name)) if with_edges else None
+        out[name] = (factory, (w.params, jnp.float32(w.cov_scale), em))
     return out, controller_K(K_r)

@@ -258,3 +258,143 @@ def test_isotropic_network_detector_reports_the_same_keypoints_with_one_covarian
 def test_an_unknown_covariance_is_refused_naming_it():
     with pytest.raises(ValueError, match="covariance must be one of"):
         closed_loop.detectors(["gear"], covariance="diagonal")
+
+
+# --------------------------------------------------------------------------------------------
+# Controller-size renders, edge refinement and the model-based tracker
+
+
+def test_renders_at_the_controller_size_have_the_controller_camera():
+    cfg = closed_loop.image_config(render.DEFAULT, 640, 480)
+    assert (cfg.width, cfg.height, cfg.fovy) == (640, 480, render.DEFAULT.fovy)
+    want = closed_loop.controller_K(render.camera_matrix(render.DEFAULT))
+    np.testing.assert_allclose(render.camera_matrix(cfg), want, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="integer multiple"):
+        closed_loop.image_config(render.DEFAULT, 480, 360)
+
+
+def test_the_network_sees_the_box_average_of_the_controller_size_render():
+    sc = _scenario(False)
+    cfg = closed_loop.image_config(render.DEFAULT, 640, 480)
+    T = np.asarray(sc.T_cdo, np.float64)[None]
+    try:
+        img = closed_loop.render_batch("gear", cfg, T, np.array([0]), [_params(sc)])[0]
+    finally:
+        closed_loop.close_pools()
+    assert img.shape == (480, 640, 3) and img.dtype == np.uint8
+    view = np.asarray(closed_loop.network_view(img, 2))
+    want = img.astype(np.float64).reshape(240, 2, 320, 2, 3).mean((1, 3)) / 255.0
+    assert view.shape == (240, 320, 3)
+    np.testing.assert_allclose(view, want, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def gear_edges():
+    dets, K = closed_loop.detectors(["gear"], refine="edges")
+    yield dets["gear"], jnp.asarray(K, jnp.float32)
+    closed_loop.close_pools()
+
+
+def test_refined_measurement_is_the_refined_pose_and_falls_back_to_the_network(gear_edges):
+    """A perfect prior on a normal (clean) render: the keypoints are the refined pose's, within
+    a pixel (RMS) of the truth. A refinement that is never trusted (an impossible residual
+    bound), or one on a black frame (a stopped trial's), reports the network's keypoints
+    exactly."""
+    (factory, args), K = gear_edges
+    sc = _scenario(False)
+    X = jnp.asarray(objects.get("gear").keypoints, jnp.float32)
+    edge = factory(None, K, args)
+    never = dataclasses.replace(
+        factory, refine_cfg=dataclasses.replace(factory.refine_cfg, max_rms_px=1e-9)
+    )(None, K, args)
+    plain = dataclasses.replace(factory, refine="none")(None, K, args)
+    prior = detector.Prior(T_co=sc.T_co, P=1e-6 * jnp.eye(6), ok=jnp.array(True))
+
+    @jax.jit
+    def frames(k):
+        st = edge.init(k, sc)
+        st_e, m_e = edge.measure_guided(st, k, sc.T_co, prior, True)
+        st_b, m_black = edge.measure_guided(st, k, sc.T_co, prior, False)
+        st_n, m_never = never.measure_guided(st, k, sc.T_co, prior, True)
+        _, m_net = plain.measure_active(plain.init(k, sc), k, sc.T_co, True)
+        _, m_net_black = plain.measure_active(plain.init(k, sc), k, sc.T_co, False)
+        return st_e, m_e, st_b, m_black, st_n, m_never, m_net, m_net_black
+
+    st_e, m_e, st_b, m_black, st_n, m_never, m_net, m_net_black = frames(jax.random.PRNGKey(0))
+    assert bool(st_e.refine_ok) and float(st_e.refine_rms) < 2.0 and bool(st_e.tracking)
+    uv, _ = detector.project_model(sc.T_co, X, K)
+    mine, _ = detector.project_model(st_e.T_track, X, K)
+    assert np.asarray(m_e.mask).all() and bool(m_e.frame_ok)
+    np.testing.assert_allclose(np.asarray(m_e.z), np.asarray(mine), atol=1e-3)
+    err = np.linalg.norm(np.asarray(m_e.z) - np.asarray(uv), axis=-1)
+    assert np.sqrt(np.mean(err**2)) < 1.0, err
+    assert np.all(np.linalg.eigvalsh(np.asarray(m_e.Q)) > 0)
+    # never trusted: the network's own keypoints
+    assert not bool(st_n.refine_ok) and np.asarray(m_net.mask).sum() >= 4
+    for a, b in zip(jax.tree.leaves(m_never), jax.tree.leaves(m_net), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a black image (a stopped trial's frame): no edges, so whatever the network makes of it
+    assert not bool(st_b.refine_ok) and not np.isfinite(float(st_b.refine_rms))
+    for a, b in zip(jax.tree.leaves(m_black), jax.tree.leaves(m_net_black), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.isfinite(np.asarray(m_black.z))) and np.all(np.isfinite(np.asarray(m_black.Q)))
+
+
+def test_the_tracker_starts_from_the_network_and_then_tracks_without_it(gear_edges):
+    """``mbt``: the first frame's pose comes from the network (PnP, then the edges); later
+    frames refine from the tracked pose alone, so a tracker that never started finds nothing
+    where the network would."""
+    (factory, args), K = gear_edges
+    sc = _scenario(False)
+    X = jnp.asarray(objects.get("gear").keypoints, jnp.float32)
+    mbt = factory.with_mode("mbt")(None, K, args)
+    assert mbt.measure_guided is None and mbt.measure_active is not None
+
+    @jax.jit
+    def frames(k):
+        st0 = mbt.init(k, sc)
+        st1, m1 = mbt.measure(st0, k, sc.T_co)
+        st2, m2 = mbt.measure_active(st1, k, sc.T_co, True)
+        st_lost, m_lost = mbt.measure_active(st0, k, sc.T_co, True)
+        return st1, m1, st2, m2, st_lost, m_lost
+
+    st1, m1, st2, m2, st_lost, m_lost = frames(jax.random.PRNGKey(0))
+    uv, _ = detector.project_model(sc.T_co, X, K)
+    for st, m in ((st1, m1), (st2, m2)):
+        assert bool(st.refine_ok) and bool(st.tracking) and bool(m.frame_ok)
+        err = np.linalg.norm(np.asarray(m.z) - np.asarray(uv), axis=-1)[np.asarray(m.mask)]
+        assert np.sqrt(np.mean(err**2)) < 3.0, err
+    assert not bool(st_lost.tracking) and not bool(m_lost.frame_ok)
+    assert not np.asarray(m_lost.mask).any()
+    assert int(st2.frame) == 2
+
+
+def test_cli_evaluate_refines_and_runs_the_tracker(tmp_path):
+    out = tmp_path / "edges"
+    rc = cli.main(["evaluate", "--detector", "network", "--refine", "edges", "--objects", "gear",
+                   "--trials", "1", "--steps", "3", "--methods", "ekf,mbt", "--conditions",
+                   "normal", "--quiet", "--no-plots", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["refine"] == "edges" and summary["detector"] == "network"
+    res = summary["results"]["normal"]
+    assert set(res) == {"ekf", "mbt"}
+    for entry in res.values():
+        assert entry["converged"] is not None and 0.0 <= entry["converged"] <= 1.0
+        assert entry["pearson_unc_mean"] is None or np.isfinite(entry["pearson_unc_mean"])
+
+
+def test_cli_refuses_the_tracker_without_the_network_and_an_unknown_refinement(tmp_path, capsys):
+    base = ["evaluate", "--objects", "gear", "--trials", "1", "--steps", "2", "--quiet",
+            "--no-plots", "--out", str(tmp_path)]  # fmt: skip
+    assert cli.main(base + ["--methods", "mbt"]) == 2
+    assert "error: --methods mbt needs --detector network" in capsys.readouterr().err
+    assert cli.main(base + ["--refine", "edges"]) == 2
+    assert "error: --refine applies to --detector network only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(base + ["--detector", "network", "--refine", "lines"])
+    assert "invalid choice: 'lines'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="'mbt' needs a detector with a 'mbt' mode"):
+        evaluation.evaluate(jax.random.PRNGKey(0), ["gear"], ["mbt"], ["normal"], 1)
+    with pytest.raises(ValueError, match="refine must be one of"):
+        closed_loop.detectors(["gear"], refine="lines")

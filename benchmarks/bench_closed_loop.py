@@ -6,7 +6,9 @@ For each batch size: one jitted ``servo.run`` of ``--steps`` frames over ``batch
 on the default device); timed after a first call that compiles. Beside it, in the same process
 and with the same shapes: the render alone (``render_batch``), the network and voting alone
 (jitted ``voting.detect`` on the rendered images), and the same episode with the synthetic scene
-detector (the engine without perception). Rates in frames (trial-steps) per second.
+detector (the engine without perception), and the episode with the edge refinement in the loop
+(``refine="edges"``: :mod:`jaxvs.edges` on every frame, started from the filter's prior and the
+network's PnP). Rates in frames (trial-steps) per second.
 
 Run from the repository root: ``python -m benchmarks.bench_closed_loop [--batch 1 64 1024]
 [--steps 30] [--workers 16]`` (see benchmarks/README.md).
@@ -68,6 +70,12 @@ def bench(n, steps, workers, calls, weights=None):
     jax.block_until_ready(net(keys, b, args))
     first = time.perf_counter() - t0
     best, med = _best(lambda: net(keys, b, args), calls)
+    dets_e, _ = closed_loop.detectors([OBJECT], workers=workers, refine="edges",
+                                      weights={OBJECT: weights} if weights else None)  # fmt: skip
+    factory_e, args_e = dets_e[OBJECT]
+    edg = runner(factory_e)
+    jax.block_until_ready(edg(keys, b, args_e))
+    edges_best, _ = _best(lambda: edg(keys, b, args_e), calls)
     syn = runner(evaluation.scene_detector)
     jax.block_until_ready(syn(keys, b, None))
     syn_best, _ = _best(lambda: syn(keys, b, None), calls)
@@ -110,6 +118,7 @@ def bench(n, steps, workers, calls, weights=None):
         render_fps=n / render_s,
         detect_fps=n / det_best,
         synthetic_fps=frames_total / syn_best,
+        edges_fps=frames_total / edges_best,
     )
 
 
@@ -133,12 +142,14 @@ def main(argv=None) -> int:
             f"batch {n:5d} ({w} render workers): {r['fps']:8.1f} frames/s "
             f"({r['step_ms']:.1f} ms per step; median call {r['fps_median']:.1f} frames/s)  "
             f"render alone {r['render_fps']:.1f}/s, network+voting alone {r['detect_fps']:.1f}/s, "
-            f"synthetic-detector episode {r['synthetic_fps']:.3g}/s  (first call {r['first_call_s']} s)",
+            f"synthetic-detector episode {r['synthetic_fps']:.3g}/s, with the edge refinement "
+            f"{r['edges_fps']:.1f}/s  (first call {r['first_call_s']} s)",
             flush=True,
         )
         if n == 1:
-            ok = "meets" if r["fps"] >= TARGET_HZ else "misses"
-            print(f"  one trial: {r['fps']:.1f} Hz, {ok} the {TARGET_HZ:.0f} Hz target")
+            for key, what in (("fps", "network"), ("edges_fps", "network + edge refinement")):
+                ok = "meets" if r[key] >= TARGET_HZ else "misses"
+                print(f"  one trial, {what}: {r[key]:.1f} Hz, {ok} the {TARGET_HZ:.0f} Hz target")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": str(jax.devices()[0]), "rows": rows}, f, indent=1)

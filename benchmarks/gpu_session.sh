@@ -19,6 +19,9 @@
 #                                                while BUDGET (default 540) lasts; merge the
 #                                                shards with table1_synthetic --merge;
 #                                                DESIRED=taught: the teach-by-showing table
+#   REFINE=edges METHODS="ibvs pbvs ekf mbt" bash benchmarks/gpu_session.sh table1-shard gear
+#                                                the same with the edge refinement in the loop
+#                                                (REFINE, default none) and these methods
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
 #                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
 #                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
@@ -131,7 +134,8 @@ case "$phase" in
         echo "== $part at $(( $(date +%s) - t_call )) s, $left s left"
         timeout "$left" python3 -m experiments.table1_synthetic --detector network \
           --run-objects "$part" --render-workers "${WORKERS:-16}" --out "$OUT" \
-          --desired "${DESIRED:-given}"
+          --desired "${DESIRED:-given}" --refine "${REFINE:-none}" \
+          ${METHODS:+--methods $METHODS} ${TRIALS:+--trials $TRIALS}
         echo "exit status $? at $(( $(date +%s) - t_call )) s"
         rm -f "$OUT"/table1_network*_"${part}"_sr.png  # at most 8 files come back
       done

@@ -36,8 +36,8 @@ from jaxvs import evaluation, servo
 from jaxvs.detector import COVARIANCES
 
 NAME = "table1_synthetic"
-METHODS = ("ibvs", "pbvs", "ekf")
-LABELS = {"ibvs": "IBVS", "pbvs": "PBVS", "ekf": "EKF-PBVS"}
+METHODS = ("ibvs", "pbvs", "ekf", "mbt")
+LABELS = {"ibvs": "IBVS", "pbvs": "PBVS", "ekf": "EKF-PBVS", "mbt": "MBT-PBVS"}
 
 
 def _fmt(mean, std, scale=1.0):
@@ -46,7 +46,8 @@ def _fmt(mean, std, scale=1.0):
 
 def format_side_by_side(summary) -> str:
     lines = [
-        f"{'cond':<8} {'method':<9} | {'SR % [95% CI]':<20} {'TE mm':<14} {'RE deg':<13} "
+        f"{'cond':<8} {'method':<9} | {'SR % [95% CI]':<20} {'SR cam %':<20} {'TE mm':<14} "
+        f"{'RE deg':<13} "
         f"{'LR':<12} | paper: {'SR %':<6} {'TE mm':<12} {'RE deg':<12} {'LR':<11}"
     ]
     for cond, res in summary["results"].items():
@@ -56,12 +57,24 @@ def format_side_by_side(summary) -> str:
                 if s["sr"] is None
                 else f"{100 * s['sr']:5.1f} [{100 * s['sr_ci'][0]:4.1f}, {100 * s['sr_ci'][1]:4.1f}]"
             )
-            p = c.PAPER_TABLE1[cond][m]
+            cam = (
+                "n/a"
+                if s.get("sr_camera") is None
+                else f"{100 * s['sr_camera']:5.1f} [{100 * s['sr_camera_ci'][0]:4.1f}, "
+                f"{100 * s['sr_camera_ci'][1]:4.1f}]"
+            )
+            p = c.PAPER_TABLE1[cond].get(m)  # the paper has no model-based tracker
+            paper = (
+                "n/a"
+                if p is None
+                else f"{100 * p['sr']:<12.1f} {_fmt(*p['te_mm']):<12} {_fmt(*p['re_deg']):<12} "
+                f"{_fmt(*p['lr']):<11}"
+            )
             lines.append(
-                f"{cond:<8} {LABELS[m]:<9} | {sr:<20} {_fmt(s['te_mean'], s['te_std'], 1e3):<14} "
+                f"{cond:<8} {LABELS[m]:<9} | {sr:<20} {cam:<20} "
+                f"{_fmt(s['te_mean'], s['te_std'], 1e3):<14} "
                 f"{_fmt(s['re_mean'], s['re_std'], 180 / math.pi):<13} "
-                f"{_fmt(s['lr_mean'], s['lr_std']):<12} | {100 * p['sr']:<12.1f} "
-                f"{_fmt(*p['te_mm']):<12} {_fmt(*p['re_deg']):<12} {_fmt(*p['lr']):<11}"
+                f"{_fmt(s['lr_mean'], s['lr_std']):<12} | {paper}"
             )
     return "\n".join(lines)
 
@@ -75,7 +88,8 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
         ours = [100 * res[m]["sr"] for m in res]
         lo = [100 * (res[m]["sr"] - res[m]["sr_ci"][0]) for m in res]
         hi = [100 * (res[m]["sr_ci"][1] - res[m]["sr"]) for m in res]
-        paper = [100 * c.PAPER_TABLE1[cond][m]["sr"] for m in res]
+        paper = [100 * c.PAPER_TABLE1[cond][m]["sr"] if m in c.PAPER_TABLE1[cond] else 0.0
+                 for m in res]  # fmt: skip
         ax[j].bar(x - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label=label)
         ax[j].bar(x + 0.2, paper, 0.4, label="paper (real robot)")
         ax[j].set_xticks(x, [LABELS[m] for m in res])
@@ -88,7 +102,9 @@ def _figure(summary, path, label="jaxvs (synthetic)"):
     plt.close(fig)
 
 
-SCORE_KEYS = ("success", "te", "re", "lr", "converged", "pearson_unc", "teach_ok")
+SCORE_KEYS = (
+    "success", "success_camera", "te", "re", "lr", "converged", "pearson_unc", "teach_ok"
+)  # fmt: skip
 """The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads);
 shards written before ``teach_ok`` existed lack it."""
 MATMUL_PRECISION = "highest"
@@ -100,6 +116,9 @@ its accuracy there; ``--merge`` does not mix the two."""
 _SAME = (
     "desired",
     "covariance",
+    "refine",
+    "te_max",
+    "re_max_deg",
     "matmul_precision",
     "experiment",
     "objects",
@@ -237,6 +256,11 @@ def main(argv=None) -> int:
         help="--detector network: the voting's covariances (the paper's) or one per frame",
     )  # fmt: skip
     p.add_argument(
+        "--refine", choices=["none", "edges"], default="none",
+        help="--detector network: the network's keypoints (none) or those of the edge "
+        "refinement (jaxvs.edges) started from them and the filter's prior (edges)",
+    )  # fmt: skip
+    p.add_argument(
         "--desired", choices=servo.DESIRED, default="given",
         help="the trial's desired pose (given, the paper's) or teach-by-showing (taught)",
     )  # fmt: skip
@@ -254,6 +278,7 @@ def main(argv=None) -> int:
         summary = merge(args.merge)
         name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
         name += "_isotropic" if summary.get("covariance") == "isotropic" else ""
+        name += "_edges" if summary.get("refine") == "edges" else ""
         _write(summary, args.out, f"{name}.json", "jaxvs (network)")
         return 0
     sizes, timer = c.start(args)
@@ -262,6 +287,8 @@ def main(argv=None) -> int:
         p.error("--run-objects is for --detector network")
     if args.covariance != "reported" and args.detector != "network":
         p.error("--covariance is for --detector network")
+    if args.refine != "none" and args.detector != "network":
+        p.error("--refine is for --detector network")
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:
@@ -271,15 +298,19 @@ def main(argv=None) -> int:
     sizes.cfg = dataclasses.replace(sizes.cfg, desired=args.desired)
     if args.methods is not None and len(set(args.methods)) < len(args.methods):
         p.error(f"--methods must be distinct, got {args.methods}")
-    methods = [m for m in METHODS if args.methods is None or m in args.methods]  # table order
+    default = METHODS if args.detector == "network" else METHODS[:3]  # mbt needs images
+    methods = [m for m in default if args.methods is None or m in args.methods]  # table order
+    if args.methods is not None and len(methods) < len(args.methods):
+        p.error("--methods mbt is for --detector network")
     kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights
 
         names = sizes.objects if run is None else run
         dets, K = closed_loop.detectors(
-            names, workers=args.render_workers, covariance=args.covariance
-        )
+            names, workers=args.render_workers, covariance=args.covariance,
+            refine=args.refine, with_edges=args.refine == "edges" or "mbt" in methods,
+        )  # fmt: skip
         kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
             ", ".join(f"{o} {weights.load(o).info.get('steps')} steps" for o in names) + ")"
@@ -298,6 +329,7 @@ def main(argv=None) -> int:
         closed_loop.close_pools()
     if args.detector == "network":
         summary["covariance"] = args.covariance
+        summary["refine"] = args.refine
         summary["matmul_precision"] = MATMUL_PRECISION
     summary.update(
         experiment=NAME,
@@ -314,6 +346,7 @@ def main(argv=None) -> int:
     )
     taught = "_taught" if args.desired == "taught" else ""
     taught += "_isotropic" if args.covariance == "isotropic" else ""
+    taught += "_edges" if args.refine == "edges" else ""
     name = (
         f"table1{taught}.json" if args.detector == "synthetic" else f"table1_network{taught}.json"
     )

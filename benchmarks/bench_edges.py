@@ -51,7 +51,7 @@ def _run(cases, obj, jitter: int):
     K = np.asarray(cases[0].K, np.float64)
     f = _refiner(obj, K, jitter)
     jax.block_until_ready(f(cases[0].rgb, cases[0].T_start))  # compile
-    poses, oks, covs, ms, used = [], [], [], [], []
+    poses, oks, covs, ms = [], [], [], []
     for c in cases:
         t0 = time.perf_counter()
         T, info = jax.block_until_ready(f(c.rgb, c.T_start))
@@ -59,8 +59,6 @@ def _run(cases, obj, jitter: int):
         poses.append(np.asarray(T, np.float64))
         oks.append(bool(info.ok))
         covs.append(np.asarray(info.cov, np.float64))
-        used.append(int(info.n_used))
-    _run.n_used = np.array(used)
     return np.stack(poses), np.array(oks), np.stack(covs), np.array(ms)
 
 
@@ -112,6 +110,36 @@ def _print(r):
     )
 
 
+def basin_figure(basin: list[dict], path) -> None:
+    """The basin as a curve: share converged (< 1 px) against the start's keypoint error, one
+    line per part (solid: the start alone; dashed: with the jittered starts)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    parts = list(dict.fromkeys(b["part"] for b in basin))
+    for i, part in enumerate(parts):
+        for jitter, style in ((0, "-"), (max(b["jitter"] for b in basin), "--")):
+            rows = [b for b in basin if b["part"] == part and b["jitter"] == jitter]
+            if not rows or (jitter and style == "-"):
+                continue
+            x = [0.5 * (b["start_lo"] + b["start_hi"]) for b in rows]
+            y = [np.nan if b["converged_pct"] is None else b["converged_pct"] for b in rows]
+            label = f"{part}" + (f" (+{jitter} jittered starts)" if jitter else "")
+            ax.plot(x, y, style, marker="o", color=f"C{i}", label=label)
+    ax.set_xlabel("start keypoint error, px RMS at 640 x 480")
+    ax.set_ylabel("converged (< 1 px), %")
+    ax.set_ylim(-2, 102)
+    ax.set_title("jaxvs.edges.refine: basin of convergence on held-out renders")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--parts", default="zigzag,pipe,gear,cat,connector,l_bracket")
@@ -146,8 +174,6 @@ def main(argv=None) -> None:
                 rows.append(r)
                 _print(r)
                 cover, factor = _coverage(cs, poses, oks, covs, X, K)
-                _, alt = _coverage(cs, poses, oks, covs * _run.n_used[:, None, None] / 100.0, X, K)
-                print(f"   coverage {cover} factor {factor} (x n_used/100: {alt})")
                 calib.append({"part": name, "condition": cond, "jitter": jitter,
                               "coverage_95": cover, "cov_factor_for_95": factor})  # fmt: skip
             if binary is not None:
@@ -192,6 +218,9 @@ def main(argv=None) -> None:
         out.write_text(json.dumps({"rows": rows, "calibration": calib, "basin": basin,
                                    "args": vars(args)}, indent=1))  # fmt: skip
         print(f"wrote {out}")
+        if basin:
+            basin_figure(basin, out.with_suffix(".basin.png"))
+            print(f"wrote {out.with_suffix('.basin.png')}")
 
 
 if __name__ == "__main__":

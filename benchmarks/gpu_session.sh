@@ -47,7 +47,7 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=0.6 PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 T="--count 4000 --calib-count 150 --eval-count 150 --batch 32 --crop 192 256 --lr 1e-3"
 T="$T --dtype bfloat16 --reserve-s 30"
-clean() { grep -v "render:\|cuda_timer\|Exception ig"; }
+clean() { grep --line-buffered -v "render:\|cuda_timer\|Exception ig"; }
 bridge_image() {  # the image-frame bridge benchmark (issue 7), network on the GPU
   timeout "$1" python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30 "${@:2}"
 }

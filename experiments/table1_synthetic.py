@@ -256,9 +256,9 @@ def main(argv=None) -> int:
         help="--detector network: the voting's covariances (the paper's) or one per frame",
     )  # fmt: skip
     p.add_argument(
-        "--refine", choices=["none", "edges"], default="none",
-        help="--detector network: the network's keypoints (none) or those of the edge "
-        "refinement (jaxvs.edges) started from them and the filter's prior (edges)",
+        "--refine", choices=["none", "edges"], default=None,
+        help="--detector network: the keypoints of the edge refinement (jaxvs.edges) started "
+        "from the network's and the filter's prior (edges, the default) or the network's (none)",
     )  # fmt: skip
     p.add_argument(
         "--desired", choices=servo.DESIRED, default="given",
@@ -287,8 +287,9 @@ def main(argv=None) -> int:
         p.error("--run-objects is for --detector network")
     if args.covariance != "reported" and args.detector != "network":
         p.error("--covariance is for --detector network")
-    if args.refine != "none" and args.detector != "network":
+    if args.refine is not None and args.detector != "network":
         p.error("--refine is for --detector network")
+    args.refine = args.refine or "edges"
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:

@@ -297,7 +297,7 @@ def cmd_evaluate(args) -> int:
             file=sys.stderr,
         )
         return 2
-    refine = "none" if args.refine is None else args.refine
+    refine = "edges" if args.refine is None else args.refine
     if args.persistent:
         detector = evaluation.SceneDetector(persistent=args.persistent)
     if args.detector == "network":
@@ -457,9 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--refine",
         choices=["none", "edges"],  # keypoint_net.closed_loop.REFINES (no jax import here)
         default=None,
-        help="--detector network: report the network's keypoints (none, the default) or refine "
-        "the pose on the image's edges from the controller's prediction and PnP on them and "
-        "report the refined pose's keypoints (edges: jaxvs.edges.refine)",
+        help="--detector network: refine the pose on the image's edges from the controller's "
+        "prediction and PnP on the network's keypoints and report the refined pose's keypoints "
+        "(edges, the default: jaxvs.edges.refine), or report the network's keypoints (none)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(

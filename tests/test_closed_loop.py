@@ -187,8 +187,9 @@ def test_evaluate_needs_a_detector_for_every_object():
 
 def test_cli_evaluate_with_the_network_detector(tmp_path):
     out = tmp_path / "net"
-    rc = cli.main(["evaluate", "--detector", "network", "--objects", "gear", "--trials", "1",
-                   "--steps", "6", "--methods", "ekf", "--conditions", "adverse", "--quiet",
+    rc = cli.main(["evaluate", "--detector", "network", "--refine", "none", "--objects", "gear",
+                   "--trials", "1", "--steps", "6", "--methods", "ekf", "--conditions", "adverse",
+                   "--quiet",
                    "--no-plots", "--out", str(out)])  # fmt: skip
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())

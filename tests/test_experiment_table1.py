@@ -57,7 +57,7 @@ def test_a_network_shard_from_main_merges_into_the_table(tmp_path):
     """The rendered loop through main: one part's shard (``--run-objects``), one method (each
     method's rendered episode is its own 20-s compile, and programs with host callbacks are
     not kept by the persistent cache), merged by ``--merge`` into the quick table."""
-    args = ["--detector", "network", "--quick", "--trials", "1", "--steps", "4"]
+    args = ["--detector", "network", "--refine", "none", "--quick", "--trials", "1", "--steps", "4"]
     args += ["--run-objects", "gear", "--methods", "ekf"]
     assert table1_synthetic.main([*args, "--out", str(tmp_path)]) == 0
     shard = tmp_path / "table1_network_gear.json"

@@ -11,7 +11,10 @@ the full protocol and an example session):
   ``init_robust`` or ``covariance`` recompiles, and so does a ``teach_frames`` count not used
   before);
 - ``reset``: forget the pose (optionally start from a guess ``T_co``);
-- ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net``;
+- ``frame``: N keypoints with 2x2 covariances, or an image payload for ``keypoint_net`` (with
+  ``refine="edges"``, ``jaxvs serve --refine edges``, the network's pose is then refined on the
+  image's edges, :mod:`jaxvs.edges`, from the controller's own prediction for the frame; the
+  reply says whether the refined keypoints were used: ``refined``, ``refine_rms_px``);
 - ``teach``: teach-by-showing, one frame per request taken with the robot held at the desired
   pose; after ``teach_frames`` of them the controller's own estimate of that pose
   (:attr:`jaxvs.servo.Controller.teach`) becomes ``T_cdo``.
@@ -57,6 +60,7 @@ if TYPE_CHECKING:
 __all__ = [
     "PROTOCOL_VERSION",
     "DEFAULT_BIND",
+    "REFINES",
     "ServoConfig",
     "Curve",
     "Server",
@@ -693,7 +697,7 @@ class _Compiled:
         import jax
         import jax.numpy as jnp
 
-        from jaxvs import camera, ekf, pnp, servo
+        from jaxvs import camera, detector, ekf, pnp, servo
 
         self.object, self.method = object_name, method
         X_o = jnp.asarray(_model_keypoints(object_name, mesh))
@@ -712,15 +716,19 @@ class _Compiled:
                 kw.update(gate=gate, init_robust=init_robust, init_retry=False)
             return servo.make_controller(method, X_o, p["K"], dt, **kw)
 
-        def measurement(z, Q, mask):
-            from jaxvs import detector
-
+        def measurement(z, Q, mask, refined):
+            """The frame's keypoints; ``"isotropic"`` replaces the network's covariances (or a
+            client's), but not the edge refinement's (``refined``, :class:`_EdgeRefiner`), whose
+            covariances are the refined pose's and are kept, as the rendered loop does."""
             meas = detector.Measurement.create(z, Q, mask=mask)
-            return detector.isotropic(meas) if covariance == "isotropic" else meas
+            if covariance != "isotropic":
+                return meas
+            iso = detector.isotropic(meas)
+            return jax.tree.map(lambda a, b: jnp.where(refined, a, b), meas, iso)
 
-        def init(T_cdo, z, Q, mask, p, dt, guess, use_guess):
+        def init(T_cdo, z, Q, mask, p, dt, guess, use_guess, refined):
             self.traces["init"] += 1  # runs only while tracing
-            meas = measurement(z, Q, mask)
+            meas = measurement(z, Q, mask, refined)
             cs = controller(p, dt).init(T_cdo, meas)
             robust = init_robust if method == "ekf" else "none"
             T_fit, info = pnp.solve(z, meas.Q, X_o, p["K"], mask=mask, robust=robust)
@@ -738,9 +746,9 @@ class _Compiled:
             cs = jax.tree.map(lambda a, b: jnp.where(use_guess, a, b), g, cs)
             return cs, good | use_guess, n_fit, rmse, depth
 
-        def step(cs, z, Q, mask, p, dt, v_last):
+        def step(cs, z, Q, mask, p, dt, v_last, refined):
             self.traces["step"] += 1
-            meas = measurement(z, Q, mask)
+            meas = measurement(z, Q, mask, refined)
             ctrl = controller(p, dt)
             cs, v, ex = ctrl.step(cs, meas)
             finite = (
@@ -764,15 +772,14 @@ class _Compiled:
             )
             return cs, out
 
-        def teach(z, Q, mask, p, dt):
+        def teach(z, Q, mask, p, dt, refined):
             """The taught ``T_cdo`` from F frames (F, N, 2) and its reprojection error: the
             median over the frames' keypoints (a few outliers do not refuse a good pose)."""
             self.traces["teach"] += 1
-            from jaxvs import detector
-
             meas = detector.Measurement(z=z, Q=Q, mask=mask, frame_ok=jnp.any(mask, -1))
             if covariance == "isotropic":  # one covariance per frame (F, N, 2, 2)
-                meas = detector.isotropic(meas)
+                iso = detector.isotropic(meas).Q  # but not of the edge-refined frames (F,)
+                meas = dataclasses.replace(meas, Q=jnp.where(refined[:, None, None, None], Q, iso))
             T, ok = controller(p, dt).teach(meas)
             p_c = X_o @ T[:3, :3].T + T[:3, 3]
             r = jnp.linalg.norm(camera.project(p["K"], p_c)[None] - z, axis=-1)  # (F, N)
@@ -781,6 +788,18 @@ class _Compiled:
             n_fit = jnp.sum(mask)
             return jnp.concatenate([T.reshape(-1), jnp.stack([ok, med, n_fit]).astype(T.dtype)])
 
+        def prior(cs, p, dt):
+            """The controller's prediction for the frame ``dt`` after its last one
+            (:attr:`jaxvs.servo.Controller.prior`): ``T_co`` (4, 4), ``P`` (6, 6), ``ok``."""
+            ctrl = controller(p, dt)
+            if ctrl.prior is None:
+                none = detector.Prior.none(jnp.float32)
+                return none.T_co, none.P, none.ok
+            pr = ctrl.prior(cs)
+            return pr.T_co, pr.P, pr.ok
+
+        self._prior = jax.jit(prior, compiler_options=xla_options.compiler_options())
+        self._prior_compiled = False
         self._init = jax.jit(init, compiler_options=xla_options.compiler_options())
         self._teach = jax.jit(teach, compiler_options=xla_options.compiler_options())
         self._teach_frames_compiled: set[int] = set()
@@ -812,7 +831,7 @@ class _Compiled:
             return dataclasses.replace(cs, v_prev=self._zero6)
         return cs
 
-    def init(self, T_cdo, z, Q, mask, params, dt, guess=None):
+    def init(self, T_cdo, z, Q, mask, params, dt, guess=None, refined=False):
         use = guess is not None
         g = np.asarray(guess if use else np.eye(4), _DTYPE)
         return self._init(
@@ -824,9 +843,10 @@ class _Compiled:
             np.asarray(dt, _DTYPE),
             g,
             np.asarray(use),
+            np.asarray(refined, bool),
         )
 
-    def step(self, cs, z, Q, mask, params, dt, v_last):
+    def step(self, cs, z, Q, mask, params, dt, v_last, refined=False):
         return self._step(
             cs,
             np.asarray(z, _DTYPE),
@@ -835,10 +855,19 @@ class _Compiled:
             params,
             np.asarray(dt, _DTYPE),
             np.asarray(v_last, _DTYPE),
+            np.asarray(refined, bool),
         )
 
-    def teach(self, z, Q, mask, params, dt) -> dict:
-        """The taught pose from F frames: ``z`` (F, N, 2), ``Q`` (F, N, 2, 2), ``mask`` (F, N)."""
+    def prior(self, cs, params, dt):
+        """The controller's prediction for this frame, ``dt`` after the last:
+        ``(T_co (4, 4), P (6, 6), ok)`` as NumPy (``ok`` False: no prediction)."""
+        T, P, ok = self._prior(cs, params, np.asarray(dt, _DTYPE))
+        return np.asarray(T), np.asarray(P), bool(ok)
+
+    def teach(self, z, Q, mask, params, dt, refined=None) -> dict:
+        """The taught pose from F frames: ``z`` (F, N, 2), ``Q`` (F, N, 2, 2), ``mask`` (F, N);
+        ``refined`` (F,) the edge-refined frames (their covariances are kept)."""
+        F = np.shape(z)[0]
         o = np.asarray(
             self._teach(
                 np.asarray(z, _DTYPE),
@@ -846,6 +875,7 @@ class _Compiled:
                 np.asarray(mask, bool),
                 params,
                 np.asarray(dt, _DTYPE),
+                np.zeros(F, bool) if refined is None else np.asarray(refined, bool).reshape(F),
             )
         )
         return dict(T_cdo=o[:16].reshape(4, 4), ok=bool(o[16]), median_px=float(o[17]),
@@ -866,6 +896,15 @@ class _Compiled:
         cs, *_ = self.init(cfg.T_cdo, z, Q, mask, params, cfg.dt)
         _, out = self.step(cs, z, Q, mask, params, cfg.dt, np.zeros(6))
         self.unpack(out)
+
+    def warm_up_prior(self, cfg: ServoConfig, params: dict) -> None:
+        """Compile the prior program now (a server that refines image frames needs it)."""
+        if self._prior_compiled:
+            return
+        z, Q, mask = self._desired_view(cfg)
+        cs, *_ = self.init(cfg.T_cdo, z, Q, mask, params, cfg.dt)
+        self.prior(cs, params, cfg.dt)
+        self._prior_compiled = True
 
     def warm_up_teach(self, cfg: ServoConfig, params: dict) -> None:
         """Compile the teach program for ``cfg.teach_frames`` frames (once per count)."""
@@ -918,6 +957,150 @@ def load_image_detector(object_name: str, weights: str | None = None, mesh=None)
 
 
 # --------------------------------------------------------------------------------------------
+# Edge refinement of image frames (jaxvs.edges)
+
+
+REFINES = ("none", "edges")
+"""What the server does with an image frame's network keypoints (:class:`Server`'s ``refine``,
+``jaxvs serve --refine``): uses them (``"none"``) or refines the pose on the image's edges first
+(``"edges"``, :class:`_EdgeRefiner`)."""
+
+_PNP_SUBSETS = 3  # as keypoint_net.closed_loop.NetworkDetector.pnp_subsets
+_NOT_A_POSE = np.array(
+    [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1.0], [0, 0, 0, 1.0]], _DTYPE
+)  # behind the camera: a start that jaxvs.edges.refine leaves out
+
+
+def _check_refine_camera(cfg: ServoConfig) -> None:
+    """With edge refinement the image is searched at ``K``: ``K`` must be the intrinsics of the
+    ``width`` x ``height`` image the client sends, whose principal point lies in the middle half
+    of it (the check :func:`jaxvs.edges.refine` makes of a concrete ``K``)."""
+    cx, cy = cfg.K[0][2], cfg.K[1][2]
+    w, h = cfg.width, cfg.height
+    if not (0.25 * w <= cx <= 0.75 * w and 0.25 * h <= cy <= 0.75 * h):
+        raise ProtocolError(
+            "K",
+            f"with edge refinement (refine 'edges') K must be the intrinsics of the {w}x{h} "
+            f"images the client sends: its principal point ({cx:g}, {cy:g}) must lie in the "
+            f"middle half of the image, [{0.25 * w:g}, {0.75 * w:g}] x [{0.25 * h:g}, "
+            f"{0.75 * h:g}]",
+        )
+
+
+class _EdgeRefiner:
+    """The edge refinement of one part's image frames, float32 (what
+    ``keypoint_net.closed_loop``'s ``refine="edges"`` does in the rendered loop).
+
+    From an image frame's network keypoints and the controller's prediction for the frame
+    (:attr:`jaxvs.servo.Controller.prior`, where it has one), :meth:`__call__` refines the pose
+    on the image's edges (:func:`jaxvs.edges.refine`, default :class:`jaxvs.edges.RefineConfig`)
+    from the starts: the prediction's pose, a Cauchy-robust PnP (:func:`jaxvs.pnp.solve`, the
+    :func:`jaxvs.detector.isotropic` covariances) on the network's keypoints, and the same PnP
+    on each of three fixed subsets of them (subset ``j`` leaves out the keypoints ``i`` with
+    ``i % 3 == j``); without a prediction the full PnP is the first start. Where the refinement
+    is trusted (:attr:`jaxvs.edges.RefineInfo.ok`) the keypoints are
+    :func:`jaxvs.edges.keypoints` of the refined pose (every keypoint in front of the camera
+    and inside the image; the rest masked), else the network's unchanged.
+
+    The part's :func:`jaxvs.edges.model` is built once (host side, seconds; cached); one
+    program per image size, compiled by :meth:`warm_up` when the server is configured; ``K``
+    is a traced argument (a ``configure`` of the intrinsics does not recompile).
+    """
+
+    def __init__(self, object_name: str, mesh=None):
+        import jax
+        import jax.numpy as jnp
+
+        from jaxvs import camera, detector, edges, objects, pnp
+
+        part = _part(mesh)
+        obj = objects.get(object_name) if part is None else part.load(object_name)
+        self.object = object_name
+        self.cfg = edges.RefineConfig()
+        self.edge_model = edges.model(obj, dtype=jnp.float32)
+        X_o = jnp.asarray(_model_keypoints(object_name, mesh))
+        n = int(X_o.shape[0])
+        subsets = jnp.asarray(np.stack([np.arange(n) % _PNP_SUBSETS != j
+                                        for j in range(_PNP_SUBSETS)]))  # fmt: skip
+        cfg = self.cfg
+        self._sizes: set[tuple[int, int]] = set()
+
+        def run(image, z, Q, mask, K, T_prior, prior_ok, em):
+            height, width = image.shape[:2]
+            dtype = z.dtype
+            Q_iso = detector.isotropic(detector.Measurement.create(z, Q, mask=mask)).Q
+            bad = jnp.asarray(_NOT_A_POSE, dtype)
+
+            def solve(m):
+                T, info = pnp.solve(z, Q_iso, X_o, K, mask=m, robust="cauchy")
+                return jnp.where(info.ok, T, bad)
+
+            T_pnp = solve(mask)
+            T_sub = jax.vmap(solve)(mask[None] & subsets)
+            start0 = jnp.where(prior_ok, T_prior, T_pnp)
+            others = jnp.concatenate([jnp.where(prior_ok, T_pnp, bad)[None], T_sub])
+            T_ref, info = edges.refine(image, start0, em, K, cfg, starts=others)
+            z_e, Q_e = edges.keypoints(T_ref, info.cov, X_o, K)
+            _, depth = detector.project_model(T_ref, X_o, K)
+            finite = jnp.all(jnp.isfinite(z_e), -1) & jnp.all(jnp.isfinite(Q_e), (-1, -2))
+            inside = camera.in_image(jnp.where(finite[:, None], z_e, -1.0), width, height)
+            m_e = finite & (depth > 1e-3) & inside
+            z_e = jnp.where(m_e[:, None], z_e, 0.0)
+            Q_e = jnp.where(m_e[:, None, None], Q_e, jnp.eye(2, dtype=dtype))
+            ok = info.ok
+            return (
+                jnp.where(ok, z_e, z),
+                jnp.where(ok, Q_e, Q),
+                jnp.where(ok, m_e, mask),
+                ok,
+                info.rms_px,
+                T_ref,
+            )
+
+        self._run = jax.jit(run, compiler_options=xla_options.compiler_options())
+
+    def __call__(self, image, z, Q, mask, K, prior=None) -> tuple:
+        """``(z, Q, mask, refined, rms_px, T_co)``: the keypoints to use, whether they are the
+        refined pose's, the refinement's weighted RMS edge residual (px, inf without one) and
+        its pose; ``prior`` an optional ``(T_co (4, 4), ok)`` first start."""
+        T_p, ok_p = (np.eye(4), False) if prior is None else prior
+        out = self._run(
+            np.asarray(image, np.uint8),
+            np.asarray(z, _DTYPE),
+            np.asarray(Q, _DTYPE),
+            np.asarray(mask, bool),
+            np.asarray(K, _DTYPE),
+            np.asarray(T_p, _DTYPE),
+            np.asarray(ok_p, bool),
+            self.edge_model,
+        )
+        z, Q, mask, ok, rms, T = (np.asarray(a) for a in out)
+        return (z.astype(np.float64), Q.astype(np.float64), mask.astype(bool), bool(ok),
+                float(rms), T.astype(np.float64))  # fmt: skip
+
+    def warm_up(self, cfg: ServoConfig) -> None:
+        """Compile the program for ``cfg``'s image size now (once per size)."""
+        size = (cfg.width, cfg.height)
+        if size in self._sizes:
+            return
+        n = len(_model_keypoints(cfg.object, cfg.mesh))
+        self(np.zeros((cfg.height, cfg.width, 3), np.uint8), np.zeros((n, 2)),
+             np.broadcast_to(np.eye(2), (n, 2, 2)), np.zeros(n, bool), cfg.K)  # fmt: skip
+        self._sizes.add(size)
+
+
+# Edge models and refinement programs per (object, mesh), shared by the servers of a process.
+_REFINERS: dict[tuple, _EdgeRefiner] = {}
+
+
+def _edge_refiner(cfg: ServoConfig) -> _EdgeRefiner:
+    key = (cfg.object, _part(cfg.mesh))
+    if key not in _REFINERS:
+        _REFINERS[key] = _EdgeRefiner(cfg.object, cfg.mesh)
+    return _REFINERS[key]
+
+
+# --------------------------------------------------------------------------------------------
 # The server
 
 
@@ -956,9 +1139,16 @@ _COMPILED: dict[tuple, _Compiled] = {}
 class _Servo:
     """The servo state machine behind the socket (no I/O: testable on its own)."""
 
-    def __init__(self, cfg: ServoConfig, image_detector, clock: Callable[[], float]):
+    def __init__(
+        self,
+        cfg: ServoConfig,
+        image_detector,
+        clock: Callable[[], float],
+        refiner: _EdgeRefiner | None = None,
+    ):
         self.clock = clock
         self.image_detector = image_detector
+        self.refiner = refiner  # image frames' edge refinement (None: the network's keypoints)
         self.compiled: dict[tuple, _Compiled] = {}
         self.apply_config(cfg)
 
@@ -974,8 +1164,11 @@ class _Servo:
         self.compiled[key] = _COMPILED[key]
         params = self.compiled[key].put(_params(cfg))
         self.compiled[key].warm_up_teach(cfg, params)
+        if self.refiner is not None:  # an image frame must not wait for XLA either
+            self.compiled[key].warm_up_prior(cfg, params)
+            self.refiner.warm_up(cfg)
         self.cfg, self.params, self.c = cfg, params, self.compiled[key]
-        self.teach_buffer: list[tuple] = []  # (z, Q, mask) of a teach in progress
+        self.teach_buffer: list[tuple] = []  # (z, Q, mask, refined) of a teach in progress
         self.reset(None)
 
     def reset(self, guess) -> None:
@@ -1021,10 +1214,13 @@ class _Servo:
         if gap is not None and gap > cfg.max_gap:
             return self._stop("stale", f.seq, f"gap: {gap} frame(s) missing before seq {f.seq}")
         dt = f.dt if f.dt is not None else cfg.dt
+        refined, diag = False, {}  # diag: the reply's refinement fields (image frames only)
+        if f.image is not None and self.refiner is not None:
+            z, Q, mask, refined, diag = self._refine(f.image, z, Q, mask, self._prior(dt))
 
         if self.cs is None:
             cs, accepted, n_valid, rmse, depth = self.c.init(
-                cfg.T_cdo, z, Q, mask, self.params, dt, self.guess
+                cfg.T_cdo, z, Q, mask, self.params, dt, self.guess, refined
             )
             if not bool(accepted):
                 self.lost_reason = (
@@ -1033,7 +1229,7 @@ class _Servo:
                     f">= {cfg.min_keypoints}, <= {cfg.max_reinit_rmse_px} px and depth in "
                     f"(0, {cfg.max_depth}] m)"
                 )
-                return self._stop("lost", f.seq, self.lost_reason)
+                return self._stop("lost", f.seq, self.lost_reason, **diag)
             # The EKF started from this frame's keypoints: its update must not count them a
             # second time (the step predicts only; the reply's n_used is the PnP's).
             started_from = int(n_valid) if self.guess is None and cfg.method == "ekf" else None
@@ -1043,7 +1239,7 @@ class _Servo:
             started_from = None
 
         step_mask = mask if started_from is None else np.zeros_like(mask)
-        cs, out = self.c.step(self.cs, z, Q, step_mask, self.params, dt, self.v_last)
+        cs, out = self.c.step(self.cs, z, Q, step_mask, self.params, dt, self.v_last, refined)
         out = self.c.unpack(out)
         if started_from is not None:
             out["n_used"] = started_from
@@ -1067,7 +1263,7 @@ class _Servo:
         if reason is not None:
             self.cs = None
             self.lost_reason = f"lost: {reason}; reset or send keypoints for PnP re-initialisation"
-            return self._stop("lost", f.seq, self.lost_reason)
+            return self._stop("lost", f.seq, self.lost_reason, **diag)
         self.cs = cs
         self.v_last = out["v"].astype(_DTYPE)
         return _reply(
@@ -1080,6 +1276,7 @@ class _Servo:
             slowed=out["scale"] < 1.0,
             pose=out["pose"],
             n_used=out["n_used"],
+            **diag,
         )
 
     # -- teach-by-showing ------------------------------------------------------------------
@@ -1090,16 +1287,20 @@ class _Servo:
         cfg = self.cfg
         self.robot_told_to_stop()
         z, Q, mask = (f.z, f.Q, f.mask) if f.image is None else self._detect(f.image)
+        refined, diag = False, {}
+        if f.image is not None and self.refiner is not None:  # no prediction: the robot is held
+            z, Q, mask, refined, diag = self._refine(f.image, z, Q, mask, None)
         if f.restart:
             self.teach_buffer = []
-        self.teach_buffer.append((z, Q, mask))
+        self.teach_buffer.append((z, Q, mask, refined))
         F = cfg.teach_frames
         counts = dict(frames=len(self.teach_buffer), needed=F, n_keypoints=int(np.sum(mask)))
+        counts.update(diag)
         if len(self.teach_buffer) < F:
             return _reply("teach", "collecting", **counts)
-        zs, Qs, masks = (np.stack(a) for a in zip(*self.teach_buffer, strict=True))
+        zs, Qs, masks, refs = (np.stack(a) for a in zip(*self.teach_buffer, strict=True))
         self.teach_buffer = []
-        out = self.c.teach(zs, Qs, masks, self.params, cfg.dt)
+        out = self.c.teach(zs, Qs, masks, self.params, cfg.dt, refs)
         counts["n_keypoints_total"] = out["n_keypoints"]  # over all F frames; n_keypoints: this one
         med = out["median_px"]
         if not out["ok"] or med > cfg.max_reinit_rmse_px:
@@ -1124,9 +1325,29 @@ class _Servo:
     def _advance(self, f: _Frame) -> None:
         self.last_seq, self.last_stamp = f.seq, f.stamp
 
-    def _stop(self, status: str, seq, message: str) -> dict:
+    def _stop(self, status: str, seq, message: str, **extra) -> dict:
         self.robot_told_to_stop()
-        return _reply("frame", status, seq=seq, error=message)
+        return _reply("frame", status, seq=seq, error=message, **extra)
+
+    def _prior(self, dt: float):
+        """The first start of this frame's edge refinement, ``(T_co, ok)``: the controller's
+        prediction for the frame (:attr:`jaxvs.servo.Controller.prior`: the EKF's
+        :func:`jaxvs.ekf.predict` with the last command over ``dt``, the one its step starts
+        from; PBVS and IBVS: the last frame's PnP pose) while it has a pose, a reset's guess
+        ``T_co`` before the first frame, else None."""
+        if self.cs is not None:
+            T, _, ok = self.c.prior(self.cs, self.params, dt)
+            return T, ok
+        if self.guess is not None:
+            return np.asarray(self.guess, np.float64), True
+        return None
+
+    def _refine(self, image, z, Q, mask, prior):
+        """The network's keypoints refined on the image's edges (:class:`_EdgeRefiner`):
+        ``(z, Q, mask, refined, reply fields)``."""
+        z, Q, mask, ok, rms, _ = self.refiner(image, z, Q, mask, self.cfg.K, prior)
+        fields = {"refined": ok, "refine_rms_px": rms if math.isfinite(rms) else None}
+        return z, Q, mask, ok, fields
 
     def _detect(self, image):
         try:
@@ -1210,6 +1431,22 @@ class Server:
       max_header_bytes, max_message_bytes: larger requests are answered with an error; ten times
         ``max_message_bytes`` in one frame disconnects the peer (ZMQ_MAXMSGSIZE).
       clock: seconds, the clock that frame ``stamp`` values are compared with.
+      refine: one of :data:`REFINES` (``jaxvs serve --refine``). ``"edges"``: every image frame's
+        (and image teach frame's) network keypoints are refined on the image's edges
+        (:class:`_EdgeRefiner`: :func:`jaxvs.edges.refine` from the controller's prediction for
+        the frame and PnP on the keypoints), and the controller gets the refined pose's
+        keypoints where the refinement is trusted, else the network's; the replies to those
+        frames add ``refined`` and ``refine_rms_px``. The part's edge model is built here (and
+        again for a ``configure`` of another object), on the host. It needs image frames (an
+        image detector) and a ``K`` that is the intrinsics of the ``width`` x ``height`` images
+        the client sends (principal point in the middle half of the image).
+
+    Raises:
+      ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; with
+        ``refine="edges"``, a ``config`` whose ``K`` does not fit its image size
+        (:class:`ProtocolError` naming ``K``).
+      ImageDetectorUnavailable: named ``keypoint_weights`` that do not load, or
+        ``refine="edges"`` without an image detector.
     """
 
     def __init__(
@@ -1223,7 +1460,12 @@ class Server:
         max_header_bytes: int = 65536,
         max_message_bytes: int = 16 * 2**20,
         clock: Callable[[], float] = time.time,
+        refine: str = "none",
     ):
+        if refine not in REFINES:
+            raise ValueError(f"refine must be one of {list(REFINES)}, got {refine!r}")
+        if refine == "edges":
+            _check_refine_camera(config)
         if curve is None and not is_local_endpoint(bind):
             raise ValueError(
                 f"bind {bind!r} is not a loopback address: serving the network needs CURVE "
@@ -1243,7 +1485,16 @@ class Server:
                 if keypoint_weights is not None:  # named weights that do not load: do not start
                     raise
                 image_detector = str(err)
-        self.servo = _Servo(config, image_detector, clock)
+        self.refine = refine
+        refiner = None
+        if refine == "edges":
+            if not callable(image_detector):
+                raise ImageDetectorUnavailable(
+                    f"edge refinement (refine 'edges') needs image frames, which are unavailable: "
+                    f"{image_detector}"
+                )
+            refiner = _edge_refiner(config)
+        self.servo = _Servo(config, image_detector, clock, refiner)
         self.requests = 0
         self._socket = None
         self._auth = None
@@ -1306,6 +1557,7 @@ class Server:
             tracking=s.cs is not None,
             teaching=len(s.teach_buffer),
             image_frames=callable(s.image_detector),
+            refine=self.refine,
             compiled=[
                 {"object": o, "method": m, "gate": g, "init_robust": r, "covariance": q, **c.traces}
                 for (o, _, m, g, r, q), c in s.compiled.items()
@@ -1315,6 +1567,8 @@ class Server:
     def _on_configure(self, h, payloads):
         _no_payload(payloads)
         cfg = parse_configure(h, self.servo.cfg)
+        if self.refine == "edges":
+            _check_refine_camera(cfg)
         detector = self.servo.image_detector
         if not self._detector_injected and cfg.object != self.servo.cfg.object:
             try:
@@ -1327,6 +1581,8 @@ class Server:
                         "configuration unchanged",
                     ) from None
                 detector = str(err)
+        if self.refine == "edges":  # another part, another edge model (none: no image frames)
+            self.servo.refiner = _edge_refiner(cfg) if callable(detector) else None
         self.servo.apply_config(cfg)
         self.servo.image_detector = detector
         return _reply("configure", "ok", config=cfg.to_json())
@@ -1603,7 +1859,10 @@ class Client:
         return self.request(h, img.tobytes())
 
     def frame_image(self, image, *, seq=None, stamp=None, dt=None) -> Reply:
-        """One image frame (H, W, 3) uint8; the server runs keypoint_net on it."""
+        """One image frame (H, W, 3) uint8, the configured ``height`` x ``width`` camera image
+        that ``K`` describes; the server runs keypoint_net on it. A server started with
+        ``--refine edges`` refines the pose on the image's edges and says whether the servo got
+        the refined keypoints: ``raw["refined"]``, ``raw["refine_rms_px"]`` (PROTOCOL.md)."""
         img = np.ascontiguousarray(image)
         h = self._frame_header(seq, stamp, dt)
         h["image"] = {"shape": list(img.shape), "dtype": str(img.dtype)}

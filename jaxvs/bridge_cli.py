@@ -47,6 +47,14 @@ def add_commands(sub) -> None:
     s.add_argument("--curve-clients", default=None, help="folder of authorised client .key files")
     s.add_argument("--keypoint-weights", default=None, help="keypoint_net weights for image frames")
     s.add_argument(
+        "--refine",
+        choices=("none", "edges"),  # jaxvs.bridge.REFINES (not imported here: the CLI starts fast)
+        default="none",
+        help="image frames: use the network's keypoints (none) or refine the pose on the image's "
+        "edges first (edges: jaxvs.edges, from the servo's prediction and PnP; needs image "
+        "frames, and images of --size taken with --intrinsics; see PROTOCOL.md)",
+    )
+    s.add_argument(
         "--quiet",
         action="store_true",
         help="log warnings only: no line per request, nor per change of a frame's status",
@@ -150,7 +158,11 @@ def cmd_serve(args) -> int:
     print(f"jaxvs serve: compiling {cfg.method} for {cfg.object!r} ...", flush=True)
     try:
         server = bridge.Server(
-            cfg, bind=args.bind, curve=curve, keypoint_weights=args.keypoint_weights
+            cfg,
+            bind=args.bind,
+            curve=curve,
+            keypoint_weights=args.keypoint_weights,
+            refine=args.refine,
         )
         endpoint = server.start()
     except Exception as err:  # zmq.ZMQError (address in use), bad keys
@@ -158,6 +170,8 @@ def cmd_serve(args) -> int:
         return 2
     auth = "CURVE" if curve is not None else "loopback only, no authentication"
     images = "yes" if callable(server.servo.image_detector) else server.servo.image_detector
+    if server.refine != "none":
+        images += f", refined on the {server.refine}"
     print(f"jaxvs serve: listening on {endpoint} ({auth}); image frames: {images}", flush=True)
     try:
         server.serve_forever()

@@ -124,3 +124,27 @@ def run_experiment(module, tmp_path_factory, name: str, result: str):
     out = tmp_path_factory.mktemp(name)
     rc = module.main(["--quick", "--out", str(out)])
     return rc, out, json.loads((out / result).read_text())
+
+
+def look_at_part(position, target=(0.0, 0.0, 0.01), roll=0.0) -> np.ndarray:
+    """``T_co`` (4, 4) of a camera at ``position`` (m, object frame) looking at ``target``,
+    rolled by ``roll`` (rad) about its axis (the servo scene's object frame is its world frame)."""
+    from keypoint_net import render
+
+    T_wc = render._look_at(np.asarray(position, float), np.asarray(target, float), roll)
+    return np.linalg.inv(T_wc)
+
+
+def render_servo_scene(part, T_co, cfg) -> np.ndarray:
+    """(H, W, 3) uint8: the normal-condition servo scene of ``part`` (``keypoint_net.scene``:
+    plain table, no occluders, sensor noise) seen at ``T_co`` with the render settings ``cfg``."""
+    from keypoint_net import scene
+
+    params = scene.SceneParams(
+        occluder_centre=np.zeros((2, 3)), occluder_half=np.full((2, 3), 0.01),
+        occluder_C=np.broadcast_to(np.eye(3), (2, 3, 3)).copy(),
+        occluder_valid=np.zeros(2, bool), distractor=np.array([0.3, 0.3, 0.0]),
+        adverse=False, seed=3,
+    )  # fmt: skip
+    with scene.ServoScene(part, cfg) as sc:
+        return sc.render(T_co, 0, params)

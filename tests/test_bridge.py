@@ -5,6 +5,7 @@ The loopback protocol against a separate ``jaxvs serve`` process is test_bridge_
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -15,7 +16,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxvs import bridge, cli
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported: offscreen renders
+
+from helpers import look_at_part, render_servo_scene  # noqa: E402
+
+from jaxvs import bridge, cli  # noqa: E402
 
 CFG = bridge.ServoConfig()
 N = 9
@@ -326,6 +331,130 @@ def test_configure_to_an_object_the_named_weights_do_not_fit_is_an_error_that_ch
     assert r["status"] == "error" and r["error"].startswith("object: "), r
     assert "gear.npz" in r["error"]
     assert server.servo.cfg == CFG and server.servo.image_detector is detector
+
+
+# --------------------------------------------------------------------------------------------
+# Edge refinement of image frames (--refine edges), on a MuJoCo render at a known pose
+
+
+def _kp_rms(T_a, T_b, K):
+    """RMS distance, px, between the gear's keypoints projected at two poses."""
+    from jaxvs import objects
+
+    X = np.asarray(objects.get("gear").keypoints, np.float64)
+
+    def proj(T):
+        p = X @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+        return p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+    return float(np.sqrt(np.mean(np.sum((proj(T_a) - proj(T_b)) ** 2, -1))))
+
+
+def _image_frame(seq):
+    return {"type": "frame", "seq": seq, "stamp": 1.0,
+            "image": {"shape": [480, 640, 3], "dtype": "uint8"}}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def refine_case():
+    """A server with edge refinement and one without (the same shipped detector), configured
+    for the 640 x 480 camera the scene renders (the shipped weights' field of view), and a
+    normal-condition render of the gear at a known pose."""
+    pytest.importorskip("keypoint_net")
+    from keypoint_net import render
+
+    rc = render.RenderConfig(height=480, width=640)
+    K = render.camera_matrix(rc)
+    # max_reinit_rmse_px: let the network alone start the filter too (it is ~10 px off here).
+    cfg = bridge.ServoConfig(K=tuple(map(tuple, K.tolist())), max_age=None,
+                             max_reinit_rmse_px=100.0)  # fmt: skip
+    T_true = look_at_part((-0.05, 0.04, 0.2), roll=-1.0)
+    image = render_servo_scene("gear", T_true, rc)
+    det = bridge.load_image_detector("gear")
+    refining = bridge.Server(cfg, image_detector=det, refine="edges")
+    plain = bridge.Server(cfg, image_detector=det)
+    return refining, plain, det, image, T_true, K
+
+
+def test_refined_image_frame_is_closer_to_the_truth_than_the_network_alone(refine_case):
+    refining, plain, det, image, T_true, K = refine_case
+    assert handle(refining, {"type": "ping"})["refine"] == "edges"
+    assert handle(plain, {"type": "ping"})["refine"] == "none"
+    for server in (refining, plain):
+        server.handle([b'{"type": "reset"}'])
+    r = handle(refining, _image_frame(0), image.tobytes())
+    r_net = handle(plain, _image_frame(0), image.tobytes())
+    assert r["status"] == "ok" and r_net["status"] == "ok", (r, r_net)
+    assert r["refined"] is True and 0 < r["refine_rms_px"] < 2.0, r
+    assert "refined" not in r_net and "refine_rms_px" not in r_net  # optional fields
+    err, err_net = _kp_rms(r["pose"], T_true, K), _kp_rms(r_net["pose"], T_true, K)
+    z, _, mask = det(image)
+    truth = np.asarray(handle(refining, {"type": "ping"})["keypoints"])  # the gear's X_o
+    p = truth @ T_true[:3, :3].T + T_true[:3, 3]
+    uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    err_kp = float(np.sqrt(np.mean(np.sum((z - uv)[mask] ** 2, -1))))
+    assert err < 1.0 and err < 0.2 * err_net and err < 0.2 * err_kp, (err, err_net, err_kp)
+
+    # The next frame starts from the filter's own prediction for it (Controller.prior).
+    T_prior, ok = refining.servo._prior(refining.servo.cfg.dt)
+    assert ok and _kp_rms(T_prior, T_true, K) < 2.0
+    r1 = handle(refining, _image_frame(1), image.tobytes())
+    assert r1["status"] == "ok" and r1["refined"] is True, r1
+    assert _kp_rms(r1["pose"], T_true, K) < 1.0
+
+
+def test_a_black_image_frame_falls_back_to_the_network_keypoints(refine_case):
+    refining, _, det, image, _, K = refine_case
+    black = np.zeros_like(image)
+    z, Q, mask = det(black)
+    zr, Qr, mr, ok, rms, _ = refining.servo.refiner(black, z, Q, mask, K)
+    assert not ok and rms == float("inf")
+    np.testing.assert_array_equal(mr, mask)
+    np.testing.assert_allclose(zr, z, rtol=1e-6, atol=1e-4)  # exactly, in float32
+    np.testing.assert_allclose(Qr, Q, rtol=1e-6, atol=1e-6)
+    for tracking in (False, True):  # from PnP only, and from the filter's prediction too
+        refining.handle([b'{"type": "reset"}'])
+        if tracking:
+            assert handle(refining, _image_frame(0), image.tobytes())["refined"] is True
+            assert refining.servo._prior(refining.servo.cfg.dt)[1]
+        r = handle(refining, _image_frame(int(tracking)), black.tobytes())
+        assert r["status"] in ("ok", "lost"), r
+        assert r["refined"] is False and r["refine_rms_px"] is None, r
+
+
+def test_edge_refinement_options_are_validated(monkeypatch, capsys, image_server):
+    _, fake = image_server
+    with pytest.raises(ValueError, match="refine must be one of"):
+        bridge.Server(CFG, image_detector=fake, refine="sobel")
+    with pytest.raises(SystemExit) as exit_:  # argparse: an error line and status 2
+        cli.main(["serve", "--refine", "sobel"])
+    assert exit_.value.code == 2 and "--refine" in capsys.readouterr().err
+    # A K that is not the camera of the configured image size.
+    off = dataclasses.replace(CFG, K=((615.0, 0.0, 100.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0)))
+    with pytest.raises(bridge.ProtocolError, match="K: with edge refinement"):
+        bridge.Server(off, image_detector=fake, refine="edges")
+    # Edge refinement without image frames (no keypoint_net weights): an error line, status 2.
+
+    def unavailable(*a, **kw):
+        raise bridge.ImageDetectorUnavailable("no weights for 'gear' in this test")
+
+    monkeypatch.setattr(bridge, "load_image_detector", unavailable)
+    monkeypatch.setattr(bridge.Server, "serve_forever", lambda self: None)  # never block
+    with pytest.raises(bridge.ImageDetectorUnavailable, match="needs image frames"):
+        bridge.Server(CFG, refine="edges")
+    rc = cli.main(["serve", "--bind", "tcp://127.0.0.1:*", "--refine", "edges", "--quiet"])
+    assert rc == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last.startswith("error: ") and "needs image frames" in last and "no weights" in last
+
+
+def test_configure_keeps_the_camera_fit_for_edge_refinement(refine_case):
+    refining = refine_case[0]
+    before = refining.servo.cfg
+    r = handle(refining, {"type": "configure", "K": [[615.0, 0, 100.0], [0, 615.0, 240.0],
+                                                     [0, 0, 1]]})  # fmt: skip
+    assert r["status"] == "error" and r["error"].startswith("K: with edge refinement"), r
+    assert refining.servo.cfg == before
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is first imported: of
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from helpers import look_at_part, render_servo_scene  # noqa: E402
 
 from jaxvs import camera, edges, ekf, objects, se3, so3  # noqa: E402
 
@@ -31,24 +32,8 @@ def scene_k():
     return cfg, np.asarray(render.camera_matrix(cfg), np.float64)
 
 
-def _look(position, target=(0.0, 0.0, 0.01), roll=0.4):
-    from keypoint_net import render
-
-    T_wc = render._look_at(np.asarray(position, float), np.asarray(target, float), roll)
-    return np.linalg.inv(T_wc)  # the object frame is the world frame of the servo scene
-
-
-def _render(part, T_co, cfg):
-    from keypoint_net import scene
-
-    params = scene.SceneParams(
-        occluder_centre=np.zeros((2, 3)), occluder_half=np.full((2, 3), 0.01),
-        occluder_C=np.broadcast_to(np.eye(3), (2, 3, 3)).copy(),
-        occluder_valid=np.zeros(2, bool), distractor=np.array([0.3, 0.3, 0.0]),
-        adverse=False, seed=3,
-    )  # fmt: skip
-    with scene.ServoScene(part, cfg) as sc:
-        return sc.render(T_co, 0, params)
+_look = look_at_part
+_render = render_servo_scene
 
 
 def _kp_rms(T_a, T_b, X, K):

@@ -51,27 +51,51 @@ def _perturbed(T, rot, trans):
     return out
 
 
+def _bracket():
+    """A user's part nobody tuned for: an L-profile bracket from an STL (benchmarks.visp_mbt)."""
+    from benchmarks.visp_mbt import l_bracket
+
+    return l_bracket("bracket")
+
+
+def _start(T, X, K, px):
+    """A start pose ``px`` RMS keypoint pixels from ``T``: a fixed mix of a turn and a move,
+    scaled by bisection (a filter's prior once it tracks)."""
+    lo, hi = 0.0, 4.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        T0 = _perturbed(T, mid * np.array([0.03, -0.02, 0.02]), mid * np.array([2e-3, -2e-3, 4e-3]))
+        lo, hi = (mid, hi) if _kp_rms(T0, T, X, K) < px else (lo, mid)
+    return _perturbed(T, hi * np.array([0.03, -0.02, 0.02]), hi * np.array([2e-3, -2e-3, 4e-3]))
+
+
 @pytest.fixture(scope="module")
-def cases(scene_k):
-    """(part, image, T_true) for two parts at two views each."""
+def parts():
+    return {"zigzag": objects.get("zigzag"), "gear": objects.get("gear"), "bracket": _bracket()}
+
+
+@pytest.fixture(scope="module")
+def cases(scene_k, parts):
+    """(part, image, T_true): two built-in parts at two views each, and the user's bracket."""
     cfg, _ = scene_k
     views = [((0.03, -0.06, 0.17), 0.4), ((-0.05, 0.04, 0.2), -1.0)]  # the servo's range
     out = []
-    for name in ("zigzag", "gear"):
-        for pos, roll in views:
+    for name in ("zigzag", "gear", "bracket"):
+        for pos, roll in views[: 1 if name == "bracket" else 2]:
             T = _look(pos, roll=roll)
-            out.append((name, _render(name, T, cfg), T))
+            out.append((name, _render(parts[name], T, cfg), T))
     return out
 
 
 @pytest.fixture(scope="module")
-def refiners(scene_k):
+def refiners(scene_k, parts):
+    """One jitted refinement (every edge model has the same shapes) per part."""
     _, K = scene_k
-    cfg = edges.RefineConfig()
+    run = jax.jit(edges.refine, static_argnames="cfg")
     return {
-        name: jax.jit(lambda img, T, em=edges.model(objects.get(name)): edges.refine(img, T, em, K, cfg))
-        for name in ("zigzag", "gear")
-    }  # fmt: skip
+        name: (lambda img, T, em=edges.model(obj): run(img, T, em, K, cfg=edges.RefineConfig()))
+        for name, obj in parts.items()
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,25 +195,25 @@ def test_model_refuses_bad_options(tmp_path):
 # Refinement
 
 
-def test_refinement_converges_from_a_filter_like_prior(cases, refiners, scene_k):
+def test_refinement_converges_from_a_filter_like_prior(cases, refiners, scene_k, parts):
     _, K = scene_k
     for name, img, T in cases:
-        X = np.asarray(objects.get(name).keypoints, np.float64)
-        T0 = _perturbed(T, [0.03, -0.02, 0.02], [0.002, -0.002, 0.004])
+        X = np.asarray(parts[name].keypoints, np.float64)
+        T0 = _start(T, X, K, 6.0)
         start = _kp_rms(T0, T, X, K)
         T_r, info = refiners[name](img, jnp.asarray(T0, jnp.float32))
         err = _kp_rms(np.asarray(T_r, np.float64), T, X, K)
-        assert 3.0 < start < 12.0
+        assert abs(start - 6.0) < 0.01
         assert bool(info.ok), (name, info)
         assert err < 0.6, (name, start, err)
         assert float(info.rms_px) < 1.0
         assert int(info.n_used) >= 50
 
 
-def test_refinement_from_the_truth_stays_there(cases, refiners, scene_k):
+def test_refinement_from_the_truth_stays_there(cases, refiners, scene_k, parts):
     _, K = scene_k
     for name, img, T in cases:
-        X = np.asarray(objects.get(name).keypoints, np.float64)
+        X = np.asarray(parts[name].keypoints, np.float64)
         T_r, info = refiners[name](img, jnp.asarray(T, jnp.float32))
         assert bool(info.ok)
         assert _kp_rms(np.asarray(T_r, np.float64), T, X, K) < 0.4

@@ -289,7 +289,8 @@ def main(argv=None) -> int:
         p.error("--covariance is for --detector network")
     if args.refine is not None and args.detector != "network":
         p.error("--refine is for --detector network")
-    args.refine = args.refine or "edges"
+    if args.detector == "network":
+        args.refine = args.refine or "edges"
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:

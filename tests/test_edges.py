@@ -364,3 +364,16 @@ def test_keypoint_covariances_are_the_pose_covariance_pushed_through_the_project
         np.asarray((n / 3.0) / 2.0 * (Q - 0.01 * jnp.eye(2, dtype=dtype))),
         rtol=rtol, atol=1e-9,
     )  # fmt: skip
+
+
+def test_refinement_in_float64_agrees_with_float32(cases, refiners, scene_k):
+    _, K = scene_k
+    name, img, T = cases[0]
+    em = edges.model(objects.get(name), dtype=jnp.float64)
+    T0 = _start(T, np.asarray(objects.get(name).keypoints, np.float64), K, 6.0)
+    T64, info64 = jax.jit(edges.refine)(img, jnp.asarray(T0, jnp.float64), em, jnp.asarray(K))
+    T32, info32 = refiners[name](img, jnp.asarray(T0, jnp.float32))
+    assert T64.dtype == jnp.float64 and info64.cov.dtype == jnp.float64
+    assert bool(info64.ok) and bool(info32.ok)
+    X = np.asarray(objects.get(name).keypoints, np.float64)
+    assert _kp_rms(np.asarray(T64), np.asarray(T32, np.float64), X, K) < 0.05

@@ -6,9 +6,10 @@ Modules (one concept each; see README.md):
   ekf         keypoint EKF on SE(3): init, predict, update
   control     probabilistic PBVS: velocity, velocity covariance, entropy, slow-down
   flat        one buffer in, one buffer out: a step's pytree carry as one flat vector
+  edges       model-based edge refinement of a pose on an image (edge_model, edge_image)
 """
 
-from jaxvs import camera, control, ekf, flat, se3, so3
+from jaxvs import camera, control, edges, ekf, flat, se3, so3
 from jaxvs.control import (
     entropy,
     pbvs_velocity,
@@ -23,6 +24,7 @@ __all__ = [
     "EKFState",
     "camera",
     "control",
+    "edges",
     "ekf",
     "entropy",
     "flat",

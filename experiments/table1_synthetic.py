@@ -108,7 +108,7 @@ SCORE_KEYS = (
 """The per-trial scores a shard keeps (what :func:`jaxvs.evaluation.summarize_scores` reads);
 shards written before ``teach_ok`` existed lack it."""
 MATMUL_PRECISION = "highest"
-"""What a network run records as ``matmul_precision``: since session 18 the filter's, PnP's and
+"""What a network run records as ``matmul_precision``: the filter's, PnP's and
 the voting refit's float32 products are traced at full precision
 (:func:`jaxvs.xla_options.full_precision`). Shards written before lack the key and merge as
 ``"default"``: on a GPU their products ran at XLA's default, TF32, which cost the PnP most of

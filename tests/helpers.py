@@ -148,3 +148,39 @@ def render_servo_scene(part, T_co, cfg) -> np.ndarray:
     )  # fmt: skip
     with scene.ServoScene(part, cfg) as sc:
         return sc.render(T_co, 0, params)
+
+
+def require_visp(packages, headers, tools, what: str) -> None:
+    """Skip the calling test unless Debian's ViSP (its CMake package), ``headers`` and ``tools``
+    are installed; with ``JAXVS_VISP=1``, ``apt-get install`` ``packages`` first (as root, under
+    ``nice -n 10``). ``what`` names the build in the skip message."""
+    import os
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    import pytest
+
+    def installed() -> bool:
+        visp = any(Path("/usr/lib").glob("*/cmake/visp/VISPConfig.cmake"))
+        have = all(shutil.which(t) for t in tools)
+        return visp and have and all(Path(h).exists() for h in headers)
+
+    if installed():
+        return
+    names = " ".join(packages)
+    if os.environ.get("JAXVS_VISP") != "1":
+        pytest.skip(f"{what} needs {names} (not installed); set JAXVS_VISP=1 to apt-get install "
+                    "them and run this test")  # fmt: skip
+    if shutil.which("apt-get") is None:
+        pytest.skip(f"JAXVS_VISP=1 but apt-get is not available to install {names}")
+    if os.geteuid() != 0:
+        pytest.skip(f"JAXVS_VISP=1 but installing {names} needs root")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    for cmd in (
+        ["nice", "-n", "10", "apt-get", "update"],
+        ["nice", "-n", "10", "apt-get", "install", "-y", "--no-install-recommends", *packages],
+    ):
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
+        if out.returncode != 0:
+            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")

@@ -7,51 +7,24 @@ is opt-in). Otherwise it skips and says why. The build uses ``nice -n 10``.
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+from helpers import require_visp
 from test_bridge_protocol import start_server, stop_server
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "examples" / "visp_client"
 PACKAGES = ["libvisp-dev", "libzmq3-dev", "nlohmann-json3-dev", "pkg-config", "cmake", "g++"]
 HEADERS = ["/usr/include/zmq.h", "/usr/include/nlohmann/json.hpp"]
-
-
-def _installed() -> bool:
-    visp = any(Path("/usr/lib").glob("*/cmake/visp/VISPConfig.cmake"))
-    tools = all(shutil.which(t) for t in ("cmake", "g++", "pkg-config"))
-    return visp and tools and all(Path(h).exists() for h in HEADERS)
-
-
-def _install() -> None:
-    if shutil.which("apt-get") is None:
-        pytest.skip("JAXVS_VISP=1 but apt-get is not available to install " + " ".join(PACKAGES))
-    if os.geteuid() != 0:
-        pytest.skip("JAXVS_VISP=1 but installing " + " ".join(PACKAGES) + " needs root")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    for cmd in (
-        ["nice", "-n", "10", "apt-get", "update"],
-        ["nice", "-n", "10", "apt-get", "install", "-y", "--no-install-recommends", *PACKAGES],
-    ):
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
-        if out.returncode != 0:
-            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
+TOOLS = ("cmake", "g++", "pkg-config")
 
 
 @pytest.fixture(scope="module")
 def visp_client(tmp_path_factory):
-    if not _installed():
-        if os.environ.get("JAXVS_VISP") != "1":
-            pytest.skip(
-                "ViSP client build needs " + " ".join(PACKAGES) + " (not installed); set "
-                "JAXVS_VISP=1 to apt-get install them and run this test"
-            )
-        _install()
+    require_visp(PACKAGES, HEADERS, TOOLS, "ViSP client build")
     build = tmp_path_factory.mktemp("visp_build")
     for cmd in (
         [

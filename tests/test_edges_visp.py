@@ -15,10 +15,7 @@ the cases and of the .cao model need none of it.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import shutil
-import subprocess
 import sys
 
 import numpy as np
@@ -26,47 +23,23 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from helpers import require_visp  # noqa: E402
+
 from benchmarks import edge_cases, visp_mbt  # noqa: E402
 from jaxvs import objects  # noqa: E402
 
 PACKAGES = ["libvisp-dev", "nlohmann-json3-dev", "cmake", "g++"]
 HEADERS = ["/usr/include/nlohmann/json.hpp"]
+TOOLS = ("cmake", "g++")
 PARTS = ("zigzag", "gear")
 N_CASES = 8
 START_PX = (3.0, 8.0)
 
 
-def _installed() -> bool:
-    visp = any(pathlib.Path("/usr/lib").glob("*/cmake/visp/VISPConfig.cmake"))
-    tools = all(shutil.which(t) for t in ("cmake", "g++"))
-    return visp and tools and all(pathlib.Path(h).exists() for h in HEADERS)
-
-
-def _install() -> None:
-    if shutil.which("apt-get") is None:
-        pytest.skip("JAXVS_VISP=1 but apt-get is not available to install " + " ".join(PACKAGES))
-    if os.geteuid() != 0:
-        pytest.skip("JAXVS_VISP=1 but installing " + " ".join(PACKAGES) + " needs root")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    for cmd in (
-        ["nice", "-n", "10", "apt-get", "update"],
-        ["nice", "-n", "10", "apt-get", "install", "-y", "--no-install-recommends", *PACKAGES],
-    ):
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
-        if out.returncode != 0:
-            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
-
-
 @pytest.fixture(scope="module")
 def visp_build(tmp_path_factory):
     """The build folder of examples/visp_mbt (built once per module)."""
-    if not _installed():
-        if os.environ.get("JAXVS_VISP") != "1":
-            pytest.skip(
-                "ViSP edge tracker build needs " + " ".join(PACKAGES) + " (not installed); set "
-                "JAXVS_VISP=1 to apt-get install them and run this test"
-            )
-        _install()
+    require_visp(PACKAGES, HEADERS, TOOLS, "ViSP edge tracker build")
     build = tmp_path_factory.mktemp("visp_mbt_build")
     visp_mbt.build(build)
     return build

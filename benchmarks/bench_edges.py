@@ -22,6 +22,7 @@ was tuned on.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -34,14 +35,23 @@ from benchmarks import edge_cases
 _BINS = (6, 10, 15, 20, 30, 40)
 
 
-def _refiner(obj, K, jitter: int):
+@functools.cache
+def _jitted_refine():
     import jax
 
     from jaxvs import edges
 
+    return jax.jit(edges.refine, static_argnames="cfg")
+
+
+def _refiner(obj, K, jitter: int):
+    """``refine(image, T)`` for ``obj``; one compiled program per ``jitter`` serves every part
+    (the edge models have the same shapes and are arguments, not constants)."""
+    from jaxvs import edges
+
     em = edges.model(obj)
     cfg = edges.RefineConfig(jitter=jitter)
-    return jax.jit(lambda img, T: edges.refine(img, T, em, K, cfg))
+    return lambda img, T: _jitted_refine()(img, T, em, K, cfg=cfg)
 
 
 def _run(cases, obj, jitter: int):

@@ -22,6 +22,10 @@
 #   REFINE=edges METHODS="ibvs pbvs ekf mbt" bash benchmarks/gpu_session.sh table1-shard gear
 #                                                the same with the edge refinement in the loop
 #                                                (REFINE, default none) and these methods
+#   REFINE=edges TRIALS=30 bash benchmarks/gpu_session.sh table1-parallel gear zigzag cat pipe connector
+#                                                the same shards, every part at once, METHODS
+#                                                (default "ekf pbvs ibvs") one after another,
+#                                                one shard per part and method
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
 #                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
 #                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
@@ -36,7 +40,7 @@
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
 t_call=$(date +%s)  # budgets count from here: the call's setup (debs, wheels) is on its clock
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART... | closed-loop | precision PART...}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART... | table1-parallel PART... | closed-loop | precision PART...}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -142,6 +146,41 @@ case "$phase" in
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     tail -40 "$OUT/logs.txt"
+    ;;
+  table1-parallel)
+    # The same shards, one process per part at once (the GPU and the 16 cores are shared; one
+    # process keeps a GPU busy only part of each step), each running METHODS (default
+    # "ekf pbvs ibvs") one after another while BUDGET (default 540) lasts, each method its own
+    # shard; the shards come back in one archive, shards.tar.gz (merge them with
+    # table1_synthetic --merge: shards may split the parts and the methods).
+    shift
+    n=$#
+    (( n )) || { echo "table1-parallel: name at least one part"; exit 2; }
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 2))")
+    mkdir -p /tmp/shards
+    for part in "$@"; do
+      {
+        for m in ${METHODS:-ekf pbvs ibvs}; do
+          left=$(( ${BUDGET:-540} - ($(date +%s) - t_call) ))
+          (( left >= ${MIN_LEFT:-120} )) || { echo "$part $m: $left s left, not run"; break; }
+          echo "== $part $m at $(( $(date +%s) - t_call )) s, $left s left"
+          timeout "$left" python3 -m experiments.table1_synthetic --detector network \
+            --run-objects "$part" --methods "$m" --render-workers "${WORKERS:-$(( 16 / n ))}" \
+            --out "/tmp/shards/${part}_$m" --desired "${DESIRED:-given}" \
+            --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS}
+          echo "exit status $? at $(( $(date +%s) - t_call )) s"
+        done
+      } 2>&1 | clean > "/tmp/shards/log_$part.txt" &
+    done
+    wait
+    (cd /tmp/shards && tar czf "$OUT/shards.tar.gz" $(find . -name "table1_network*.json"))
+    {
+      cat "$OUT/gpu.txt"
+      for part in "$@"; do echo "== log of $part"; tr '\r' '\n' < "/tmp/shards/log_$part.txt" \
+        | grep -v "it/s\|s/it\|trial/s\|warp"; done
+    } > "$OUT/logs.txt"
+    rm -f "$OUT/gpu.txt"
+    grep -E "^==|SR|exit status|wrote|rror" "$OUT/logs.txt"
     ;;
   precision)
     shift

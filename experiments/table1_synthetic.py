@@ -152,8 +152,10 @@ def _shard_scores(scores, batch, run_objects, objects) -> dict:
 
 def merge(paths) -> dict:
     """One summary from shards written with ``--run-objects``: they must be of one table (same
-    objects, conditions, trials, seed, sizes, methods and their options) and together run
-    every object exactly once, each shard holding exactly its objects' trials.
+    objects, conditions, trials, seed, sizes and options; a method that several shards ran
+    with the same options) and together run every method on every object exactly once, each
+    shard holding exactly its objects' trials. Shards may split the parts, the methods, or
+    both (``--run-objects gear --methods ekf`` is one shard).
 
     Raises:
       ValueError: naming the shard file and what does not fit.
@@ -165,23 +167,30 @@ def merge(paths) -> dict:
         shards[-1].setdefault("covariance", "reported")  # shards made before the option
         shards[-1].setdefault("matmul_precision", "default")  # before full precision
     first = shards[0]
+    method_opts: dict = {}
     for path, sh in zip(paths, shards, strict=True):
         if "per_trial" not in sh:
             raise ValueError(f"{path} is not a shard (written with --run-objects): no per_trial")
         for k in _SAME:
-            if sh.get(k) != first.get(k):
+            if k != "methods" and sh.get(k) != first.get(k):
                 raise ValueError(
                     f"{path} is of another table: {k} {sh.get(k)!r} != {first.get(k)!r}"
                 )
+        for m, opts in sh["methods"].items():
+            if method_opts.setdefault(m, opts) != opts:
+                raise ValueError(f"{path} ran {m} with other options: {opts!r}")
     objects, conditions, trials = first["objects"], first["conditions"], first["trials"]
-    ran = [o for sh in shards for o in sh["run_objects"]]
-    if sorted(ran) != sorted(objects):
-        raise ValueError(f"the shards must run every object of {objects} once, they ran {ran}")
+    methods = [m for m in METHODS if m in method_opts]
+    for m in methods:
+        ran = [o for sh in shards if m in sh["per_trial"]["scores"] for o in sh["run_objects"]]
+        if sorted(ran) != sorted(objects):
+            raise ValueError(
+                f"the shards must run {m} on every object of {objects} once, they ran it on {ran}"
+            )
     # The whole table's layout (evaluation.make_batch: objects x conditions x trials).
     B = len(objects) * len(conditions) * trials
     object_id = np.repeat(np.arange(len(objects)), len(conditions) * trials)
     adverse = np.tile(np.repeat([cond == "adverse" for cond in conditions], trials), len(objects))
-    methods = list(first["per_trial"]["scores"])
     dtypes = first["per_trial"]["dtypes"]  # the run's own: the summary is then the run's
     keys = list(dtypes)
     per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in keys} for m in methods}
@@ -198,26 +207,31 @@ def merge(paths) -> dict:
                 f"{path}: per_trial must hold the trials {want[0]}..{want[-1]} of "
                 f"{sh['run_objects']} in the table's order, it holds {len(idx)} others"
             )
-        if sorted(pt["scores"]) != sorted(methods):
-            raise ValueError(f"{path}: methods {sorted(pt['scores'])} != {sorted(methods)}")
+        if sorted(pt["scores"]) != sorted(sh["methods"]):
+            raise ValueError(f"{path}: scores of {sorted(pt['scores'])} != {sorted(sh['methods'])}")
         if list(pt["dtypes"]) != keys:
             raise ValueError(f"{path}: scores {list(pt['dtypes'])} != {keys}")
-        for m in methods:
+        for m in pt["scores"]:
             for k in keys:
                 per_trial[m][k][idx] = pt["scores"][m][k]
-    n_run = {cond: len(objects) * trials for cond in conditions}
+    # Reachability is a property of the trials, not of the method: once per object.
+    reach: dict = {}
+    for sh in shards:
+        for o in sh["run_objects"]:
+            reach.setdefault(o, {c: sh["reachable"][c] for c in conditions})
     summary = {k: first[k] for k in _SAME if k in first}
     summary.update(
-        reachable={  # each shard's fraction is over its own objects' trials
-            cond: sum(sh["reachable"][cond] * len(sh["run_objects"]) * trials for sh in shards)
-            / n_run[cond]
-            for cond in conditions
+        methods={m: method_opts[m] for m in methods},
+        reachable={
+            cond: sum(reach[o][cond] for o in objects) / len(objects) for cond in conditions
         },
         results=evaluation.summarize_scores(per_trial, object_id, adverse, objects, conditions),
-        detector="; ".join(sh["detector"] for sh in shards),
+        detector="; ".join(dict.fromkeys(sh["detector"] for sh in shards)),
         seconds=round(sum(sh["seconds"] for sh in shards), 1),
         shards=[
-            {k: sh.get(k) for k in ("run_objects", "seconds", "weights_sha256")} for sh in shards
+            {k: sh.get(k) for k in ("run_objects", "seconds", "weights_sha256")}
+            | {"methods": list(sh["methods"])}
+            for sh in shards
         ],
         note=first["note"],
     )

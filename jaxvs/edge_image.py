@@ -17,32 +17,32 @@ __all__ = ["prepare", "bilinear"]
 
 
 def _channels(image, colour: bool):
-    """(C, H, W) float32 channels: the grey level, or R, G and B."""
+    """(H, W, C) float32 channels: the grey level, or R, G and B."""
     x = image.astype(jnp.float32)
     if x.ndim == 2:
-        return x[None]
+        return x[..., None]
     if colour:
-        return jnp.moveaxis(x, -1, 0)
-    return (x @ jnp.array([0.299, 0.587, 0.114], jnp.float32))[None]
+        return x
+    return (x @ jnp.array([0.299, 0.587, 0.114], jnp.float32))[..., None]
 
 
 def _blur(x, sigma: float):
-    """Separable Gaussian blur of (C, H, W) channels, edges replicated."""
+    """Separable Gaussian blur of (H, W, C) channels, edges replicated."""
     r = max(1, int(math.ceil(2.5 * sigma)))
     k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k = jnp.asarray(k / k.sum(), jnp.float32)
-    pad = jnp.pad(x, ((0, 0), (r, r), (r, r)), mode="edge")
-    h, w = x.shape[1:]
-    rows = sum(k[i] * pad[:, :, i : i + w] for i in range(2 * r + 1))
-    return sum(k[i] * rows[:, i : i + h, :] for i in range(2 * r + 1))
+    k = (k / k.sum()).astype(np.float32)
+    pad = jnp.pad(x, ((r, r), (r, r), (0, 0)), mode="edge")
+    h, w = x.shape[:2]
+    rows = sum(float(k[i]) * pad[:, i : i + w] for i in range(2 * r + 1))
+    return sum(float(k[i]) * rows[i : i + h] for i in range(2 * r + 1))
 
 
 def _gradient(x):
-    """(H, W, 2C): ``d/du`` then ``d/dv`` of each of the (C, H, W) channels (central)."""
-    p = jnp.pad(x, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    gx = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
-    gy = 0.5 * (p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
-    return jnp.moveaxis(jnp.concatenate([gx, gy], axis=0), 0, -1)
+    """(H, W, 2C): ``d/du`` then ``d/dv`` of each of the (H, W, C) channels (central)."""
+    p = jnp.pad(x, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
+    gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    return jnp.concatenate([gx, gy], axis=-1)
 
 
 def prepare(image, levels: int, blur: float = 1.0, colour: bool = False):
@@ -54,8 +54,8 @@ def prepare(image, levels: int, blur: float = 1.0, colour: bool = False):
     out = []
     for level in range(levels):
         if level:
-            h, w = (g.shape[1] // 2) * 2, (g.shape[2] // 2) * 2
-            g = g[:, :h, :w].reshape(-1, h // 2, 2, w // 2, 2).mean((2, 4))
+            h, w = (g.shape[0] // 2) * 2, (g.shape[1] // 2) * 2
+            g = g[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean((1, 3))
         out.append(_gradient(_blur(g, blur) if blur > 0 else g))
     return tuple(out)
 

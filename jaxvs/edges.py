@@ -146,7 +146,7 @@ class RefineConfig:
     relative_contrast: float = 0.3
     n_active: int = 512
     colour: bool = True
-    mask_px: int = 2
+    mask_px: int = 1
     coarse: str = "contour"
     jitter: int = 0
     jitter_px: float = 6.0
@@ -275,11 +275,43 @@ def _visibility(t, C, em: EdgeModel, K, width, height, margin, n_active, contour
         & (tn > 1e-6)
         & jnp.all(jnp.isfinite(uv), -1)
     )
-    # The n_active visible points of highest priority (then invisible ones, masked).
-    _, idx = jax.lax.top_k(jnp.where(vis, em.priority, em.priority - 2.0), n_active)
-    vis, uv, nrm, H = vis[idx], uv[idx], nrm[idx], H[idx]
+    if n_active < em.size:  # the n_active visible points of highest priority, then the others
+        _, idx = jax.lax.top_k(jnp.where(vis, em.priority, em.priority - 2.0), n_active)
+        vis, uv, nrm, H = vis[idx], uv[idx], nrm[idx], H[idx]
     uv = jnp.where(vis[:, None], uv, 0.0).astype(dtype)
     return vis, uv, nrm.astype(dtype), H
+
+
+def _take(em: EdgeModel, idx) -> EdgeModel:
+    """The edge points ``idx`` of a model (the same views and self-occlusion table)."""
+    return dataclasses.replace(
+        em,
+        points=em.points[idx],
+        tangents=em.tangents[idx],
+        normals=em.normals[idx],
+        crease=em.crease[idx],
+        valid=em.valid[idx],
+        unoccluded=em.unoccluded[:, idx],
+        priority=em.priority[idx],
+    )
+
+
+def _active(t, C, em: EdgeModel, K, size, cfg: RefineConfig) -> EdgeModel:
+    """The ``n_active`` edge points visible at a pose, as an edge model of that many points
+    (the invisible rows marked not ``valid``, self-occlusion fixed at this pose's view): the
+    finest level's iterations search these alone, as ViSP's tracker decides visibility once
+    per image, and re-test facing and the image border at each iteration. (A crease stays
+    visible while either face turns towards the camera, so small moves do not change the set;
+    the contour-only coarse levels, whose set does change as a face turns edge-on, re-select
+    at every iteration.)"""
+    n = min(cfg.n_active, em.size)
+    width, height = size
+    vis, _, _, _ = _visibility(t, C, em, K, width, height, cfg.margin_px, em.size)
+    _, idx = jax.lax.top_k(jnp.where(vis, em.priority, em.priority - 2.0), n)
+    sub = _take(em, idx)
+    return dataclasses.replace(
+        sub, valid=vis[idx], view_dirs=em.view_dirs[:1], unoccluded=jnp.ones((1, n), bool)
+    )
 
 
 def _search(grad, uv, nrm, vis, level: int, cfg: RefineConfig):
@@ -391,13 +423,16 @@ def _scale(e, found, level, cfg):
     return jnp.clip(_MAD * _masked_median(jnp.abs(e), found), floor, ceil)
 
 
-def _refine_from(pyr, t, C, em, K, cfg: RefineConfig, size):
-    """Coarse-to-fine refinement from one start: the final ``(t, C)``."""
+def _refine_from(pyr, t, C, em, coarse_em, K, cfg: RefineConfig, size):
+    """Coarse-to-fine refinement from one start: the final ``(t, C)``. The coarser levels
+    search ``coarse_em`` (a uniform subset of the model), the finest the points of ``em``
+    visible at its start (:func:`_active`)."""
     for level in reversed(range(cfg.levels)):
+        active = coarse_em if level else _active(t, C, em, K, size, cfg)
 
-        def body(_, tc, level=level):
+        def body(_, tc, level=level, active=active):
             t, C = tc
-            vis, e, found, nrm, H = _residuals(pyr, t, C, em, K, level, cfg, size)
+            vis, e, found, nrm, H = _residuals(pyr, t, C, active, K, level, cfg, size)
             w = _weights(e, found, _scale(e, found, level, cfg), cfg.kernel)
             A, b = _normal_equations(e, found, nrm, H, w)
             dx = jnp.where(jnp.sum(found) >= 7, _solve(A, b), 0.0)
@@ -521,8 +556,14 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
     t0 = jnp.where(usable[:, None], t0, jnp.array([0.0, 0.0, 1.0], dtype))
     C0 = jnp.where(usable[:, None, None], C0, jnp.eye(3, dtype=dtype))
 
+    # The coarse levels search among a uniform half of the model (its highest priorities):
+    # they use at most n_active points of the contour, and the visibility test of every
+    # point at every iteration is most of their cost.
+    n_coarse = min(em.size, max(cfg.n_active, em.size // 2))
+    coarse_em = _take(em, jax.lax.top_k(em.priority, n_coarse)[1]) if cfg.levels > 1 else em
+
     def one(t, C):
-        t, C = _refine_from(pyr, t, C, em, K, cfg, size)
+        t, C = _refine_from(pyr, t, C, em, coarse_em, K, cfg, size)
         C = so3.exp(so3.log(C))  # re-orthonormalise
         return (t, C), _assess(pyr, t, C, em, K, cfg, size)
 

@@ -545,6 +545,10 @@ def evaluate(
     return summary, per_trial, examples, batch
 
 
+REFERENCE = "ekf"
+"""The method the others are compared with, pairwise on the same trials, in summaries."""
+
+
 def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ran=None) -> dict:
     """``summary["results"]`` of :func:`evaluate` from per-trial scores.
 
@@ -562,7 +566,9 @@ def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ra
     found no pose, aborted; absent for scores without ``teach_ok``), ``sr_camera`` and
     ``sr_camera_ci`` (the rate of ``success_camera`` and its Wilson interval, computed as ``sr``
     and ``sr_ci`` are; absent for scores without ``success_camera``) and ``per_object`` (the
-    same per object name).
+    same per object name). Where :data:`REFERENCE` (EKF-PBVS) ran, every other method's entry
+    also holds ``mcnemar_vs_ekf``: ``{"success": ..., "success_camera": ...}``, the exact
+    McNemar test (:func:`jaxvs.metrics.mcnemar`, ``a`` = EKF-PBVS) on the condition's trials.
     """
     object_id, adverse = np.asarray(object_id), np.asarray(adverse).astype(bool)
     ran = np.ones(object_id.shape, bool) if ran is None else np.asarray(ran, bool)
@@ -575,6 +581,18 @@ def summarize_scores(per_trial, object_id, adverse, object_names, conditions, ra
                 name: _summarize(sc, sel & (object_id == i)) for i, name in enumerate(object_names)
             }
             results.setdefault(cond, {})[m] = entry
+    if REFERENCE in per_trial:  # paired tests: every method ran the same trials
+        ref = per_trial[REFERENCE]
+        for m, sc in per_trial.items():
+            if m == REFERENCE:
+                continue
+            for cond in conditions:
+                sel = ran & (adverse == (cond == "adverse"))
+                results[cond][m][f"mcnemar_vs_{REFERENCE}"] = {
+                    k: metrics.mcnemar(np.asarray(ref[k])[sel], np.asarray(sc[k])[sel])
+                    for k in ("success", "success_camera")
+                    if k in sc and k in ref
+                }
     return results
 
 
@@ -640,7 +658,7 @@ def format_table(summary) -> str:
         lines.append(f"{cond} conditions{note}")
         lines.append(
             f"  {'method':<12} {'SR % [95% CI]':<22} {'SR cam % [95% CI]':<22} {'TE (mm)':<16} "
-            f"{'RE (deg)':<16} {'LR':<14}"
+            f"{'RE (deg)':<16} {'LR':<14} {'McNemar p vs ' + REFERENCE + ' (SR / SR cam)'}"
         )
         for m, s in res.items():
 
@@ -660,7 +678,12 @@ def format_table(summary) -> str:
             te = pm(s["te_mean"], s["te_std"], 1000.0)
             re = pm(s["re_mean"], s["re_std"], 180.0 / math.pi)
             lr = pm(s["lr_mean"], s["lr_std"])
-            lines.append(f"  {m:<12} {sr:<22} {sr_cam:<22} {te:<16} {re:<16} {lr:<14}")
+            test = s.get(f"mcnemar_vs_{REFERENCE}", {})
+            p = " / ".join(
+                f"{test[k]['p']:.3g}" if k in test else "n/a" for k in ("success", "success_camera")
+            )
+            p = p if test else ""
+            lines.append(f"  {m:<12} {sr:<22} {sr_cam:<22} {te:<16} {re:<16} {lr:<14} {p}".rstrip())
         lines.append("  per-object SR %: " + ", ".join(summary["objects"]))
         for m, s in res.items():
             cells = [

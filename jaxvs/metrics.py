@@ -42,6 +42,7 @@ __all__ = [
     "success",
     "camera_success",
     "wilson_interval",
+    "mcnemar",
     "pearson",
     "summarize",
     "V_TOL_LIN",
@@ -263,6 +264,37 @@ def wilson_interval(successes, trials, confidence=0.95):
     low = jnp.where(empty | (k <= 0), 0.0, jnp.clip(centre - half, 0.0, 1.0))
     high = jnp.where(empty | (k >= n), 1.0, jnp.clip(centre + half, 0.0, 1.0))
     return low, high
+
+
+def mcnemar(a, b) -> dict:
+    """Exact two-sided McNemar test of two methods run on the same trials (host side).
+
+    Args:
+      a, b: (B,) bool: each trial's success under method ``a`` and under method ``b`` (the
+        same trials, in the same order).
+
+    Returns ``{"a_only": n10, "b_only": n01, "p": p}``: the discordant pairs (``a`` succeeded
+    and ``b`` failed, and the reverse) and the exact two-sided p-value of the hypothesis that
+    the two methods succeed equally often, ``p = min(1, 2 P[X <= min(n10, n01)])`` with
+    ``X ~ Binomial(n10 + n01, 1/2)`` (1 when no pair is discordant). The concordant pairs carry
+    no information about the difference and do not enter.
+
+    Raises:
+      ValueError: ``a`` and ``b`` not 1-D of the same length.
+    """
+    a = np.asarray(a, bool)
+    b = np.asarray(b, bool)
+    if a.ndim != 1 or a.shape != b.shape:
+        raise ValueError(f"a and b must be (B,) of one length, got {a.shape} and {b.shape}")
+    n10 = int(np.sum(a & ~b))
+    n01 = int(np.sum(~a & b))
+    n = n10 + n01
+    k = min(n10, n01)
+    # P[X <= k] in log space: exact for any n, no overflow of the binomial coefficients.
+    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2)
+            for i in range(k + 1)]  # fmt: skip
+    tail = math.fsum(math.exp(x) for x in logs) if n else 1.0
+    return {"a_only": n10, "b_only": n01, "p": min(1.0, 2.0 * tail) if n else 1.0}
 
 
 def _scaled_to_unit(x):

@@ -39,6 +39,23 @@ __all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix",
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+
+def _gl_backend() -> None:
+    """MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when it is first imported. Where it
+    was imported before this module set the variable (``jaxvs.edges.model`` and ``jaxvs.worlds``
+    import it) it took GLFW, which needs a display: take EGL then, as this module's default."""
+    import sys
+
+    if "mujoco" not in sys.modules or os.environ.get("MUJOCO_GL") != "egl":
+        return
+    from mujoco.rendering.classic import gl_context
+
+    if getattr(gl_context, "_MUJOCO_GL", "egl") not in ("egl", "osmesa"):
+        from mujoco.egl import GLContext
+
+        gl_context.GLContext = GLContext
+        gl_context._MUJOCO_GL = "egl"
+
 _N_PRIM = 6  # primitive distractors in the pool
 _N_OCC = 2  # occluders
 _PRIM_TYPES = ("box", "sphere", "capsule", "cylinder", "ellipsoid", "box")
@@ -302,6 +319,7 @@ class Renderer(MocapCamera):
         self.m = mujoco.MjModel.from_xml_string(_scene_xml(self.model, self.cfg))
         self.d = mujoco.MjData(self.m)
         self._mj = mujoco
+        _gl_backend()
         self.gl = mujoco.Renderer(self.m, self.cfg.height, self.cfg.width)
         self.obj_geom = mujoco.mj_name2id(
             self.m, mujoco.mjtObj.mjOBJ_GEOM, f"{self.model.name}_geom"

@@ -125,6 +125,7 @@ class ServoScene(render.MocapCamera):
         self.K = render.camera_matrix(self.cfg)
         self.m = mujoco.MjModel.from_xml_string(_scene_xml(self.model, self.cfg))
         self.d = mujoco.MjData(self.m)
+        render._gl_backend()
         self.gl = mujoco.Renderer(self.m, self.cfg.height, self.cfg.width)
         name = lambda t, n: mujoco.mj_name2id(self.m, t, n)  # noqa: E731
         G, B, M = mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_MATERIAL

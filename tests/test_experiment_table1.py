@@ -118,6 +118,31 @@ def test_merged_shards_give_the_whole_tables_results(tmp_path):
     assert merged["seconds"] == 3.0 and (out / "table1_network_sr.png").exists()
 
 
+def _one_method(path, method, out):
+    """The shard at ``path`` as if it had run ``method`` alone (``--methods method``)."""
+    sh = json.loads(pathlib.Path(path).read_text())
+    sh["methods"] = {method: sh["methods"][method]}
+    sh["per_trial"]["scores"] = {method: sh["per_trial"]["scores"][method]}
+    sh["results"] = {c: {method: r[method]} for c, r in sh["results"].items()}
+    out.write_text(json.dumps(sh))
+    return str(out)
+
+
+def test_shards_split_by_part_and_by_method_merge_into_the_whole_table(tmp_path):
+    paths, whole = _shard_files(tmp_path, [["pipe"], ["gear"]])
+    split = [_one_method(p, m, tmp_path / f"{i}_{m}.json")
+             for i, p in enumerate(paths) for m in ("pbvs", "ekf")]  # fmt: skip
+    merged = table1_synthetic.merge(split)
+    assert json.loads(json.dumps(merged["results"])) == json.loads(json.dumps(whole["results"]))
+    assert list(merged["methods"]) == ["pbvs", "ekf"]  # the table's order, not the shards'
+    assert merged["reachable"] == pytest.approx(whole["reachable"])
+    assert "mcnemar_vs_ekf" in merged["results"]["normal"]["pbvs"]
+    with pytest.raises(ValueError, match="run pbvs on every object"):
+        table1_synthetic.merge(split[1:])  # pipe's pbvs missing
+    with pytest.raises(ValueError, match="run ekf on every object"):
+        table1_synthetic.merge(split + split[1:2])  # pipe's ekf twice
+
+
 def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     paths, _ = _shard_files(tmp_path, [["gear"]])
     with pytest.raises(ValueError, match="every object"):
@@ -127,7 +152,7 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     other = json.loads(pathlib.Path(paths[0]).read_text())
     other["methods"] = {"ekf": {"gate": None}}  # a shard of another version of the methods
     (tmp_path / "other.json").write_text(json.dumps(other))
-    with pytest.raises(ValueError, match="another table: methods"):
+    with pytest.raises(ValueError, match="ran ekf with other options"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
     other["methods"] = json.loads(pathlib.Path(paths[0]).read_text())["methods"]
     other["desired"] = "taught"  # a teach-by-showing table's shard

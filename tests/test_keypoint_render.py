@@ -113,3 +113,24 @@ def test_render_config_from_its_json_record_is_the_same_config():
     cfg = render.RenderConfig(height=120, width=160, distance=(0.2, 0.3), augment=False)
     record = json.loads(json.dumps(dataclasses.asdict(cfg)))  # distance becomes a list
     assert render.RenderConfig.from_dict(record) == cfg
+
+
+def test_renders_when_mujoco_was_imported_before_the_renderer_without_a_display():
+    """MuJoCo takes its OpenGL backend from MUJOCO_GL at its first import; a program that
+    imported it first (``jaxvs.edges.model``, ``jaxvs.worlds``) without the variable and without
+    a display still renders (EGL, the renderer's default)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import mujoco\n"
+        "from keypoint_net import render\n"
+        "with render.Renderer('gear', render.RenderConfig(height=48, width=64)) as r:\n"
+        "    s = r.sample(0, 0)\n"
+        "print(s.rgb.shape, int(s.rgb.max()) > 0)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("(48, 64, 3) True")

@@ -1,5 +1,6 @@
 """Properties of the evaluation metrics (jaxvs.metrics, paper Section VI-C)."""
 
+import math
 import re
 
 import jax
@@ -453,3 +454,35 @@ def test_camera_success_accepts_a_half_turn_limit():
     T_co, T_cdo = _camera_case(0.0, 179.9)
     assert bool(metrics.camera_success(T_co, T_cdo, 0.01, 180))
     assert not bool(metrics.camera_success(T_co, T_cdo, 0.01, 179.8))
+
+
+# Paired comparison of two methods on the same trials
+
+
+def test_mcnemar_counts_the_discordant_pairs_and_gives_the_exact_binomial_p():
+    # 7 trials where a alone succeeds, 1 where b alone does, 12 concordant ones that do not
+    # count: p = 2 P[Binomial(8, 1/2) <= 1] = 2 * 9 / 256.
+    a = np.array([1] * 7 + [0] + [1] * 6 + [0] * 6, bool)
+    b = np.array([0] * 7 + [1] + [1] * 6 + [0] * 6, bool)
+    out = metrics.mcnemar(a, b)
+    assert (out["a_only"], out["b_only"]) == (7, 1)
+    assert out["p"] == pytest.approx(18 / 256, rel=1e-12)
+    assert metrics.mcnemar(b, a)["p"] == pytest.approx(out["p"], rel=1e-12)  # two-sided
+
+
+def test_mcnemar_of_equal_methods_is_one_and_of_a_clean_sweep_small():
+    a = np.array([True, False, True])
+    assert metrics.mcnemar(a, a) == {"a_only": 0, "b_only": 0, "p": 1.0}
+    assert metrics.mcnemar(np.ones(5, bool), np.zeros(5, bool))["p"] == pytest.approx(2 / 32)
+    # Large n stays finite and exact: 150 trials, 20 against 5 discordant pairs.
+    big_a = np.array([1] * 20 + [0] * 5 + [1] * 125, bool)
+    big_b = np.array([0] * 20 + [1] * 5 + [1] * 125, bool)
+    exact = 2 * sum(math.comb(25, i) for i in range(6)) / 2**25
+    assert metrics.mcnemar(big_a, big_b)["p"] == pytest.approx(exact, rel=1e-10)
+
+
+def test_mcnemar_refuses_unpaired_inputs():
+    with pytest.raises(ValueError, match="a and b"):
+        metrics.mcnemar(np.ones(3, bool), np.ones(4, bool))
+    with pytest.raises(ValueError, match="a and b"):
+        metrics.mcnemar(np.ones((2, 2), bool), np.ones((2, 2), bool))

@@ -25,7 +25,8 @@
 #   REFINE=edges TRIALS=30 bash benchmarks/gpu_session.sh table1-parallel gear zigzag cat pipe connector
 #                                                the same shards, every part at once, METHODS
 #                                                (default "ekf pbvs ibvs") one after another,
-#                                                one shard per part and method
+#                                                one shard per part and method (EACH=1: a
+#                                                process per part and method, all at once)
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
 #                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
 #                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
@@ -153,14 +154,22 @@ case "$phase" in
     # "ekf pbvs ibvs") one after another while BUDGET (default 540) lasts, each method its own
     # shard; the shards come back in one archive, shards.tar.gz (merge them with
     # table1_synthetic --merge: shards may split the parts and the methods).
+    # EACH=1: one process per part and method, all at once.
     shift
-    n=$#
-    (( n )) || { echo "table1-parallel: name at least one part"; exit 2; }
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 2))")
+    (( $# )) || { echo "table1-parallel: name at least one part"; exit 2; }
+    ms=(${METHODS:-ekf pbvs ibvs})
+    jobs=("$@")
+    if [[ ${EACH:-0} == 1 ]]; then
+      jobs=(); for part in "$@"; do for m in "${ms[@]}"; do jobs+=("$part:$m"); done; done
+    fi
+    n=${#jobs[@]}
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 3))")
     mkdir -p /tmp/shards
-    for part in "$@"; do
+    for job in "${jobs[@]}"; do
+      part=${job%%:*}
+      [[ $job == *:* ]] && job_ms=("${job#*:}") || job_ms=("${ms[@]}")
       {
-        for m in ${METHODS:-ekf pbvs ibvs}; do
+        for m in "${job_ms[@]}"; do
           left=$(( ${BUDGET:-540} - ($(date +%s) - t_call) ))
           (( left >= ${MIN_LEFT:-120} )) || { echo "$part $m: $left s left, not run"; break; }
           echo "== $part $m at $(( $(date +%s) - t_call )) s, $left s left"
@@ -170,14 +179,14 @@ case "$phase" in
             --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS}
           echo "exit status $? at $(( $(date +%s) - t_call )) s"
         done
-      } 2>&1 | clean > "/tmp/shards/log_$part.txt" &
+      } 2>&1 | clean > "/tmp/shards/log_${job/:/_}.txt" &
     done
     wait
     (cd /tmp/shards && tar czf "$OUT/shards.tar.gz" $(find . -name "table1_network*.json"))
     {
       cat "$OUT/gpu.txt"
-      for part in "$@"; do echo "== log of $part"; tr '\r' '\n' < "/tmp/shards/log_$part.txt" \
-        | grep -v "it/s\|s/it\|trial/s\|warp"; done
+      for job in "${jobs[@]}"; do echo "== log of $job"; tr '\r' '\n' \
+        < "/tmp/shards/log_${job/:/_}.txt" | grep -v "it/s\|s/it\|trial/s\|warp"; done
     } > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     grep -E "^==|SR|exit status|wrote|rror" "$OUT/logs.txt"

@@ -82,6 +82,7 @@ KERNELS = ("tukey", "cauchy")
 _TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
 _CAUCHY_C = 2.385
 _MAD = 1.4826  # median absolute deviation -> standard deviation at the Gaussian
+_COARSE_SHARE = 2  # the coarse levels search the model's highest-priority 1 / _COARSE_SHARE
 
 
 # --------------------------------------------------------------------------------------------
@@ -559,7 +560,7 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
     # The coarse levels search among a uniform half of the model (its highest priorities):
     # they use at most n_active points of the contour, and the visibility test of every
     # point at every iteration is most of their cost.
-    n_coarse = min(em.size, max(cfg.n_active, em.size // 2))
+    n_coarse = min(em.size, max(cfg.n_active, em.size // _COARSE_SHARE))
     coarse_em = _take(em, jax.lax.top_k(em.priority, n_coarse)[1]) if cfg.levels > 1 else em
 
     def one(t, C):

@@ -299,8 +299,7 @@ def gear_edges():
 def test_refined_measurement_is_the_refined_pose_and_falls_back_to_the_network(gear_edges):
     """A perfect prior on a normal (clean) render: the keypoints are the refined pose's, within
     a pixel (RMS) of the truth. A refinement that is never trusted (an impossible residual
-    bound), or one on a black frame (a stopped trial's), reports the network's keypoints
-    exactly."""
+    bound), or one on a black frame (a stopped trial's), reports the network's keypoints."""
     (factory, args), K = gear_edges
     sc = _scenario(False)
     X = jnp.asarray(objects.get("gear").keypoints, jnp.float32)
@@ -330,10 +329,13 @@ def test_refined_measurement_is_the_refined_pose_and_falls_back_to_the_network(g
     err = np.linalg.norm(np.asarray(m_e.z) - np.asarray(uv), axis=-1)
     assert np.sqrt(np.mean(err**2)) < 1.0, err
     assert np.all(np.linalg.eigvalsh(np.asarray(m_e.Q)) > 0)
-    # never trusted: the network's own keypoints
+    # never trusted: the network's own keypoints (the network runs twice in this program, and
+    # XLA may fuse the two differently: float32 rounding apart, which the voting's covariance
+    # refit amplifies, so to 1e-4 of each array's scale)
     assert not bool(st_n.refine_ok) and np.asarray(m_net.mask).sum() >= 4
     for a, b in zip(jax.tree.leaves(m_never), jax.tree.leaves(m_net), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4 * max(1.0, float(np.abs(b).max())))
     # a black image (a stopped trial's frame): no edges, so whatever the network makes of it
     assert not bool(st_b.refine_ok) and not np.isfinite(float(st_b.refine_rms))
     for a, b in zip(jax.tree.leaves(m_black), jax.tree.leaves(m_net_black), strict=True):

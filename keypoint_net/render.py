@@ -56,6 +56,7 @@ def _gl_backend() -> None:
         gl_context.GLContext = GLContext
         gl_context._MUJOCO_GL = "egl"
 
+
 _N_PRIM = 6  # primitive distractors in the pool
 _N_OCC = 2  # occluders
 _PRIM_TYPES = ("box", "sphere", "capsule", "cylinder", "ellipsoid", "box")

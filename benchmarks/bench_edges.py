@@ -33,6 +33,7 @@ import numpy as np
 from benchmarks import edge_cases
 
 _BINS = (6, 10, 15, 20, 30, 40)
+_OCC_BINS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.01)  # hidden share of the part's silhouette
 
 
 @functools.cache
@@ -167,7 +168,7 @@ def main(argv=None) -> None:
     print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'part':<10} {'cond':<8} {'method':<10} {'n':>4} {'start':>6} {'px':>7} {'<1px%':>6} "
           f"{'ok%':>6} {'okbad%':>6} {'ms':>7}")  # fmt: skip
-    rows, calib, basin = [], [], []
+    rows, calib, basin, by_occ = [], [], [], []
     for name in args.parts.split(","):
         obj = visp_mbt.load_part(name)
         X = np.asarray(obj.keypoints, np.float64)
@@ -183,6 +184,14 @@ def main(argv=None) -> None:
                 r = _row(name, cond, f"edges+j{jitter}", final, start, oks, ms)
                 rows.append(r)
                 _print(r)
+                if cond == "occluded":  # converged against the hidden share of the outline
+                    occ = np.array([c.occlusion for c in cs])
+                    for lo, hi in zip(_OCC_BINS[:-1], _OCC_BINS[1:], strict=True):
+                        sel = (occ >= lo) & (occ < hi)
+                        by_occ.append({"part": name, "jitter": jitter, "hidden_lo": lo,
+                                       "hidden_hi": min(hi, 1.0), "n": int(sel.sum()),
+                                       "converged_pct": float(100 * np.mean(final[sel] < 1.0))
+                                       if sel.any() else None})  # fmt: skip
                 cover, factor = _coverage(cs, poses, oks, covs, X, K)
                 calib.append({"part": name, "condition": cond, "jitter": jitter,
                               "coverage_95": cover, "cov_factor_for_95": factor})  # fmt: skip
@@ -222,11 +231,23 @@ def main(argv=None) -> None:
     for c in calib:
         print(f"  {c['part']:<10} {c['condition']:<8} j{c['jitter']}: {c['coverage_95']}, "
               f"{c['cov_factor_for_95']}")  # fmt: skip
+    if by_occ:
+        print("occluded renders: converged % by hidden share of the silhouette (pooled parts)")
+        for jitter in sorted({b["jitter"] for b in by_occ}):
+            cells = []
+            for lo in _OCC_BINS[:-1]:
+                bs = [
+                    b for b in by_occ if b["jitter"] == jitter and b["hidden_lo"] == lo and b["n"]
+                ]
+                n = sum(b["n"] for b in bs)
+                pct = sum(b["converged_pct"] * b["n"] for b in bs) / n if n else float("nan")
+                cells.append(f"{lo:.0%}-: {pct:.0f} (n={n})")
+            print(f"  j{jitter}: " + ", ".join(cells))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"rows": rows, "calibration": calib, "basin": basin,
-                                   "args": vars(args)}, indent=1))  # fmt: skip
+                                   "by_occlusion": by_occ, "args": vars(args)}, indent=1))  # fmt: skip
         print(f"wrote {out}")
         if basin:
             basin_figure(basin, out.with_suffix(".basin.png"))

@@ -45,10 +45,13 @@ def _fmt(mean, std, scale=1.0):
 
 
 def format_side_by_side(summary) -> str:
+    """Our SR (ADD and camera-pose rules, Wilson 95 %), TE, RE, LR and the exact McNemar
+    p-values against EKF-PBVS (ADD / camera; :func:`jaxvs.metrics.mcnemar`) beside the paper's
+    Table I."""
     lines = [
         f"{'cond':<8} {'method':<9} | {'SR % [95% CI]':<20} {'SR cam %':<20} {'TE mm':<14} "
         f"{'RE deg':<13} "
-        f"{'LR':<12} | paper: {'SR %':<6} {'TE mm':<12} {'RE deg':<12} {'LR':<11}"
+        f"{'LR':<12} {'p vs EKF':<15} | paper: {'SR %':<6} {'TE mm':<12} {'RE deg':<12} {'LR':<11}"
     ]
     for cond, res in summary["results"].items():
         for m, s in res.items():
@@ -70,11 +73,15 @@ def format_side_by_side(summary) -> str:
                 else f"{100 * p['sr']:<12.1f} {_fmt(*p['te_mm']):<12} {_fmt(*p['re_deg']):<12} "
                 f"{_fmt(*p['lr']):<11}"
             )
+            test = s.get(f"mcnemar_vs_{evaluation.REFERENCE}", {})
+            p_vs = " / ".join(
+                f"{test[k]['p']:.2g}" if k in test else "n/a" for k in ("success", "success_camera")
+            )
             lines.append(
                 f"{cond:<8} {LABELS[m]:<9} | {sr:<20} {cam:<20} "
                 f"{_fmt(s['te_mean'], s['te_std'], 1e3):<14} "
                 f"{_fmt(s['re_mean'], s['re_std'], 180 / math.pi):<13} "
-                f"{_fmt(s['lr_mean'], s['lr_std']):<12} | {paper}"
+                f"{_fmt(s['lr_mean'], s['lr_std']):<12} {p_vs if test else '':<15} | {paper}"
             )
     return "\n".join(lines)
 

@@ -246,3 +246,16 @@ def test_box_clearance_is_zero_inside_and_the_gap_outside():
     d = _common.box_clearance(pts, centre, half, C, valid)
     np.testing.assert_allclose(d, [0.0, 0.04, math.sqrt(2) * 0.01], atol=1e-12)
     assert np.isinf(_common.box_clearance(pts, centre, half, C, ~valid)).all()
+
+
+def test_the_side_by_side_table_gives_each_baseline_its_mcnemar_p_against_ekf(tmp_path):
+    _, whole = _shard_files(tmp_path, [["gear", "pipe"]])
+    rows = {
+        (line.split()[0], line.split()[1]): line
+        for line in table1_synthetic.format_side_by_side(whole).splitlines()[1:]
+    }
+    for cond in ("normal", "adverse"):
+        test = whole["results"][cond]["pbvs"]["mcnemar_vs_ekf"]
+        ours = rows[(cond, "PBVS")].split("|")[1]
+        assert f"{test['success']['p']:.2g} / {test['success_camera']['p']:.2g}" in ours
+        assert "/" not in rows[(cond, "EKF-PBVS")].split("|")[1].split("±")[-1]  # no p for itself

@@ -5,11 +5,12 @@ Modules (one concept each; see README.md):
   camera      pinhole projection and its Jacobian
   ekf         keypoint EKF on SE(3): init, predict, update
   control     probabilistic PBVS: velocity, velocity covariance, entropy, slow-down
+  alpha_beta  constant-velocity alpha-beta smoothing of a pose on SE(3) (a baseline's filter)
   flat        one buffer in, one buffer out: a step's pytree carry as one flat vector
   edges       model-based edge refinement of a pose on an image (edge_model, edge_image)
 """
 
-from jaxvs import camera, control, edges, ekf, flat, se3, so3
+from jaxvs import alpha_beta, camera, control, edges, ekf, flat, se3, so3
 from jaxvs.control import (
     entropy,
     pbvs_velocity,
@@ -22,6 +23,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "EKFState",
+    "alpha_beta",
     "camera",
     "control",
     "edges",

@@ -52,6 +52,7 @@ METHODS: dict[str, tuple[str, dict]] = {
     "pbvs": ("pbvs", dict(robust="none")),
     "pbvs-huber": ("pbvs", dict(robust="huber")),
     "pbvs-cauchy": ("pbvs", dict(robust="cauchy")),
+    "pbvs-ab": ("pbvs", dict(robust="cauchy", alpha_beta=(0.5, 0.5**2 / 1.5))),
     "ekf": ("ekf", dict(gate=0.99, init_robust="cauchy")),
     "ekf-nogate": ("ekf", dict(gate=None, init_robust="cauchy")),
     "ekf-paper": ("ekf", dict(gate=None, propagation="paper", init_robust="cauchy")),
@@ -67,7 +68,10 @@ initialised by the plain PnP (our ``ekf`` until 2026-12-15); ``ekf-reinit`` is `
 lockout recovery of :func:`jaxvs.servo.ekf_controller` (``reinit_after=15``, as ``jaxvs serve``'s
 ``lost_frames``); the baselines ``ibvs`` and ``pbvs``
 are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-huber`` and
-``pbvs-cauchy`` the same PBVS on a robust per-frame PnP. ``mbt`` is the model-based-tracker
+``pbvs-cauchy`` the same PBVS on a robust per-frame PnP, and ``pbvs-ab`` that PBVS on the
+Cauchy PnP smoothed by a constant-velocity alpha-beta filter on SE(3) (``alpha = 0.5``,
+``beta = alpha^2 / (2 - alpha)``, Kalata's relation; :mod:`jaxvs.alpha_beta`), the filter a
+practitioner tries first. ``mbt`` is the model-based-tracker
 baseline (ViSP's classic pipeline for textureless parts): PBVS on the pose of an edge tracker
 initialised once from the network, which needs a detector with that mode
 (:data:`DETECTOR_MODES`)."""

@@ -34,6 +34,7 @@ import numpy as np
 
 from jaxvs import _linalg as la
 from jaxvs import _precision, control, ekf, ibvs, metrics, pnp, se3, so3
+from jaxvs import alpha_beta as alpha_beta_filter
 from jaxvs._checks import choice, concrete_values, finite_positive, int_at_least, real_number
 from jaxvs.detector import Detector, Measurement, Prior, stateless
 from jaxvs.worlds import World
@@ -566,8 +567,19 @@ def pbvs_controller(
     warm_start: bool = True,
     slowdown: Slowdown | None = None,
     velocity_jacobian: control.VelocityJacobian = "jacfwd",
+    alpha_beta: tuple[float, float] | None = None,
+    dt: float | None = None,
+    lost_frames: int = 15,
 ) -> Controller:
     """PBVS on a per-frame uncertainty-weighted PnP pose (the paper's PBVS+PVNet baseline).
+
+    ``alpha_beta = (alpha, beta)``: the PnP poses are smoothed by a constant-velocity
+    alpha-beta filter on SE(3) (:mod:`jaxvs.alpha_beta`, period ``dt``, required then) before
+    the law, the baseline a practitioner tries before a Kalman filter; a frame whose PnP fails
+    coasts on the filter's prediction, ``lost_frames`` such frames in a row stop the robot
+    (zero velocity) until a PnP pose restarts the filter. The velocity covariance is then the
+    PnP covariance times the filter's steady-state variance factor
+    (:func:`jaxvs.alpha_beta.variance_factor`).
 
     ``warm_start``: each frame's LM also starts from the previous frame's pose (as
     ``cv2.solvePnP(useExtrinsicGuess=True)``); the closed-form DLT start is always tried, so every
@@ -584,6 +596,18 @@ def pbvs_controller(
     first = _pnp_init(X_o, K, robust)
     track = _pnp_track(X_o, K, robust, warm_start)
     scale_fn = slowdown.apply if slowdown is not None else _no_slowdown
+    if alpha_beta is not None:
+        if dt is None:
+            raise ValueError("dt (the frame period, s) is required with alpha_beta")
+        finite_positive(dt, "dt")
+        int_at_least(lost_frames, "lost_frames", 1)
+        if not (isinstance(alpha_beta, tuple | list) and len(alpha_beta) == 2):
+            raise ValueError(f"alpha_beta must be (alpha, beta), got {alpha_beta!r}")
+        a, b = alpha_beta_filter.check_gains(*alpha_beta)
+        return _alpha_beta_pbvs(
+            X_o, K, gain, first, track, scale_fn, velocity_jacobian, robust,
+            (a, b, float(dt), int(lost_frames)),
+        )  # fmt: skip
 
     def init(T_cdo, meas):
         T, info = first(meas)
@@ -601,6 +625,47 @@ def pbvs_controller(
             Sigma_v=Sigma, entropy=h, scale=s, T_co_est=T, ok=info.ok, n_used=info.n_valid
         )
         new = dataclasses.replace(cs, T_prev=T_keep, pose_ok=info.ok, P=info.cov)
+        return new, v, extras
+
+    teach = pnp_teacher(X_o, K, robust)
+    return Controller(init=init, step=step, teach=teach, prior=_pnp_prior)
+
+
+def _alpha_beta_pbvs(X_o, K, gain, first, track, scale_fn, jac, robust, opts) -> Controller:
+    """:func:`pbvs_controller` with ``alpha_beta``: ``aux`` is the filter's state and the
+    number of frames since its last PnP pose."""
+    alpha, beta, dt, lost = opts
+    factor = alpha_beta_filter.variance_factor(alpha, beta)
+
+    def init(T_cdo, meas):
+        T, info = first(meas)
+        C, t = se3.to_rt(T)
+        misses = jnp.where(info.ok, 0, lost).astype(jnp.int32)
+        aux = (alpha_beta_filter.init(t, C), misses)
+        T_cdo = jnp.asarray(T_cdo, X_o.dtype)
+        return PnPControllerState(T_prev=T, T_cdo=T_cdo, aux=aux, pose_ok=info.ok, P=info.cov)
+
+    def step(cs: PnPControllerState, meas):
+        ab, misses = cs.aux
+        T, info = track(cs.T_prev, meas)
+        C_m, t_m = se3.to_rt(T)
+        restart = info.ok & (misses >= lost)  # lost, or never started: begin again at rest
+        ab = jax.tree.map(
+            lambda a, b: jnp.where(restart, a, b),
+            alpha_beta_filter.init(t_m, C_m),
+            alpha_beta_filter.update(ab, t_m, C_m, info.ok, dt, alpha, beta),
+        )
+        misses = jnp.where(info.ok, 0, jnp.minimum(misses + 1, lost)).astype(jnp.int32)
+        live = misses < lost
+        P = jnp.where(info.ok, factor * info.cov, cs.P)
+        v, Sigma, h = _velocity_and_covariance(ab.t, ab.C, P, cs.T_cdo, gain, jac)
+        v, s = scale_fn(v, h)
+        v = jnp.where(live, v, 0.0)
+        T_f = se3.from_rt(ab.C, ab.t)
+        extras = Extras(
+            Sigma_v=Sigma, entropy=h, scale=s, T_co_est=T_f, ok=live, n_used=info.n_valid
+        )
+        new = dataclasses.replace(cs, T_prev=T_f, aux=(ab, misses), pose_ok=live, P=P)
         return new, v, extras
 
     teach = pnp_teacher(X_o, K, robust)
@@ -680,7 +745,7 @@ def make_controller(method: str, X_o, K, dt: float, **kwargs) -> Controller:
     if method == "ekf":
         return ekf_controller(X_o, K, dt, **kwargs)
     if method == "pbvs":
-        return pbvs_controller(X_o, K, **kwargs)
+        return pbvs_controller(X_o, K, **({"dt": dt} if "alpha_beta" in kwargs else {}), **kwargs)
     if method == "ibvs":
         return ibvs_controller(X_o, K, **kwargs)
     raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")

@@ -745,7 +745,7 @@ def make_controller(method: str, X_o, K, dt: float, **kwargs) -> Controller:
     if method == "ekf":
         return ekf_controller(X_o, K, dt, **kwargs)
     if method == "pbvs":
-        return pbvs_controller(X_o, K, **({"dt": dt} if "alpha_beta" in kwargs else {}), **kwargs)
+        return pbvs_controller(X_o, K, dt=dt, **kwargs)  # dt: the alpha-beta option's period
     if method == "ibvs":
         return ibvs_controller(X_o, K, **kwargs)
     raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")

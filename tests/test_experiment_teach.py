@@ -8,14 +8,30 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
-
 from experiments import teach_by_showing as tbs  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    return run_experiment(tbs, tmp_path_factory, "teach_by_showing", "teach_by_showing.json")
+    """The quick run in a fresh interpreter: in a test worker that has already run many other
+    programs, loading this experiment's episodes from the persistent compile cache has crashed
+    inside XLA's deserialiser (a segfault, not reproducible alone); a fresh process reads the
+    same cache entries without it."""
+    import json
+    import os
+    import subprocess
+
+    out = tmp_path_factory.mktemp("teach_by_showing")
+    code = (
+        "import sys; from experiments import teach_by_showing as t; "
+        f"sys.exit(t.main(['--quick', '--out', {str(out)!r}]))"
+    )
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, timeout=900)
+    return proc.returncode, out, json.loads((out / "teach_by_showing.json").read_text())
 
 
 def test_the_quick_run_covers_both_targets_for_its_methods_and_conditions(run):

@@ -49,3 +49,15 @@ def test_each_shard_names_the_weights_that_ship(path):
     shard = json.loads(path.read_text())
     for part, sha in shard["weights_sha256"].items():
         assert sha == _common.weights_sha256(part), f"{path.name}: {part}'s weights changed"
+
+
+EDGE_SHARDS = sorted((RESULTS / "edges_shards").glob("*/table1_network_edges_*.json"))
+
+
+def test_the_committed_edge_refined_table_is_the_merge_of_its_shards():
+    committed = json.loads((RESULTS / "table1_network_edges.json").read_text())
+    merged = json.loads(json.dumps(table1_synthetic.merge([str(p) for p in EDGE_SHARDS])))
+    assert merged["refine"] == committed["refine"] == "edges"
+    assert merged["results"] == committed["results"]
+    runs = sorted((s["run_objects"][0], *s["methods"]) for s in merged["shards"])
+    assert runs == sorted((o, m) for o in _common.OBJECTS for m in ("ibvs", "pbvs", "ekf"))

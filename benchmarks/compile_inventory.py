@@ -6,8 +6,8 @@ Point it at the test suite's cache after a cold run to see where the compile tim
 
     python -m benchmarks.compile_inventory [CACHE_DIR] [--top 30]
 
-``CACHE_DIR`` defaults to ``$JAXVS_CACHE``, else the suite's default
-(``jaxvs-test-xla-cache`` in the system's temporary folder). The recorded times come from JAX's
+``CACHE_DIR`` defaults to the test suite's (``jaxvs-test-cache/xla`` in the system's temporary
+folder, or ``$JAXVS_CACHE_DIR/xla``). The recorded times come from JAX's
 own cache entries (``jax._src.compilation_cache``, a private module: this is a developer's tool,
 not part of the library); an entry that cannot be read is counted and skipped.
 """
@@ -44,9 +44,10 @@ def inventory(cache_dir: str) -> tuple[list[tuple[float, str]], int]:
 
 
 def main(argv=None) -> int:
-    default = os.environ.get(
-        "JAXVS_CACHE", os.path.join(tempfile.gettempdir(), "jaxvs-test-xla-cache")
+    root = os.environ.get(
+        "JAXVS_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jaxvs-test-cache")
     )
+    default = os.path.join(root, "xla")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("cache_dir", nargs="?", default=default)
     p.add_argument("--top", type=int, default=30, help="program names to list")

@@ -18,7 +18,7 @@ estimate. The experiment runs Table I's trials and run keys with IBVS, PBVS and 
 The persistent model holds each keypoint's offset fixed over all views, so teaching cancels it
 completely: an upper bound. A network's error changes as the view does, and only the rendered
 loop measures how much teaching recovers there (``jaxvs evaluate --detector network --desired
-taught``; README). Success is judged against the given desired pose throughout. Each run is
+taught``; docs/keypoint-network.md, "Teach-by-showing"). Success is judged against the given desired pose throughout. Each run is
 made with the paper's stop (5 mm/s) and a tight one (``--v-tol-lin`` 1 mm/s, twice the steps),
 since the paper's stop alone leaves up to about 5 mm, which hides what the target's error is.
 

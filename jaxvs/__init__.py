@@ -8,9 +8,10 @@ Modules (one concept each; see README.md):
   alpha_beta  constant-velocity alpha-beta smoothing of a pose on SE(3) (a baseline's filter)
   flat        one buffer in, one buffer out: a step's pytree carry as one flat vector
   edges       model-based edge refinement of a pose on an image (edge_model, edge_image)
+  cache       the folder of compiled programs and renders; enable() turns the XLA cache on
 """
 
-from jaxvs import alpha_beta, camera, control, edges, ekf, flat, se3, so3
+from jaxvs import alpha_beta, cache, camera, control, edges, ekf, flat, se3, so3
 from jaxvs.control import (
     entropy,
     pbvs_velocity,
@@ -24,6 +25,7 @@ __version__ = "0.1.0"
 __all__ = [
     "EKFState",
     "alpha_beta",
+    "cache",
     "camera",
     "control",
     "edges",

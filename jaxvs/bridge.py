@@ -1504,7 +1504,7 @@ class Server:
         self._frame_status: str | None = None
 
     def _log_reply(self, reply: dict) -> None:
-        """An INFO line (``jaxvs serve`` shows them unless ``--quiet``) for every request but a
+        """An INFO line (``jaxvs serve --verbose`` shows them) for every request but a
         frame, and for a frame whose status differs from the previous frame's (the robot
         starting, stopping, getting lost and found again), with the reason."""
         type_, status, err = reply.get("type"), reply.get("status"), reply.get("error")

@@ -21,7 +21,8 @@ def add_commands(sub) -> None:
     s.add_argument(
         "--object",
         default="gear",
-        help="built-in part (jaxvs.objects.names()) or, with --mesh, yours",
+        help="built-in part (jaxvs.objects.names()), the path of your part's CAD file (STL/OBJ/"
+        "PLY; the part is named by its stem) or, with --mesh, your part's name",
     )
     s.add_argument(
         "--mesh", default=None, help="your part's CAD file (STL/OBJ/PLY; jaxvs.objects.load)"
@@ -55,10 +56,12 @@ def add_commands(sub) -> None:
         "frames, and images of --size taken with --intrinsics; see PROTOCOL.md)",
     )
     s.add_argument(
-        "--quiet",
+        "--verbose",
         action="store_true",
-        help="log warnings only: no line per request, nor per change of a frame's status",
+        help="log a line per request and per change of a frame's status (default: warnings "
+        "and errors only)",
     )
+    s.add_argument("--quiet", action="store_true", help="warnings and errors only (the default)")
     s.add_argument(
         "--cpu",
         type=int,
@@ -97,13 +100,21 @@ def _read_pose(path: str):
     return data
 
 
-def cmd_serve(args) -> int:
+def configure_logging(verbose: bool) -> None:
+    """``jaxvs serve``'s logging: warnings and errors only (jax's own INFO lines, such as the
+    backends it could not start, stay out), and with ``verbose`` the bridge's INFO line per
+    request (:class:`jaxvs.bridge.Server`)."""
     import logging
 
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("jaxvs.bridge").setLevel(logging.INFO if verbose else logging.NOTSET)
+
+
+def cmd_serve(args) -> int:
     from jaxvs import bridge
     from jaxvs.cli import enable_compilation_cache, part_from_args
 
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
+    configure_logging(args.verbose and not args.quiet)
     if (args.curve_secret is None) != (args.curve_clients is None):
         print("error: --curve-secret and --curve-clients go together", file=sys.stderr)
         return 2
@@ -131,6 +142,22 @@ def cmd_serve(args) -> int:
         xla_options.sync_dispatch(args.dispatch == "sync")  # before JAX's first computation
     except RuntimeError as err:  # serve called in a process that has computed already
         print(f"warning: --dispatch {args.dispatch} not applied: {err}", file=sys.stderr)
+    from jaxvs import objects
+
+    if objects.is_path(args.object):  # --object PATH: --object STEM --mesh PATH
+        if args.mesh is not None:
+            print(
+                f"error: --object {args.object} is a file and --mesh {args.mesh} another: give "
+                "the part's file once, as --object PATH or as --object NAME --mesh PATH",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            name, _ = objects.part_source(args.object)  # a missing file, a directory, a clash
+        except (OSError, ValueError) as err:
+            print(f"error: --object: {err}", file=sys.stderr)
+            return 2
+        args.mesh, args.object = args.object, name
     fx, fy, cx, cy = args.intrinsics
     fields = {
         "object": args.object,

@@ -13,22 +13,10 @@ import time
 
 
 def enable_compilation_cache() -> None:
-    """Persistent XLA cache (``$JAXVS_CACHE`` or ~/.cache/jaxvs/xla): later runs skip compiling.
+    """The persistent XLA cache in ``$JAXVS_CACHE_DIR/xla`` (:func:`jaxvs.cache.enable`)."""
+    from jaxvs import cache
 
-    Programs that compile in under a second are not kept, unless JAX's own
-    ``$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise (it is then left as set)."""
-    import jax
-
-    path = os.environ.get(
-        "JAXVS_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "jaxvs", "xla")
-    )
-    try:
-        os.makedirs(path, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except (OSError, AttributeError):  # read-only home or an old jax: compile every time
-        pass
+    cache.enable()
 
 
 # jaxvs.objects.UserPart's options -> (argparse dest, flag) of add_part_arguments
@@ -40,26 +28,47 @@ _PART_FLAGS = {
 
 
 def add_part_arguments(parser) -> None:
-    """``--units``, ``--keypoints`` and ``--symmetric``: how ``--mesh`` is loaded
-    (:func:`jaxvs.objects.load`); read back by :func:`part_from_args`."""
+    """``--units``, ``--keypoints`` and ``--symmetric``: how a part given as a CAD file (a path
+    as the part, or ``--mesh PATH``) is loaded (:func:`jaxvs.objects.load`); read back by
+    :func:`part_options` and :func:`part_from_args`."""
     parser.add_argument(
         "--units",
         choices=("auto", "m", "mm"),
         default=None,
-        help="with --mesh: the file's length unit (default auto: more than 1 unit across is mm)",
+        help="your part's CAD file: its length unit (default auto: more than 1 unit across is mm)",
     )
     parser.add_argument(
         "--keypoints",
         type=int,
         default=None,
         metavar="N",
-        help="with --mesh: N surface keypoints by FPS, plus the centre (default 8)",
+        help="your part's CAD file: N surface keypoints by FPS, plus the centre (default 8)",
     )
     parser.add_argument(
         "--symmetric",
         action="store_true",
-        help="with --mesh: the part has a pose-ambiguous symmetry (scored by ADD-S)",
+        help="your part's CAD file: the part has a pose-ambiguous symmetry (scored by ADD-S)",
     )
+
+
+def part_options(args) -> dict:
+    """The options of :func:`add_part_arguments` given on the command line, as
+    :class:`jaxvs.objects.UserPart`'s keywords (``units``, ``n_keypoints``, ``symmetric``).
+
+    Raises:
+      ValueError: ``--keypoints`` below 1.
+    """
+    values = {k: getattr(args, dest) for k, (dest, _) in _PART_FLAGS.items()}
+    given = {k: v for k, v in values.items() if v is not None and v is not False}
+    if given.get("n_keypoints", 1) < 1:
+        raise ValueError(f"--keypoints must be >= 1, got {args.keypoints}")
+    return given
+
+
+def _part_flags(given: dict) -> str:
+    """``"--units applies"``, ``"--keypoints and --symmetric apply"``."""
+    flags = " and ".join(_PART_FLAGS[k][1] for k in given)
+    return f"{flags} {'applies' if len(given) == 1 else 'apply'}"
 
 
 def part_from_args(args):
@@ -74,15 +83,12 @@ def part_from_args(args):
     given = {k: v for k, v in values.items() if v is not None and v is not False}
     if getattr(args, "mesh", None) is None:
         if given:
-            flags = " and ".join(_PART_FLAGS[k][1] for k in given)
-            verb = "applies" if len(given) == 1 else "apply"
             raise ValueError(
-                f"{flags} {verb} only to your own part: give its CAD file with --mesh PATH (a "
-                "built-in part's units and keypoints are fixed)"
+                f"{_part_flags(given)} only to your own part: give its CAD file with --mesh PATH "
+                "or as --object PATH (a built-in part's units and keypoints are fixed)"
             )
         return None
-    if given.get("n_keypoints", 1) < 1:
-        raise ValueError(f"--keypoints must be >= 1, got {args.keypoints}")
+    given = part_options(args)
     from jaxvs import objects
 
     return objects.UserPart(args.mesh, **given)
@@ -91,7 +97,7 @@ def part_from_args(args):
 def demo_keypoints():
     """Nine keypoints (N, 3), m, of an asymmetric 6 x 4 x 3 cm L-shaped part (8 corners-ish + centre).
 
-    The part ``jaxvs demo`` servoes on, also used by the README's example, benchmarks and tests:
+    The part ``jaxvs demo`` servoes on, also used by benchmarks and tests:
     keypoints only, with no mesh, so not one of the :mod:`jaxvs.objects` parts (the servo needs
     only 2D-3D correspondences).
     """
@@ -230,6 +236,29 @@ def _names(text: str, flag: str, what: str, choices) -> list[str]:
     return names
 
 
+def _parts(text: str, options: dict) -> list:
+    """``--objects``: comma-separated built-in names and CAD file paths, mixed; the paths as
+    :class:`jaxvs.objects.UserPart` s with ``options`` (:func:`part_options`), the names as given
+    (:func:`jaxvs.objects.is_path` tells them apart).
+
+    Raises:
+      ValueError: options without a path among the parts.
+    """
+    from jaxvs import objects
+
+    specs = [s.strip() for s in text.split(",") if s.strip()]
+    paths = [objects.is_path(s) for s in specs]
+    if options and not any(paths):
+        raise ValueError(
+            f"{_part_flags(options)} only to your own parts: give their CAD files' paths in "
+            "--objects (a built-in part's units and keypoints are fixed)"
+        )
+    return [
+        objects.UserPart(os.path.expanduser(s), **options) if is_path else s
+        for s, is_path in zip(specs, paths, strict=True)
+    ]
+
+
 def cmd_evaluate(args) -> int:
     enable_compilation_cache()
     import json
@@ -241,10 +270,18 @@ def cmd_evaluate(args) -> int:
     from jaxvs import objects as objlib
 
     try:
-        objects_ = _names(args.objects.lower(), "--objects", "object", objlib.names())
+        parts = _parts(args.objects, part_options(args))
+        models = evaluation.resolve_parts(parts, what="--objects")  # loaded once, here
+        objects_ = [m.name for m in models]
+        if any(m.symmetric for m in models):
+            raise ValueError(
+                "--symmetric: jaxvs evaluate scores success by ADD, which a symmetric part's "
+                "equivalent poses fail, not by ADD-S; score a symmetric part's keypoints by "
+                "ADD-S with jaxvs eval-keypoints"
+            )
         methods = _names(args.methods, "--methods", "method", evaluation.METHODS)
         conditions = _names(args.conditions, "--conditions", "condition", ("normal", "adverse"))
-    except ValueError as err:
+    except (ValueError, OSError) as err:  # OSError: a path that is no file
         print(f"error: {err}", file=sys.stderr)
         return 2
     for flag, value in (
@@ -311,7 +348,7 @@ def cmd_evaluate(args) -> int:
             workers = 1 if args.render_workers is None else args.render_workers
             cov = "reported" if args.covariance is None else args.covariance
             detectors, K = closed_loop.detectors(
-                objects_, workers=workers, covariance=cov, refine=refine,
+                parts, workers=workers, covariance=cov, refine=refine,
                 with_edges=refine == "edges" or bool(modal),
             )  # fmt: skip
         except (WeightsNotFoundError, ValueError) as err:
@@ -327,7 +364,7 @@ def cmd_evaluate(args) -> int:
     with tqdm(total=total, unit="trial", disable=args.quiet) as bar:
         summary, scores, examples, batch = evaluation.evaluate(
             jax.random.PRNGKey(args.seed),
-            objects_,
+            models,
             methods,
             conditions,
             args.trials,
@@ -357,13 +394,49 @@ def cmd_evaluate(args) -> int:
         gain=args.gain,
         seconds=round(elapsed, 1),
     )
+    user = {m.name: p.resolved().to_json() for m, p in zip(models, parts, strict=True)
+            if isinstance(p, objlib.UserPart)}  # fmt: skip
+    if user:  # the files and load options of the parts given as paths
+        summary["user_parts"] = user
     print(evaluation.format_table(summary))
+    from jaxvs import report
+
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
+    summary_path = os.path.join(args.out, "summary.json")
+    with open(summary_path, "w") as f:
         json.dump(summary, f, indent=2)
+    figures = []
     if not args.no_plots:
-        plots.all_figures(examples, scores, batch, cfg.dt, args.out)
-    print(f"wrote {os.path.join(args.out, 'summary.json')} ({elapsed:.1f} s)")
+        names = summary["objects"]
+        paths = plots.all_figures(examples, scores, batch, cfg.dt, args.out, objects=names)
+        captions = plots.captions(batch, names)
+        figures = [(p, captions.get(os.path.basename(p), "")) for p in paths]
+    page = report.write_report(summary, figures, args.out)
+    print(f"wrote {summary_path} ({elapsed:.1f} s)")
+    for path, _ in figures:
+        print(f"wrote {path}")
+    print(f"wrote {page}")
+    return 0
+
+
+def cmd_cache(args) -> int:
+    from jaxvs import cache
+
+    if args.clear is not None:
+        try:
+            gone = cache.clear(args.clear or cache.KINDS)
+        except ValueError as err:
+            print(f"error: --clear: {err}", file=sys.stderr)
+            return 2
+        for folder in gone:
+            print(f"deleted {folder}")
+        if not gone:
+            print("nothing to delete")
+        return 0
+    print(f"{cache.root()} (${cache.ENV})")
+    what = {"xla": "compiled programs", "keypoints": "keypoint renders and training runs"}
+    for kind, size in cache.usage().items():
+        print(f"  {kind + '/':<11} {size / 2**20:9.1f} MiB  {what[kind]}")
     return 0
 
 
@@ -406,8 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--objects",
         default="zigzag,pipe,gear,cat,connector",
-        help="comma-separated names of jaxvs.objects parts",
+        help="comma-separated parts, each a built-in name (zigzag, pipe, gear, cat, connector) "
+        "or the path of your part's CAD file (STL, OBJ or PLY, e.g. gear,./bracket.stl; named "
+        "by its stem, which must differ from the other parts' names; loaded with --units, "
+        "--keypoints, --symmetric)",
     )
+    add_part_arguments(e)
     e.add_argument(
         "--methods",
         default="ibvs,pbvs,ekf",
@@ -499,6 +576,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-plots", action="store_true", help="JSON only")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
+    c = sub.add_parser(
+        "cache",
+        help="show or clear the cache of compiled programs and keypoint renders",
+        description="The cache's folder ($JAXVS_CACHE_DIR, default ~/.cache/jaxvs) and what "
+        "each part holds; --clear deletes it (everything in it is rebuilt on demand).",
+    )
+    c.add_argument(
+        "--clear", nargs="*", default=None, metavar="KIND",
+        help="delete these parts (xla, keypoints; none named: both)",
+    )  # fmt: skip
+    c.set_defaults(func=cmd_cache)
     _add_plugin_commands(sub)
     return p
 

@@ -27,6 +27,7 @@ __all__ = [
     "DETECTOR_MODES",
     "Batch",
     "make_batch",
+    "resolve_parts",
     "trial_keys",
     "run_method",
     "evaluate",
@@ -64,7 +65,7 @@ METHODS: dict[str, tuple[str, dict]] = {
 gate, initialised by a Cauchy-robust PnP); ``ekf-paper`` is the paper's literal filter (its
 propagation, no gating; the paper does not say how its PnP initialisation treats outliers, so it
 shares ours, and the ablations isolate one change at a time); ``ekf-plain-init`` is ``ekf``
-initialised by the plain PnP (our ``ekf`` until 2026-12-15); ``ekf-reinit`` is ``ekf`` with the
+initialised by the plain PnP (the paper's initialisation); ``ekf-reinit`` is ``ekf`` with the
 lockout recovery of :func:`jaxvs.servo.ekf_controller` (``reinit_after=15``, as ``jaxvs serve``'s
 ``lost_frames``); the baselines ``ibvs`` and ``pbvs``
 are the paper's (PVNet-style uncertainty PnP without a robust kernel), ``pbvs-huber`` and
@@ -114,10 +115,43 @@ def _name_id(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
-def _part_names(object_names) -> list[str]:
-    """The built-in part names as :func:`jaxvs.objects.get` reads them (case-insensitive, so
-    ``"Gear"`` is ``"gear"``, its trials and its id), checked non-empty and without repeats."""
-    return _distinct([str(name).lower() for name in object_names], object_names, "object_names")
+def resolve_parts(object_names, *, what: str = "object_names", **options) -> list:
+    """The parts of an evaluation as :class:`jaxvs.objects.ObjectModel` s: each a built-in name
+    (case-insensitive, so ``"Gear"`` is ``"gear"``, its trials and its id), the path of a CAD
+    file (named by its stem; ``options``, :func:`jaxvs.objects.load`'s ``units``,
+    ``n_keypoints`` and ``symmetric``, apply to these), a :class:`jaxvs.objects.UserPart` or an
+    :class:`~jaxvs.objects.ObjectModel` (:func:`jaxvs.objects.parts`). A part's name keys its
+    trials (:func:`make_batch`) and its rows in the summary and the table.
+
+    Raises:
+      ValueError: no part, a name twice, a file whose stem is another part's name, an unknown
+        name, a bad mesh, or parts with different numbers of keypoints (one batch holds them
+        all); each message starts with ``what``. FileNotFoundError, IsADirectoryError: a path
+        that is no file.
+    """
+    models = objects.parts(object_names, what=what, **options)
+    counts = {m.name: len(m.keypoints) for m in models}
+    if len(set(counts.values())) > 1:
+        raise ValueError(
+            f"{what}: the parts of one evaluation need the same number of keypoints (one batch "
+            f"holds them all), got {counts} (with the centre): evaluate them separately or load "
+            "yours with the built-in parts' 8 (n_keypoints=8, --keypoints 8)"
+        )
+    return models
+
+
+def _name_of(spec, names: list[str]) -> str | object:
+    """The resolved name ``spec`` (a name, a path, a model) stands for among ``names``, or
+    ``spec`` itself where it stands for none (for a membership check to refuse)."""
+    if isinstance(spec, objects.ObjectModel):
+        return spec.name
+    if isinstance(spec, str) and spec in names:
+        return spec
+    try:
+        name = objects.part_source(spec)[0]
+    except (ValueError, OSError, TypeError):
+        return spec
+    return name
 
 
 def _distinct(names: list, given, arg: str) -> list:
@@ -158,7 +192,7 @@ _DEFAULT_TRIAL_CFG = TrialConfig()
 
 def make_batch(
     key,
-    object_names: Sequence[str],
+    object_names: Sequence,
     conditions: Sequence[str],
     trials: int,
     K=D435_K,
@@ -167,20 +201,23 @@ def make_batch(
 ) -> Batch:
     """All trials of an evaluation: objects x conditions x ``trials``, in that nesting order.
 
-    Trial ``t`` of object ``o`` in condition ``c`` is drawn from the key
-    ``trial_keys(key, [(crc32(o), crc32(c), t)])``: the same key gives the same trials for every
-    method (paired comparison), and the same trial whatever else the batch holds.
+    ``object_names``: the parts, each a built-in name, the path of a CAD file (STL, OBJ or PLY,
+    loaded with the default options), a :class:`jaxvs.objects.UserPart` or an
+    :class:`jaxvs.objects.ObjectModel` (:func:`resolve_parts`). Trial ``t`` of object ``o`` in
+    condition ``c`` is drawn from the key ``trial_keys(key, [(crc32(o), crc32(c), t)])``, ``o``
+    the part's name (a file's stem): the same key gives the same trials for every method
+    (paired comparison), and the same trial whatever else the batch holds.
     ``trial_cfg`` (:class:`jaxvs.trials.TrialConfig`) sets the sampling ranges, e.g.
     ``TrialConfig(max_rotation_deg=105)`` for the paper's grasping trials.
     """
     if int(trials) < 1:
         raise ValueError(f"trials must be at least 1, got {trials!r}")
-    names = _part_names(object_names)
+    models = resolve_parts(object_names)  # models pass through: resolved once, by evaluate
     conditions = _distinct(list(conditions), conditions, "conditions")
     K = jnp.asarray(K, dtype)
     parts = []
-    for i, name in enumerate(names):
-        obj = objects.get(name)
+    for i, obj in enumerate(models):
+        name = obj.name
         X = jnp.asarray(obj.keypoints, dtype)
         pts = jnp.asarray(_model_points(obj), dtype)
         for cond in conditions:
@@ -445,7 +482,7 @@ def run_method(
 
 def evaluate(
     key,
-    object_names: Sequence[str],
+    object_names: Sequence,
     methods: Sequence[str],
     conditions: Sequence[str],
     trials: int,
@@ -458,11 +495,17 @@ def evaluate(
     K=D435_K,
     detectors: dict | None = None,
     detector=None,
-    run_objects: Sequence[str] | None = None,
+    run_objects: Sequence | None = None,
     te_max: float = 0.010,
     re_max_deg: float = 5.0,
 ):
     """The whole evaluation: returns ``(summary dict, per-trial scores, examples, batch)``.
+
+    ``object_names``: the parts, each a built-in name, the path of a CAD file, a
+    :class:`jaxvs.objects.UserPart` or an :class:`jaxvs.objects.ObjectModel`, resolved once
+    (:func:`resolve_parts`); each part's name (a file's stem) keys its trials, its entries in
+    ``summary["objects"]`` and ``per_object``, and ``detectors`` and ``run_objects`` (which may
+    also give the parts as ``object_names`` does).
 
     ``summary["reachable"]`` is, per condition, the fraction of trials whose initial camera pose
     the arm reaches (1.0 for the free camera). ``K`` (3, 3) is the controllers' camera.
@@ -484,22 +527,25 @@ def evaluate(
     te_max, re_max_deg = _camera_rule(te_max, re_max_deg)
     if detectors is not None and detector is not None:
         raise ValueError("give detectors (one per object) or detector (one for all), not both")
-    _part_names(object_names)  # as make_batch checks them, before run_objects is derived
+    models = resolve_parts(object_names)  # once: make_batch takes the models as they are
+    names = [m.name for m in models]
     _distinct(list(conditions), conditions, "conditions")
-    run_objects = list(object_names) if run_objects is None else list(run_objects)
-    unknown = [o for o in run_objects if o not in object_names]
+    given_run = run_objects
+    run_objects = names if run_objects is None else [_name_of(o, names) for o in run_objects]
+    unknown = [o for o in run_objects if o not in names]
     if unknown or not run_objects or len(set(run_objects)) != len(run_objects):
         raise ValueError(
-            f"run_objects must be a non-empty subset of object_names {list(object_names)} "
-            f"without repeats, got {run_objects}"
+            f"run_objects must be a non-empty subset of object_names {names} "
+            f"without repeats, got {list(given_run)}"
         )
-    whole = set(run_objects) == set(object_names)
+    whole = set(run_objects) == set(names)
     if detectors is None and not whole:
         raise ValueError(
             "run_objects needs detectors (one per object): each object's trials then run as "
             "their own batch, with the same noise as in the whole evaluation"
         )
     if detectors is not None:
+        detectors = {_name_of(k, names): v for k, v in detectors.items()}
         missing = [o for o in run_objects if o not in detectors]
         if missing:
             raise ValueError(f"detectors has no entry for objects {missing}")
@@ -512,12 +558,12 @@ def evaluate(
         for f in factories:
             _detector_for(m, f)
     k_batch, k_run = jax.random.split(key)
-    batch = make_batch(k_batch, object_names, conditions, trials, K=K)
+    batch = make_batch(k_batch, models, conditions, trials, K=K)
     obj_id = np.asarray(batch.object_id)
     adverse = np.asarray(batch.adverse)
-    ran = np.isin(obj_id, [object_names.index(o) for o in run_objects])
+    ran = np.isin(obj_id, [names.index(o) for o in run_objects])
     summary: dict = {
-        "objects": list(object_names),
+        "objects": names,
         "conditions": list(conditions),
         "trials": trials,
         "te_max": te_max,
@@ -543,9 +589,9 @@ def evaluate(
         if detectors is None:
             sc, ex = run_method(m, batch, k_run, detector=detector, **kw)
         else:
-            sc, ex = _run_per_object(m, batch, k_run, object_names, detectors, kw, run_objects)
+            sc, ex = _run_per_object(m, batch, k_run, names, detectors, kw, run_objects)
         per_trial[m], examples[m] = sc, ex
-    summary["results"] = summarize_scores(per_trial, obj_id, adverse, object_names, conditions, ran)
+    summary["results"] = summarize_scores(per_trial, obj_id, adverse, names, conditions, ran)
     return summary, per_trial, examples, batch
 
 

@@ -14,7 +14,7 @@ object looks straight down: its optical axis is ``-z_o``, its x axis ``x_o`` (so
   taken (rejection sampling with a fixed shape). ``in_view`` reports whether one was found.
 
 The rejection changes the distribution of the initial rotations (large tilts lose the object);
-the accepted statistics are measured in the tests and written in README.
+the accepted statistics are measured in the tests and written in docs/results.md, "The trials".
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """keypoint_net: PVNet-style keypoints with covariances for jaxvs, in JAX (issue 5).
 
-Modules (one concept each; see README.md, "Keypoint network"):
+Modules (one concept each; see docs/keypoint-network.md):
   render     domain-randomised MuJoCo renders: RGB, mask, keypoints, pose
   data       sharded, resumable, parallel datasets
   model      the Flax network, ``apply(params, image) -> Outputs(seg, vectors)``

@@ -6,8 +6,11 @@ Registered by ``jaxvs.cli`` through :func:`add_commands`.
 from __future__ import annotations
 
 import json
+import shlex
+import sys
+from pathlib import Path
 
-__all__ = ["add_commands"]
+__all__ = ["add_commands", "train_command"]
 
 
 def _objects():
@@ -16,10 +19,116 @@ def _objects():
     return objects.names()
 
 
+def _fail(message: str):
+    """One ``error:`` line on stderr and exit status 2 (as the other jaxvs commands)."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def train_command(name: str, part=None, weights=None) -> str:
+    """The ``jaxvs train-keypoints`` command that writes the weights of part ``name``: the
+    built-in part (``part`` None; the shipped file) or the user's part ``part`` (a
+    :class:`jaxvs.objects.UserPart`: its file and load options; a string: the file; anything
+    else, e.g. an :class:`jaxvs.objects.ObjectModel`: a placeholder for the file; the weights
+    ``./NAME.npz``), with ``--weights`` where ``weights`` is another file than that default."""
+    from jaxvs import objects
+
+    cmd = ["jaxvs", "train-keypoints", "--object"]
+    if part is None:
+        cmd.append(name)
+        default = name
+    elif isinstance(part, objects.UserPart):
+        cmd += [part.path] if Path(part.path).stem == name else [name, "--mesh", part.path]
+        if part.units != "auto":
+            cmd += ["--units", part.units]
+        if part.n_keypoints != 8:
+            cmd += ["--keypoints", str(part.n_keypoints)]
+        if part.symmetric:
+            cmd.append("--symmetric")
+        default = f"{name}.npz"
+    else:  # the file's path, or a part without one
+        cmd += [name, "--mesh", part if isinstance(part, str) else "YOUR_CAD_FILE"]
+        default = f"{name}.npz"
+    if weights is not None and str(weights) != default:
+        cmd += ["--weights", str(weights)]
+    return shlex.join(cmd)
+
+
+def _looked_for(spec) -> Path:
+    """The weights file :func:`keypoint_net.weights.resolve` looks for: ``spec`` if it is a
+    path (ends in ``.npz`` or holds a ``/``), else the shipped ``NAME.npz``; absolute."""
+    from keypoint_net import weights
+
+    s = str(spec)
+    path = Path(s) if s.endswith(".npz") or "/" in s else weights.WEIGHTS_DIR / f"{s.lower()}.npz"
+    return path.resolve()
+
+
+def _weights_file(args, part=None) -> None:
+    """Exit with one ``error:`` line (status 2) unless the weights the command reads exist:
+    ``args.weights``, or the part's (shipped for a built-in part)."""
+    from keypoint_net import weights
+
+    spec = args.object if args.weights is None else args.weights
+    try:
+        weights.resolve(spec)
+    except weights.WeightsNotFoundError:
+        hint = ""
+        if part is None and args.object not in _objects():
+            part = "YOUR_CAD_FILE"  # a user's part named without its file
+        if part is not None:
+            hint = " (with the --units, --keypoints and --symmetric your part needs)"
+        _fail(
+            f"no keypoint weights for part {args.object!r}: {_looked_for(spec)} not found; make "
+            f"them with `{train_command(args.object, part, args.weights)}`{hint}, or pass "
+            "--weights FILE"
+        )
+
+
+def _same_part(args, part) -> None:
+    """Exit with one ``error:`` line unless the weights were trained on the part in ``part``'s
+    file (loaded with the options the weights record)."""
+    from jaxvs import objects
+    from keypoint_net import data, weights
+
+    w = weights.load(args.object if args.weights is None else args.weights)
+    recorded = data.mesh_of(w.info)
+    if recorded is None:
+        _fail(
+            f"the weights {args.weights or args.object} are of the built-in part "
+            f"{w.info.get('object')!r}, not of {part.path}"
+        )
+    try:
+        obj = objects.UserPart(part.path, **recorded.options()).load(args.object)
+        weights.check_keypoints(w, obj.keypoints, f"part {args.object!r} ({part.path})")
+    except (ValueError, OSError) as err:
+        _fail(str(err))
+
+
+def _object_path(args) -> None:
+    """``--object PATH`` (a CAD file, :func:`jaxvs.objects.is_path`) is ``--object STEM --mesh
+    PATH``: the part named by the file's stem."""
+    from jaxvs import objects
+
+    if not objects.is_path(args.object):
+        return
+    if getattr(args, "mesh", None) is not None:
+        _fail(
+            f"--object {args.object} is a file and --mesh {args.mesh} another: give the part's "
+            "file once, as --object PATH or as --object NAME --mesh PATH"
+        )
+    try:
+        name, _ = objects.part_source(args.object)  # a missing file, a directory, a stem clash
+    except (ValueError, OSError) as err:
+        _fail(f"--object: {err}")
+    args.mesh, args.object = args.object, name
+
+
 def _check_part(args, parser_name: str) -> None:
-    """A built-in part, or a user's part with --mesh (``args.part``: its
+    """A built-in part, or a user's part with --mesh PATH or as --object PATH (``args.part``: its
     :class:`jaxvs.objects.UserPart`, with --units/--keypoints/--symmetric); a user's weights
     default to ./NAME.npz."""
+    _object_path(args)
     builtin = args.object in _objects()
     mesh = getattr(args, "mesh", None)
     if hasattr(args, "units"):
@@ -55,8 +164,17 @@ def cmd_render(args) -> int:
 
 def cmd_train(args) -> int:
     from keypoint_net import pipeline, train
+    from keypoint_net import weights as _weights
 
     _check_part(args, "train")
+    if args.init_from is not None:
+        try:
+            _weights.resolve(args.init_from)
+        except _weights.WeightsNotFoundError:
+            s = str(args.init_from)
+            shipped = not (s.endswith(".npz") or "/" in s)
+            make = train_command(s) if shipped else train_command(args.object, args.part, s)
+            _fail(f"--init-from: no keypoint weights at {_looked_for(s)}; make them with `{make}`")
     crop = tuple(args.crop) if args.crop else None
     if args.seconds is not None and args.seconds <= 0:
         raise SystemExit(f"error: --seconds must be > 0, got {args.seconds}")
@@ -80,10 +198,18 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from jaxvs import objects
     from keypoint_net import pipeline, weights
 
     _check_part(args, "eval")
-    res = pipeline.eval_object(args.object, args.weights, args.count, args.seed, args.workers)
+    part = None if args.mesh is None else objects.UserPart(args.mesh)
+    _weights_file(args, part)
+    if part is not None:
+        _same_part(args, part)
+    try:
+        res = pipeline.eval_object(args.object, args.weights, args.count, args.seed, args.workers)
+    except FileNotFoundError as err:  # the mesh file the weights record is gone
+        _fail(str(err))
     print(json.dumps(res, indent=1))
     for cond in ("normal", "occluded"):
         r = res[cond]
@@ -121,7 +247,10 @@ def add_commands(sub) -> None:
     from jaxvs.cli import add_part_arguments
 
     names = _objects()
-    part = f"a built-in part ({', '.join(names)}) or, with --mesh, your part's name"
+    part = (
+        f"a built-in part ({', '.join(names)}), the path of your part's CAD file (STL, OBJ or "
+        "PLY: the part is named by its stem), or with --mesh your part's name"
+    )
     mesh = "your part's CAD file (STL, OBJ or PLY; see jaxvs.objects.load)"
     p = sub.add_parser("render-keypoints", help="render a synthetic keypoint dataset")
     p.add_argument("--object", required=True, help=part)
@@ -195,6 +324,11 @@ def add_commands(sub) -> None:
         "--units/--keypoints/--symmetric recorded in the weights)",
     )
     p.add_argument("--object", required=True, help=part)
+    p.add_argument(
+        "--mesh",
+        default=None,
+        help=mesh + "; the weights record its load options (and are checked against it)",
+    )
     p.add_argument("--weights", default=None, help="weights file (default: shipped; ./NAME.npz)")
     p.add_argument("--count", type=int, default=100, help="renders per condition")
     p.add_argument("--seed", type=int, default=None, help="default: data seed + 20000")

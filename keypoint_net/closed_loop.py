@@ -39,6 +39,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import hashlib
 import multiprocessing
 import os
 
@@ -87,20 +88,48 @@ _POOLS: dict = {}
 _WORKER_SCENE: dict = {}
 
 
-def _worker_scene(name: str, cfg_items: tuple) -> scene.ServoScene:
-    key = (name, cfg_items)
+def _part_model(name: str, part=None) -> objects.ObjectModel:
+    """The part a detector of ``name`` renders and detects: the built-in part (``part`` None),
+    the user's :class:`jaxvs.objects.UserPart` loaded as ``name`` (cached: a part is loaded once
+    per process), or an :class:`jaxvs.objects.ObjectModel` as it is."""
+    if part is None:
+        return objects.get(name)
+    if isinstance(part, objects.ObjectModel):
+        return part
+    return _loaded(name, part)
+
+
+@functools.lru_cache(maxsize=16)
+def _loaded(name: str, part: objects.UserPart) -> objects.ObjectModel:
+    return part.load(name)
+
+
+def _scene_key(name: str, part) -> tuple:
+    """What tells a render scene from another: the part's name and source (a model by its mesh
+    and keypoints, which survive a trip to a render process)."""
+    if isinstance(part, objects.ObjectModel):
+        m = part.mesh
+        digest = hashlib.sha1(np.asarray(m.vertices).tobytes())
+        digest.update(np.asarray(m.faces).tobytes())
+        digest.update(np.asarray(part.keypoints).tobytes())
+        return (name, part.name, digest.hexdigest())
+    return (name, part)
+
+
+def _worker_scene(name: str, cfg_items: tuple, part=None) -> scene.ServoScene:
+    key = (_scene_key(name, part), cfg_items)
     if key not in _WORKER_SCENE:
         for s in _WORKER_SCENE.values():  # one OpenGL context per process at a time
             s.close()
         _WORKER_SCENE.clear()
         cfg = dict(cfg_items)
         cfg["distance"] = tuple(cfg["distance"])
-        _WORKER_SCENE[key] = scene.ServoScene(name, render.RenderConfig(**cfg))
+        _WORKER_SCENE[key] = scene.ServoScene(_part_model(name, part), render.RenderConfig(**cfg))
     return _WORKER_SCENE[key]
 
 
-def _render_chunk(name, cfg_items, T_co, frame, params):
-    sc = _worker_scene(name, cfg_items)
+def _render_chunk(name, cfg_items, T_co, frame, params, part=None):
+    sc = _worker_scene(name, cfg_items, part)
     return np.stack([sc.render(T, f, p) for T, f, p in zip(T_co, frame, params, strict=True)])
 
 
@@ -133,25 +162,29 @@ def close_pools() -> None:
     _POOLS.clear()
 
 
-def render_batch(name, cfg: render.RenderConfig, T_co, frame, params, workers: int = 1):
+def render_batch(name, cfg: render.RenderConfig, T_co, frame, params, workers: int = 1, part=None):
     """Images (B, H, W, 3) uint8 of ``B`` trials: poses ``T_co`` (B, 4, 4), ``frame`` (B,),
-    ``params`` a list of :class:`keypoint_net.scene.SceneParams`; ``workers`` processes."""
+    ``params`` a list of :class:`keypoint_net.scene.SceneParams`; ``workers`` processes.
+    ``part``: for a user's part named ``name``, its :class:`jaxvs.objects.UserPart` (or an
+    :class:`jaxvs.objects.ObjectModel`, sent whole to each render process: slower); None for
+    the built-in part ``name``."""
     items = tuple(sorted({**dataclasses.asdict(cfg), "distance": tuple(cfg.distance)}.items()))
     B = len(T_co)
     if workers <= 1:
-        return _pool(1).submit(_render_chunk, name, items, T_co, frame, params).result()
+        return _pool(1).submit(_render_chunk, name, items, T_co, frame, params, part).result()
     n = min(workers, B)
     bounds = np.linspace(0, B, n + 1).astype(int)
     futs = [
-        _pool(workers).submit(_render_chunk, name, items, T_co[a:b], frame[a:b], params[a:b])
+        _pool(workers).submit(_render_chunk, name, items, T_co[a:b], frame[a:b], params[a:b], part)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True)
     ]
     return np.concatenate([f.result() for f in futs])
 
 
 def _host_render(
-    name, cfg, workers, T_co, frame, seed, centre, half, C, valid, distractor, adv, active
-):
+    name, cfg, workers, T_co, frame, seed, centre, half, C, valid, distractor, adv, active,
+    part=None,
+):  # fmt: skip
     """Images of the ``active`` trials; the others (stopped episodes, whose measurement the
     engine discards) are left black and not rendered."""
     T_co = np.asarray(T_co, np.float64)
@@ -171,7 +204,7 @@ def _host_render(
             )  # fmt: skip
             for i in run
         ]
-        img[run] = render_batch(name, cfg, T_co[run], frame[run].astype(int), params, workers)
+        img[run] = render_batch(name, cfg, T_co[run], frame[run].astype(int), params, workers, part)
     return img[0] if single else img
 
 
@@ -234,6 +267,8 @@ class NetworkDetector:
 
     Attributes:
       name: the part (its render scene).
+      part: None for the built-in part ``name``; for a user's part named ``name``, its
+        :class:`jaxvs.objects.UserPart` (or an :class:`jaxvs.objects.ObjectModel`).
       model_cfg, vote_cfg: the weights' configurations.
       render_cfg: the weights' :class:`keypoint_net.render.RenderConfig` (image size, fovy):
         the network's input; the scene is rendered at ``width`` x ``height``
@@ -262,6 +297,7 @@ class NetworkDetector:
     mode: str = "network"
     refine_cfg: edges.RefineConfig = _REFINE_CFG
     pnp_subsets: int = 3
+    part: objects.UserPart | objects.ObjectModel | None = None
 
     def __post_init__(self):
         _check_options(self.covariance, self.refine, self.mode)
@@ -309,6 +345,7 @@ class NetworkDetector:
             workers=self.workers, width=self.width, height=self.height,
             covariance=self.covariance, refine=self.refine, mode=self.mode,
             edge_model=edge_model, refine_cfg=self.refine_cfg, pnp_subsets=self.pnp_subsets,
+            part=self.part,
         )  # fmt: skip
 
 
@@ -382,8 +419,11 @@ def network_detector(
     edge_model: edges.EdgeModel | None = None,
     refine_cfg: edges.RefineConfig = _REFINE_CFG,
     pnp_subsets: int = 3,
+    part: objects.UserPart | objects.ObjectModel | None = None,
 ) -> detector.Detector:
-    """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`).
+    """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`): the
+    built-in part, or with ``part`` (a :class:`jaxvs.objects.UserPart` or an
+    :class:`jaxvs.objects.ObjectModel`) the user's part so named.
 
     Every frame is rendered at the controller's ``width`` x ``height`` (:func:`image_config`:
     the intrinsics :func:`controller_K` of ``render_cfg``'s); the network sees its
@@ -438,10 +478,10 @@ def network_detector(
     full = image_config(render_cfg, width, height)
     s = width // render_cfg.width
     K_np = render.camera_matrix(full)
-    X_np = np.asarray(objects.get(name).keypoints, np.float64)
+    X_np = np.asarray(_part_model(name, part).keypoints, np.float64)
     n = X_np.shape[0]
     subsets = np.stack([np.arange(n) % pnp_subsets != j for j in range(pnp_subsets)])
-    host = functools.partial(_host_render, name, full, int(workers))
+    host = functools.partial(_host_render, name, full, int(workers), part=part)
     out_type = jax.ShapeDtypeStruct((height, width, 3), jnp.uint8)
 
     def init(key, scenario):
@@ -583,41 +623,93 @@ def detectors(
     refine: str = "none",
     with_edges: bool | None = None,
 ) -> tuple[dict, np.ndarray]:
-    """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, and
-    the controller intrinsics ``K`` (3, 3) they report in.
+    """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, keyed
+    by the parts' names, and the controller intrinsics ``K`` (3, 3) they report in.
 
-    ``weights`` maps a part to a weights file (default: the shipped weights). All parts' weights
-    must share one camera (``K`` and image size), since one controller image serves them all.
-    ``covariance``: one of :data:`jaxvs.detector.COVARIANCES`; ``refine``: one of
-    :data:`REFINES` (:class:`NetworkDetector`). ``args`` is ``(params, cov_scale,
+    ``object_names``: the parts, each a built-in name, the path of a CAD file (the default load
+    options; its name is the file's stem), a :class:`jaxvs.objects.UserPart` or an
+    :class:`jaxvs.objects.ObjectModel` (:func:`jaxvs.objects.parts`; a model named as a built-in
+    part is that part). ``weights`` maps a part's
+    name to a weights file; by default a built-in part's are the shipped weights and a user's
+    part's ``./NAME.npz``, the file ``jaxvs train-keypoints`` writes for it. A user's part must
+    have the keypoints its weights were trained on (:func:`keypoint_net.weights.check_keypoints`).
+    All parts' weights must share one camera (``K`` and image size), since one controller image
+    serves them all. ``covariance``: one of :data:`jaxvs.detector.COVARIANCES`; ``refine``: one
+    of :data:`REFINES` (:class:`NetworkDetector`). ``args`` is ``(params, cov_scale,
     edge_model)``; ``with_edges`` (default: ``refine == "edges"``) builds each part's
     :func:`jaxvs.edges.model` (host side, seconds for a fine mesh, cached), which the edge
     refinement and the ``"mbt"`` mode need; without it ``edge_model`` is None.
 
     Raises:
-      keypoint_net.weights.WeightsNotFoundError: a part has no weights.
-      ValueError: the weights disagree on the camera, or an unknown ``covariance`` or
-        ``refine``.
+      keypoint_net.weights.WeightsNotFoundError: a part has no weights (the message names the
+        file looked for and the ``jaxvs train-keypoints`` command that makes it).
+      ValueError: the weights disagree on the camera or with a user's part's keypoints, an
+        unknown part or one whose name is another's (:func:`jaxvs.objects.parts`), or an unknown
+        ``covariance`` or ``refine``.
+      FileNotFoundError, IsADirectoryError: a path that is no file.
     """
     _check_options(covariance, refine)
     with_edges = refine == "edges" if with_edges is None else bool(with_edges)
     weights = weights or {}
-    out, K_r, size = {}, None, None
-    for name in object_names:
-        w = _weights.load(weights.get(name, name))
+    sources = _sources(object_names)
+    out, K_r, size, first = {}, None, None, None
+    for name, part in sources:
+        path = weights.get(name, name if part is None else f"{name}.npz")
+        try:
+            w = _weights.load(path)
+        except _weights.WeightsNotFoundError as err:
+            raise _weights.WeightsNotFoundError(_no_weights(name, part, path)) from err
+        if part is not None:
+            obj = _part_model(name, part)
+            what = f"part {name!r}" + (f" ({part})" if isinstance(part, objects.UserPart) else "")
+            _weights.check_keypoints(w, obj.keypoints, what)
         rc = w.info.get("render")
         cfg = render.RenderConfig.from_dict(rc) if rc else None
         cfg = cfg or render.RenderConfig(height=w.image_size[0], width=w.image_size[1])
         Kw = np.asarray(w.K, np.float64)
         if K_r is None:
-            K_r, size = Kw, tuple(w.image_size)
+            K_r, size, first = Kw, tuple(w.image_size), name
         elif not np.allclose(Kw, K_r) or tuple(w.image_size) != size:
             raise ValueError(
                 f"weights of {name!r} have camera {Kw.tolist()} at {w.image_size}, unlike "
-                f"{object_names[0]!r}'s {K_r.tolist()} at {size}"
+                f"{first!r}'s {K_r.tolist()} at {size}"
             )
         factory = NetworkDetector(name, w.model_cfg, w.vote_cfg, cfg, int(workers),
-                                  SCALE * size[1], SCALE * size[0], covariance, refine)  # fmt: skip
-        em = edges.model(objects.get(name)) if with_edges else None
+                                  SCALE * size[1], SCALE * size[0], covariance, refine,
+                                  part=part)  # fmt: skip
+        em = edges.model(_part_model(name, part)) if with_edges else None
         out[name] = (factory, (w.params, jnp.float32(w.cov_scale), em))
     return out, controller_K(K_r)
+
+
+def _sources(object_names) -> list[tuple[str, object]]:
+    """``(name, part)`` of each of ``object_names``: ``part`` None for a built-in part, the
+    :class:`jaxvs.objects.UserPart` of a file (its path absolute: render processes may run
+    elsewhere), or a user's :class:`jaxvs.objects.ObjectModel`; names checked as
+    :func:`jaxvs.objects.parts` checks them (nothing is loaded here)."""
+    given = list(object_names)
+    out = []
+    for spec in given:
+        if isinstance(spec, objects.ObjectModel):
+            builtin = spec.name in objects.names()
+            out.append((spec.name, None if builtin else spec))
+        else:
+            try:
+                name, part = objects.part_source(spec)
+            except (ValueError, OSError) as err:
+                raise type(err)(f"object_names: {err}") from None
+            out.append((name, None if part is None else part.resolved()))
+    names = [n.lower() for n, _ in out]
+    if not out or len(set(names)) != len(names):
+        objects.parts(given, what="object_names")  # raises: no part, or a name twice
+    return out
+
+
+def _no_weights(name: str, part, path) -> str:
+    """The message of a part without weights: the file looked for and how to make it."""
+    from keypoint_net.cli import _looked_for, train_command
+
+    return (
+        f"no keypoint weights for part {name!r}: {_looked_for(path)} not found; make them with "
+        f"`{train_command(name, part, path)}`"
+    )

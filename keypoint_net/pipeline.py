@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -35,9 +34,10 @@ EVAL_OFFSET = 20_000
 
 
 def cache_dir() -> Path:
-    """``$JAXVS_KEYPOINT_CACHE`` or ``~/.cache/jaxvs/keypoints``."""
-    default = Path.home() / ".cache" / "jaxvs" / "keypoints"
-    return Path(os.environ.get("JAXVS_KEYPOINT_CACHE", default))
+    """The renders' and runs' folder: ``$JAXVS_CACHE_DIR/keypoints`` (:mod:`jaxvs.cache`)."""
+    from jaxvs import cache
+
+    return cache.path("keypoints")
 
 
 def _user_part(mesh):

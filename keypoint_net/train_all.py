@@ -28,7 +28,7 @@ def main(argv=None) -> int:
         default=None,
         metavar="DIR",
         help="instead of training: copy DIR/<part>.npz into keypoint_net/weights and record "
-        "DIR/summary*.json's training and evaluation in the manifest; print README rows",
+        "DIR/summary*.json's training and evaluation in the manifest; print the shipped-weights table rows",
     )
     ap.add_argument("--objects", nargs="+", default=None)
     ap.add_argument("--summary", default="summary.json", help="file name under --out")
@@ -167,7 +167,8 @@ def main(argv=None) -> int:
 def install(src, names=None, directory=None) -> list[str]:
     """Copy the weights a run wrote into ``src`` into the shipped folder (``directory``, default
     :data:`keypoint_net.weights.WEIGHTS_DIR`) and merge each part's record (training settings,
-    device, the run's held-out metrics) into the manifest; return README table rows.
+    device, the run's held-out metrics) into the manifest; return the rows of the shipped-weights
+    table (docs/keypoint-network.md).
 
     ``names``: the parts to install (default: every part with a summary entry and a file).
 

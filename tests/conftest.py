@@ -1,13 +1,14 @@
 """Test configuration: float64 available everywhere (float32 is tested with explicit dtypes), and
 one persistent XLA compilation cache for the whole run, every program however fast it compiles,
 so the workers, the notebook kernels and the subprocesses that compile the same programs compile
-them once, and a second run compiles none. ``$JAXVS_CACHE`` (default: a folder in the system's
-temporary directory) names it, as for ``jaxvs evaluate``."""
+them once, and a second run compiles none. The suite keeps its own cache (:mod:`jaxvs.cache`):
+``$JAXVS_CACHE_DIR`` defaults here to ``jaxvs-test-cache`` in the system's temporary directory,
+so its every-program compile cache stays out of the user's ``~/.cache/jaxvs``."""
 
 import os
 import tempfile
 
-os.environ.setdefault("JAXVS_CACHE", os.path.join(tempfile.gettempdir(), "jaxvs-test-xla-cache"))
+os.environ.setdefault("JAXVS_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jaxvs-test-cache"))
 # Every program, however fast it compiles: on a 2-core machine the suite's thousands of small
 # programs (0.1-1 s each) are most of its compile time, and a second run then compiles none of
 # them (programs with host callbacks, the rendered loop's, are never cached). Read by jax at
@@ -15,7 +16,9 @@ os.environ.setdefault("JAXVS_CACHE", os.path.join(tempfile.gettempdir(), "jaxvs-
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The same cache for every subprocess a test starts (episodes on several devices, benchmarks,
 # notebook kernels, servers): they inherit this environment.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXVS_CACHE"])
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(os.environ["JAXVS_CACHE_DIR"], "xla")
+)
 
 import jax  # noqa: E402
 

@@ -179,8 +179,55 @@ def require_visp(packages, headers, tools, what: str) -> None:
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
     for cmd in (
         ["nice", "-n", "10", "apt-get", "update"],
-        ["nice", "-n", "10", "apt-get", "install", "-y", "--no-install-recommends", *packages],
+        [
+            "nice",
+            "-n",
+            "10",
+            "apt-get",
+            "-o",
+            "DPkg::Lock::Timeout=600",
+            "install",
+            "-y",
+            "--no-install-recommends",
+            *packages,
+        ],
     ):
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
         if out.returncode != 0:
             pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
+
+
+def require_apt(packages, binaries, env_var: str, what: str) -> None:
+    """Skip the calling test unless the programs ``binaries`` are on the PATH; with
+    ``$env_var`` set to ``1``, ``apt-get install`` the Debian ``packages`` first (as root, under
+    ``nice -n 10``, waiting for another install's dpkg lock). ``what`` names the test's need in
+    the skip message. A program still missing after its install is a failure, not a skip."""
+    import os
+    import shutil
+    import subprocess
+
+    import pytest
+
+    if all(shutil.which(b) for b in binaries):
+        return
+    names = " ".join(packages)
+    if os.environ.get(env_var) != "1":
+        pytest.skip(f"{what} needs {names} (not installed); set {env_var}=1 to apt-get install "
+                    "them and run this test")  # fmt: skip
+    if shutil.which("apt-get") is None:
+        pytest.skip(f"{env_var}=1 but apt-get is not available to install {names}")
+    if os.geteuid() != 0:
+        pytest.skip(f"{env_var}=1 but installing {names} needs root")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    wait = ["-o", "DPkg::Lock::Timeout=600"]
+    for cmd in (
+        ["nice", "-n", "10", "apt-get", *wait, "update"],
+        ["nice", "-n", "10", "apt-get", *wait, "install", "-y", "--no-install-recommends",
+         *packages],
+    ):  # fmt: skip
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
+        if out.returncode != 0:
+            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
+    missing = [b for b in binaries if shutil.which(b) is None]
+    if missing:
+        pytest.fail(f"apt-get installed {names} but {missing} are not on the PATH")

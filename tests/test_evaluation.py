@@ -86,7 +86,7 @@ def test_cli_rejects_unknown_method_and_object(capsys):
     [
         (["--conditions", "foggy"], "--conditions"),
         (["--conditions", ","], "--conditions"),
-        (["--objects", "gear,gear"], "twice"),
+        (["--objects", "gear,gear"], "must not repeat"),
         (["--trials", "0"], "--trials"),
         (["--steps", "0"], "--steps"),
     ],

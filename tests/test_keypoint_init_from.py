@@ -32,7 +32,7 @@ def tiny_dataset(tmp_path_factory):
 def _fit(name, root, init_from=None, model_cfg=TINY, steps=2, tag="a"):
     """``pipeline.train_object`` at toy size into ``root``; returns the weights file."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("JAXVS_KEYPOINT_CACHE", str(root / "cache"))
+        mp.setenv("JAXVS_CACHE_DIR", str(root / "cache"))
         return pipeline.train_object(
             name, count=2, render_cfg=CFG, model_cfg=model_cfg, calib_count=2,
             train_cfg=dataclasses.replace(TC, steps=steps), workers=0, progress=False,

@@ -52,7 +52,7 @@ def trained(files, tmp_path_factory):
     root = tmp_path_factory.mktemp("train")
     part = objects.UserPart(files.mm, **MM)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("JAXVS_KEYPOINT_CACHE", str(root / "cache"))
+        mp.setenv("JAXVS_CACHE_DIR", str(root / "cache"))
         path = pipeline.train_object(
             "plate", mesh=part, count=2, render_cfg=CFG, model_cfg=TINY, calib_count=2,
             train_cfg=train.TrainConfig(steps=0, batch_size=2), workers=0, progress=False,
@@ -293,13 +293,13 @@ def test_part_flags_reach_the_servers_model(files, monkeypatch, capsys):
 
 
 def test_eval_of_weights_for_a_symmetric_user_part_scores_add_s(trained, tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXVS_KEYPOINT_CACHE", str(tmp_path))
+    monkeypatch.setenv("JAXVS_CACHE_DIR", str(tmp_path))
     res = pipeline.eval_object("plate", trained.path, count=1, workers=0, progress=False)
     assert res["normal"]["add_metric"] == res["occluded"]["add_metric"] == "add-s"
 
 
 def test_eval_reports_add_per_depth_bin_over_every_image(trained, tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXVS_KEYPOINT_CACHE", str(tmp_path))
+    monkeypatch.setenv("JAXVS_CACHE_DIR", str(tmp_path))
     res = pipeline.eval_object("plate", trained.path, count=2, workers=0, progress=False)
     for cond in ("normal", "occluded"):
         bins = res[cond]["add_01d_by_distance"]

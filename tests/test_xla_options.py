@@ -92,7 +92,7 @@ def test_the_compilation_cache_keeps_jaxs_own_minimum_compile_time_if_set(
     tmp_path, min_s, expected
 ):
     env = {k: v for k, v in os.environ.items() if k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
-    env["JAXVS_CACHE"] = str(tmp_path / "xla")
+    env["JAXVS_CACHE_DIR"] = str(tmp_path)
     if min_s is not None:
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = min_s
     r = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT], env=env, capture_output=True,

@@ -12,7 +12,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from helpers import run_experiment  # noqa: E402
 
-from experiments import fig5_episode, fig7_uncertainty  # noqa: E402
+from experiments import fig5_episode, fig6_trajectories, fig7_uncertainty  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -74,3 +74,25 @@ def test_fig7_coverage_is_a_fraction_of_active_steps(fig7):
     for k in ("all", "normal", "adverse"):
         assert 0.0 <= d["results"][k]["coverage_95"] <= 1.0
         assert d["results"][k]["steps"] > 0
+
+
+@pytest.fixture(scope="module")
+def fig6(tmp_path_factory):
+    return run_experiment(fig6_trajectories, tmp_path_factory, "fig6", "fig6.json")
+
+
+def test_fig6_has_the_papers_four_parts_with_every_method_and_its_figure(fig6):
+    rc, out, d = fig6
+    assert rc == 0
+    assert list(d["parts"]) == ["cat", "gear", "pipe", "connector"]
+    for runs in d["parts"].values():
+        assert list(runs) == ["ibvs", "pbvs", "ekf"]
+    assert (out / "fig6.png").stat().st_size > 10_000
+
+
+def test_fig6_pose_based_paths_follow_the_straight_line_closer_than_ibvs(fig6):
+    # PBVS's law moves the camera centre along the straight line to the goal; IBVS's does not.
+    for part, runs in fig6[2]["parts"].items():
+        dev = {m: r["max_deviation_from_straight_line_mm"] for m, r in runs.items()}
+        assert dev["ekf"] < dev["ibvs"] and dev["pbvs"] < dev["ibvs"], (part, dev)
+        assert dev["ekf"] < 5.0, (part, dev)

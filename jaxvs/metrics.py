@@ -43,6 +43,8 @@ __all__ = [
     "camera_success",
     "wilson_interval",
     "mcnemar",
+    "mcnemar_detectable",
+    "mcnemar_power",
     "pearson",
     "summarize",
     "V_TOL_LIN",
@@ -288,13 +290,89 @@ def mcnemar(a, b) -> dict:
         raise ValueError(f"a and b must be (B,) of one length, got {a.shape} and {b.shape}")
     n10 = int(np.sum(a & ~b))
     n01 = int(np.sum(~a & b))
-    n = n10 + n01
-    k = min(n10, n01)
     # P[X <= k] in log space: exact for any n, no overflow of the binomial coefficients.
+    return {"a_only": n10, "b_only": n01, "p": _mcnemar_p(n10, n01)}
+
+
+def _mcnemar_p(n10: int, n01: int) -> float:
+    n, k = n10 + n01, min(n10, n01)
+    if n == 0:
+        return 1.0
     logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2)
             for i in range(k + 1)]  # fmt: skip
-    tail = math.fsum(math.exp(x) for x in logs) if n else 1.0
-    return {"a_only": n10, "b_only": n01, "p": min(1.0, 2.0 * tail) if n else 1.0}
+    return min(1.0, 2.0 * math.fsum(math.exp(x) for x in logs))
+
+
+def _binom_pmf(n: int, p: float) -> np.ndarray:
+    """(n + 1,) the Binomial(n, p) probabilities of 0..n (log space; p in [0, 1])."""
+    k = np.arange(n + 1)
+    if p <= 0.0 or p >= 1.0:
+        return (k == (0 if p <= 0.0 else n)).astype(float)
+    lg = np.array([math.lgamma(i + 1) for i in range(n + 1)])
+    return np.exp(lg[n] - lg - lg[::-1] + k * math.log(p) + (n - k) * math.log1p(-p))
+
+
+def mcnemar_power(n: int, p_a_only: float, p_b_only: float, alpha: float = 0.05) -> float:
+    """The exact power of :func:`mcnemar` at level ``alpha`` on ``n`` paired trials in which a
+    trial is a success of ``a`` alone with probability ``p_a_only`` and of ``b`` alone with
+    ``p_b_only`` (the discordant rates; the concordant trials carry no information): the
+    probability that its p-value is at most ``alpha``, summed exactly over the number of
+    discordant pairs ``D ~ Binomial(n, p_a_only + p_b_only)`` and their split.
+
+    Raises:
+      ValueError: ``n`` < 1, a rate outside [0, 1] or their sum above 1, ``alpha`` not in (0, 1).
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    if not (0 <= p_a_only <= 1 and 0 <= p_b_only <= 1 and p_a_only + p_b_only <= 1):
+        raise ValueError(
+            f"p_a_only, p_b_only must be in [0, 1] with a sum <= 1, got {p_a_only}, {p_b_only}"
+        )
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    n, psi = int(n), p_a_only + p_b_only
+    if psi == 0:
+        return 0.0
+    share = p_a_only / psi
+    p_d = _binom_pmf(n, psi)
+    power = 0.0
+    for d in range(1, n + 1):
+        if p_d[d] < 1e-15:
+            continue
+        split = _binom_pmf(d, share)
+        reject = [_mcnemar_p(k, d - k) <= alpha for k in range(d + 1)]
+        power += p_d[d] * float(np.sum(split[np.asarray(reject)]))
+    return float(min(power, 1.0))
+
+
+def mcnemar_detectable(
+    n: int, discordant: float, alpha: float = 0.05, power: float = 0.8, tol: float = 1e-4
+) -> float | None:
+    """The smallest difference in success rate ``delta = p_a_only - p_b_only`` that
+    :func:`mcnemar` detects at level ``alpha`` with probability ``power`` on ``n`` paired trials
+    whose discordant rate is ``discordant`` (``p_a_only + p_b_only``), found by bisection on
+    :func:`mcnemar_power` (which grows with ``delta`` at a fixed discordant rate); None when even
+    ``delta = discordant`` (every discordant pair one way) falls short.
+
+    Raises:
+      ValueError: ``discordant`` not in (0, 1], ``power`` not in (0, 1), and as
+        :func:`mcnemar_power`.
+    """
+    if not 0 < discordant <= 1:
+        raise ValueError(f"discordant must be in (0, 1], got {discordant}")
+    if not 0 < power < 1:
+        raise ValueError(f"power must be in (0, 1), got {power}")
+
+    def at(delta):
+        return mcnemar_power(n, (discordant + delta) / 2, (discordant - delta) / 2, alpha)
+
+    if at(discordant) < power:
+        return None
+    lo, hi = 0.0, float(discordant)
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if at(mid) >= power else (mid, hi)
+    return hi
 
 
 def _scaled_to_unit(x):

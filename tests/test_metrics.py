@@ -486,3 +486,33 @@ def test_mcnemar_refuses_unpaired_inputs():
         metrics.mcnemar(np.ones(3, bool), np.ones(4, bool))
     with pytest.raises(ValueError, match="a and b"):
         metrics.mcnemar(np.ones((2, 2), bool), np.ones((2, 2), bool))
+
+
+def test_mcnemar_power_is_the_rejection_rate_of_simulated_paired_trials():
+    n, p10, p01 = 40, 0.15, 0.05
+    rng = np.random.default_rng(0)
+    u = rng.random((4000, n))
+    a = u < p10 + 0.7  # a alone (u < p10), both (p10 <= u < p10 + 0.7), b alone, neither
+    b = (u >= p10) & (u < p10 + 0.7 + p01)
+    rejected = np.mean([metrics.mcnemar(a[i], b[i])["p"] <= 0.05 for i in range(len(u))])
+    exact = metrics.mcnemar_power(n, p10, p01)
+    assert abs(exact - rejected) < 0.025, (exact, rejected)  # 4000 draws: sd about 0.008
+    assert metrics.mcnemar_power(n, 0.1, 0.1) < 0.05  # no difference: at most the level
+
+
+def test_mcnemar_detectable_is_where_the_power_reaches_its_target():
+    d = metrics.mcnemar_detectable(150, 0.2)
+    assert metrics.mcnemar_power(150, (0.2 + d) / 2, (0.2 - d) / 2) >= 0.8
+    lower = d - 0.005
+    assert metrics.mcnemar_power(150, (0.2 + lower) / 2, (0.2 - lower) / 2) < 0.8
+    assert metrics.mcnemar_detectable(50, 0.2) > d  # fewer trials resolve less
+    assert metrics.mcnemar_detectable(150, 0.04) is None  # 6 discordant pairs cannot reach it
+
+
+def test_mcnemar_power_refuses_impossible_rates():
+    with pytest.raises(ValueError, match="p_a_only"):
+        metrics.mcnemar_power(10, 0.7, 0.5)
+    with pytest.raises(ValueError, match="n must"):
+        metrics.mcnemar_power(0, 0.1, 0.1)
+    with pytest.raises(ValueError, match="discordant"):
+        metrics.mcnemar_detectable(10, 0.0)

@@ -1,8 +1,13 @@
 """Ablations the paper does not have, with the synthetic measurement model.
 
 (a) Propagation: the paper's literal Eqs. 7-11 (``ekf-paper``) against the consistent one
-    (``ekf-nogate``; both without gating, so only the propagation differs): SR, TE, RE, LR and
-    the filter's consistency (NEES).
+    (``ekf-nogate``; both without gating): SR, TE, RE, LR and the filter's consistency (NEES).
+    At the same ``sigma_v``, ``sigma_w`` the two differ in their Jacobians *and* in their process
+    noise per step (the paper's ``sigma^2 dt``, the consistent ``G sigma^2 G^T``, about
+    ``sigma^2 dt^2``: 1.8 against 0.3 mm per step at 30 Hz), so ``equal_noise`` also runs both at
+    equal noise per step, on a sweep of levels (multiples of the paper's default per-step noise:
+    the consistent filter's sigmas are the paper's divided by ``sqrt(dt)``), and reports each
+    propagation's best level: the difference left is the Jacobians'.
 (b) Mahalanobis gating: ``ekf`` (99 % gate) against ``ekf-nogate``.
 (c) The entropy-based slow-down on against off (``ekf``), adverse conditions, with safety
     measures: the minimum clearance of the camera centre to the scene's occluder boxes, near
@@ -20,6 +25,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
+import math
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -32,6 +39,11 @@ from experiments import _common as c
 from jaxvs import detector, ekf, evaluation, metrics, servo
 
 NAME = "ablations"
+# (a) at equal process noise per step: multiples of the paper's default per-step noise
+# (sigma sqrt(dt)); the consistent filter runs at sigma / sqrt(dt) x level (its noise per step is
+# about sigma dt). Quick: the one level that compares the Jacobians at the paper's own noise.
+NOISE_LEVELS = (0.125, 0.25, 0.5, 1.0, 2.0)
+QUICK_NOISE_LEVELS = (1.0,)
 NEAR_MISS = 0.02  # m
 ENTROPY_PERCENTILE = 95.0
 SLOW_FACTOR = 0.1  # servo.Slowdown's default
@@ -173,6 +185,49 @@ def _safety(eps, batch, sel):
     )
 
 
+def _equal_noise(batch, key, sizes, adverse, paper_default_scores) -> dict:
+    """Ablation (a) at equal process noise per step: both propagations (no gating) at each of
+    :data:`NOISE_LEVELS` (:data:`QUICK_NOISE_LEVELS` when quick); the paper's filter at level 1
+    is ``ekf-paper`` itself (its scores passed in, not run again)."""
+    family, preset = evaluation.METHODS["ekf-nogate"]
+    sig = inspect.signature(servo.ekf_controller).parameters
+    sv, sw = sig["sigma_v"].default, sig["sigma_w"].default
+    root_dt = math.sqrt(sizes.cfg.dt)
+    levels = QUICK_NOISE_LEVELS if sizes.quick else NOISE_LEVELS
+    jobs = {}
+    for level in levels:
+        for prop, scale in (("paper", level), ("consistent", level / root_dt)):
+            if not (prop == "paper" and level == 1.0):
+                opts = dict(propagation=prop, sigma_v=sv * scale, sigma_w=sw * scale)
+                jobs[(prop, level)] = opts
+    out = {"paper": {}, "consistent": {}}
+    with ThreadPoolExecutor(2) as pool:
+        futs = {k: pool.submit(c.episodes, "ekf-nogate", batch, key, sizes, options=o)
+                for k, o in jobs.items()}  # fmt: skip
+        for (prop, level), f in futs.items():
+            out[prop][level] = _by_condition(f.result()[0], adverse)
+    if 1.0 in levels:
+        out["paper"][1.0] = _by_condition(paper_default_scores, adverse)
+    best = {}
+    for prop in ("paper", "consistent"):
+        mean_sr = {lv: np.mean([r[cond]["sr"] for cond in c.CONDITIONS])
+                   for lv, r in out[prop].items()}  # fmt: skip
+        lv = max(sorted(mean_sr), key=lambda x: mean_sr[x])
+        best[prop] = dict(level=lv, **{cond: out[prop][lv][cond]["sr"] for cond in c.CONDITIONS})
+    return dict(
+        levels=list(levels),
+        per_step_noise_mm=[1e3 * sv * root_dt * lv for lv in levels],
+        per_step_noise_mrad=[1e3 * sw * root_dt * lv for lv in levels],
+        scores={prop: {str(lv): r for lv, r in sorted(out[prop].items())} for prop in out},
+        best=best,
+        note="both propagations without gating at equal process noise per step: level L is L x "
+        "the paper's default per-step noise (sigma_v sqrt(dt) = per_step_noise_mm at L = 1); "
+        "the paper's filter runs at sigma x L, the consistent one at sigma x L / sqrt(dt); "
+        "best: the level of the highest SR averaged over the two conditions",
+        preset=dict(family=family, **{k: v for k, v in preset.items() if k != "propagation"}),
+    )
+
+
 def _sr_bars(ax, part, names, title) -> None:
     """SR (%) per condition, one bar per ``(method, label)`` of ``names``, from ``part[m][cond]``."""
     x = np.arange(len(c.CONDITIONS))
@@ -265,6 +320,7 @@ def main(argv=None) -> int:
         long_sc, _ = long_f.result()
 
     # (a) propagation
+    equal = _equal_noise(batch, key, sizes, adverse, runs["ekf-paper"][0])
     use = np.asarray(nogate.active)
     edges = np.logspace(-1, 4, 41)
     a = dict(
@@ -284,6 +340,7 @@ def main(argv=None) -> int:
         nees_method="each ekf-nogate episode's true poses and commanded twists replayed through "
         "both filters (no gating) with fresh measurements of the same scene detector; NEES after "
         "each update over the episode's active steps",
+        equal_noise=equal,
     )
     # (b) gating
     b = {m: _by_condition(runs[m][0], adverse) for m in ("ekf-nogate", "ekf")}
@@ -370,6 +427,11 @@ def main(argv=None) -> int:
         nc, npp = a["nees"][cond]["consistent"], a["nees"][cond]["paper"]
         print(
             f"{cond:<8} {line}  NEES median consistent {nc['median']:.2f} paper {npp['median']:.2f}"
+        )
+    for prop, r in equal["best"].items():
+        print(
+            f"equal noise per step, {prop}: best level {r['level']} x the paper's "
+            + "  ".join(f"{cond} SR {100 * r[cond]:.1f}" for cond in c.CONDITIONS)
         )
     for k in ("off", "on"):
         s = c_res[k]

@@ -219,6 +219,10 @@ def _equal_noise(batch, key, sizes, adverse, paper_default_scores) -> dict:
         per_step_noise_mm=[1e3 * sv * root_dt * lv for lv in levels],
         per_step_noise_mrad=[1e3 * sw * root_dt * lv for lv in levels],
         scores={prop: {str(lv): r for lv, r in sorted(out[prop].items())} for prop in out},
+        sigma_v={
+            prop: {str(lv): sv * (lv if prop == "paper" else lv / root_dt) for lv in levels}
+            for prop in out
+        },  # fmt: skip
         best=best,
         note="both propagations without gating at equal process noise per step: level L is L x "
         "the paper's default per-step noise (sigma_v sqrt(dt) = per_step_noise_mm at L = 1); "

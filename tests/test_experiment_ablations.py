@@ -89,3 +89,18 @@ def test_ablation_c_safety_measures_are_sane(abl):
     assert c["on_twice_the_steps"]["steps"] == 2 * abl[2]["sizes"]["steps"]
     assert c["on_twice_the_steps"]["converged"] >= c["on"]["converged"]
     assert c["on"]["safety"]["slowed_step_fraction_mean"] > 0
+
+
+def test_ablation_a_compares_the_propagations_at_equal_noise_per_step(abl):
+    a = abl[2]["results"]["a_propagation"]
+    eq = a["equal_noise"]
+    assert eq["levels"] == [1.0]  # quick: the paper's own per-step noise
+    assert math.isclose(eq["per_step_noise_mm"][0], 1e3 * 0.01 * math.sqrt(1 / 30), rel_tol=1e-9)
+    # Equal noise per step: the paper's sigma^2 dt is the consistent filter's sigma^2 dt^2.
+    dt = 1 / 30
+    paper, consistent = eq["sigma_v"]["paper"]["1.0"], eq["sigma_v"]["consistent"]["1.0"]
+    assert math.isclose(paper**2 * dt, consistent**2 * dt**2, rel_tol=1e-9)
+    for cond in ("normal", "adverse"):
+        r = eq["scores"]["consistent"]["1.0"][cond]
+        assert r["n_trials"] == 5 and 0 <= r["sr"] <= 1
+    assert set(eq["best"]) == {"paper", "consistent"}

@@ -154,47 +154,16 @@ def require_visp(packages, headers, tools, what: str) -> None:
     """Skip the calling test unless Debian's ViSP (its CMake package), ``headers`` and ``tools``
     are installed; with ``JAXVS_VISP=1``, ``apt-get install`` ``packages`` first (as root, under
     ``nice -n 10``). ``what`` names the build in the skip message."""
-    import os
     import shutil
-    import subprocess
     from pathlib import Path
-
-    import pytest
 
     def installed() -> bool:
         visp = any(Path("/usr/lib").glob("*/cmake/visp/VISPConfig.cmake"))
         have = all(shutil.which(t) for t in tools)
         return visp and have and all(Path(h).exists() for h in headers)
 
-    if installed():
-        return
-    names = " ".join(packages)
-    if os.environ.get("JAXVS_VISP") != "1":
-        pytest.skip(f"{what} needs {names} (not installed); set JAXVS_VISP=1 to apt-get install "
-                    "them and run this test")  # fmt: skip
-    if shutil.which("apt-get") is None:
-        pytest.skip(f"JAXVS_VISP=1 but apt-get is not available to install {names}")
-    if os.geteuid() != 0:
-        pytest.skip(f"JAXVS_VISP=1 but installing {names} needs root")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    for cmd in (
-        ["nice", "-n", "10", "apt-get", "update"],
-        [
-            "nice",
-            "-n",
-            "10",
-            "apt-get",
-            "-o",
-            "DPkg::Lock::Timeout=600",
-            "install",
-            "-y",
-            "--no-install-recommends",
-            *packages,
-        ],
-    ):
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
-        if out.returncode != 0:
-            pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
+    if not installed():
+        _apt_install(packages, "JAXVS_VISP", what)
 
 
 def require_apt(packages, binaries, env_var: str, what: str) -> None:
@@ -202,14 +171,28 @@ def require_apt(packages, binaries, env_var: str, what: str) -> None:
     ``$env_var`` set to ``1``, ``apt-get install`` the Debian ``packages`` first (as root, under
     ``nice -n 10``, waiting for another install's dpkg lock). ``what`` names the test's need in
     the skip message. A program still missing after its install is a failure, not a skip."""
+    import shutil
+
+    import pytest
+
+    if all(shutil.which(b) for b in binaries):
+        return
+    _apt_install(packages, env_var, what)
+    missing = [b for b in binaries if shutil.which(b) is None]
+    if missing:
+        pytest.fail(f"apt-get installed {' '.join(packages)} but {missing} are not on the PATH")
+
+
+def _apt_install(packages, env_var: str, what: str) -> None:
+    """``apt-get install`` the Debian ``packages`` when ``$env_var`` is ``1`` (as root, under
+    ``nice -n 10``, waiting for another install's dpkg lock); else, or where that cannot be,
+    skip the calling test, ``what`` naming its need."""
     import os
     import shutil
     import subprocess
 
     import pytest
 
-    if all(shutil.which(b) for b in binaries):
-        return
     names = " ".join(packages)
     if os.environ.get(env_var) != "1":
         pytest.skip(f"{what} needs {names} (not installed); set {env_var}=1 to apt-get install "
@@ -228,6 +211,20 @@ def require_apt(packages, binaries, env_var: str, what: str) -> None:
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
         if out.returncode != 0:
             pytest.skip(f"{' '.join(cmd)} failed: {out.stderr[-500:]}")
-    missing = [b for b in binaries if shutil.which(b) is None]
-    if missing:
-        pytest.fail(f"apt-get installed {names} but {missing} are not on the PATH")
+
+
+def refuse_to_serve(monkeypatch) -> dict:
+    """Replace ``jaxvs.bridge.Server`` by a stand-in that records the configuration ``jaxvs
+    serve`` built (``seen["cfg"]``) and refuses to start (an ``OSError``, which the command
+    reports as one ``error:`` line): the command's parsing, without a server."""
+    from jaxvs import bridge
+
+    seen = {}
+
+    class Refuse:
+        def __init__(self, cfg, **kw):
+            seen["cfg"] = cfg
+            raise OSError("not started in this test")
+
+    monkeypatch.setattr(bridge, "Server", Refuse)
+    return seen

@@ -25,7 +25,9 @@ import trimesh
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from jaxvs import bridge, cli, evaluation, objects  # noqa: E402
+from helpers import refuse_to_serve  # noqa: E402
+
+from jaxvs import cli, evaluation, objects  # noqa: E402
 from keypoint_net import closed_loop, pipeline, render, scene, weights  # noqa: E402
 from keypoint_net import data as kp_data  # noqa: E402
 
@@ -408,14 +410,7 @@ def test_train_keypoints_from_missing_weights_is_one_error_line(files, capsys, m
 
 
 def test_serve_takes_the_part_as_a_path(files, monkeypatch, capsys):
-    seen = {}
-
-    class Refuse:  # stands in for bridge.Server: records the configuration, starts nothing
-        def __init__(self, cfg, **kw):
-            seen["cfg"] = cfg
-            raise OSError("not started in this test")
-
-    monkeypatch.setattr(bridge, "Server", Refuse)
+    seen = refuse_to_serve(monkeypatch)
     monkeypatch.chdir(files.dir)
     rc = cli.main(["serve", "--object", "./lbracket.stl", "--units", "mm", "--quiet"])
     assert rc == 2 and "not started" in capsys.readouterr().err

@@ -16,6 +16,7 @@ import types
 import numpy as np
 import pytest
 import trimesh
+from helpers import refuse_to_serve
 
 import keypoint_net
 from jaxvs import bridge, cli, objects
@@ -275,14 +276,7 @@ def test_part_flags_reach_train_object(files, monkeypatch):
 
 
 def test_part_flags_reach_the_servers_model(files, monkeypatch, capsys):
-    seen = {}
-
-    class Refuse:  # stands in for bridge.Server: records the configuration, starts nothing
-        def __init__(self, cfg, **kw):
-            seen["cfg"] = cfg
-            raise OSError("not started in this test")
-
-    monkeypatch.setattr(bridge, "Server", Refuse)
+    seen = refuse_to_serve(monkeypatch)
     monkeypatch.chdir(files.dir)
     rc = cli.main(["serve", "--object", "plate", "--mesh", "plate_mm.stl", "--units", "mm",
                    "--keypoints", "5", "--symmetric", "--quiet"])  # fmt: skip

@@ -26,15 +26,18 @@ times:
    n_i``, ``k = -R..R`` level pixels (``R = search_px``), and keep the nearest strong local
    maximum whose direction is within 45 degrees of ``n_i`` (a sub-pixel peak by a parabola
    through the neighbours): the signed distance ``e_i`` from ``x_i`` to the edge, in
-   full-resolution pixels. The coarser levels use only the occluding contour;
+   full-resolution pixels. The coarser levels use only the occluding contour, or every
+   visible edge (:attr:`RefineConfig.coarse`);
 3. one Gauss-Newton step on ``sum_i w_i (e_i - n_i^T H_i dx)^2`` (``H_i = dx_i/d[dt, dphi]``,
    :func:`jaxvs.ekf.measurement_jacobian`) with Tukey or Cauchy weights ``w_i`` at a scale from
    the residuals' median absolute deviation, injected as the filter's error state:
    ``t + dt``, ``exp(dphi^) C``.
 
 A search range of ``R`` level pixels is ``R 2^l`` full-resolution pixels: three levels and
-``R = 6`` reach 24 px. From several starts (given, or ``jitter`` ones about ``T_co``) the pose
-with the lowest final robust residual wins.
+``R = 6`` reach 24 px. Each start (given, or ``jitter`` ones about ``T_co``) is refined along
+several paths: coarse to fine on the contour alone (the wider basin), coarse to fine on every
+edge (the more precise from a near start), and at the finest level alone (a start already in
+its basin keeps it); the pose with the lowest final robust residual wins.
 
 ``info.cov`` is ``s^2 (sum_i w_i a_i^T a_i)^-1 n_used / n_ind`` (``a_i = n_i^T H_i``, ``s^2`` the
 weighted residual variance): neighbouring edge points share their errors (blur, the model's
@@ -74,7 +77,7 @@ __all__ = [
 
 SELECT = ("nearest", "strongest")
 """How the moving-edge search picks among the edges on a search line (:class:`RefineConfig`)."""
-COARSE = ("contour", "all")
+COARSE = ("contour", "all", "both")
 """Which edge points the coarser pyramid levels use (:class:`RefineConfig`)."""
 KERNELS = ("tukey", "cauchy")
 """The robust kernels of :class:`RefineConfig`."""
@@ -115,8 +118,12 @@ class RefineConfig:
       mask_px: the gradient is averaged over ``2 mask_px + 1`` samples along the projected
         edge (ViSP's oriented masks do the same), which damps noise and texture.
       coarse: ``"contour"``: the coarser levels use only the occluding contour (edges where
-        one face turns away), which blurs less into its neighbours than inner creases do;
-        ``"all"``: every visible edge at every level.
+        one face turns away), which blurs less into its neighbours than inner creases do (the
+        wider basin); ``"all"``: every visible edge at every level (the more precise from a
+        near start); ``"both"``: each start refined both ways, the lower final score wins.
+      fine_path: each start is also refined at the finest level alone (a start already in
+        that level's basin keeps it where the coarse levels' merged edges would move it out),
+        the lowest final score winning among all paths.
       n_active: edge points searched per iteration (the visible ones of highest priority).
       margin_px: edge points closer than this to the border are not used, px.
       jitter: extra starts about ``T_co`` (0-12; :func:`refine`), each ``jitter_px`` away.
@@ -132,7 +139,7 @@ class RefineConfig:
 
     levels: int = 3
     search_px: int = 6
-    iterations: tuple[int, ...] | int = (4, 4, 5)
+    iterations: tuple[int, ...] | int = (4, 4, 8)
     kernel: str = "tukey"
     min_scale_px: float = 0.5
     max_scale_px: float = 0.6
@@ -148,10 +155,11 @@ class RefineConfig:
     n_active: int = 512
     colour: bool = True
     mask_px: int = 1
-    coarse: str = "contour"
+    coarse: str = "both"
     jitter: int = 0
     jitter_px: float = 6.0
     max_score: float = 0.35
+    fine_path: bool = True
 
     def __post_init__(self):
         int_at_least(self.levels, "levels", 1)
@@ -184,8 +192,9 @@ class RefineConfig:
         int_at_least(self.mask_px, "mask_px", 0)
         if not (math.isfinite(self.blur) and self.blur >= 0):
             raise ValueError(f"blur must be a finite number >= 0, got {self.blur!r}")
-        if not isinstance(self.colour, bool | np.bool_):
-            raise ValueError(f"colour must be True or False, got {self.colour!r}")
+        for name in ("colour", "fine_path"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not (math.isfinite(self.margin_px) and self.margin_px >= 0):
             raise ValueError(f"margin_px must be a finite number >= 0, got {self.margin_px!r}")
 
@@ -408,9 +417,9 @@ def _solve(A, b, lam=1e-3):
     return dx.at[:3].multiply(jnp.minimum(1.0, 0.02 / jnp.maximum(jnp.linalg.norm(dx[:3]), 1e-12)))
 
 
-def _residuals(pyr, t, C, em, K, level, cfg, size):
+def _residuals(pyr, t, C, em, K, level, cfg, size, contour=False):
     width, height = size
-    contour_only = cfg.coarse == "contour" and level > 0
+    contour_only = contour and level > 0
     vis, uv, nrm, H = _visibility(
         t, C, em, K, width, height, cfg.margin_px, min(cfg.n_active, em.size), contour_only
     )
@@ -424,16 +433,27 @@ def _scale(e, found, level, cfg):
     return jnp.clip(_MAD * _masked_median(jnp.abs(e), found), floor, ceil)
 
 
-def _refine_from(pyr, t, C, em, coarse_em, K, cfg: RefineConfig, size):
+def _coarse_modes(cfg: RefineConfig) -> tuple[str, ...]:
+    """The coarse-level modes each start is refined with (``cfg.coarse``)."""
+    if cfg.levels == 1:
+        return ("all",)
+    return ("contour", "all") if cfg.coarse == "both" else (cfg.coarse,)
+
+
+def _refine_from(pyr, t, C, em, coarse_em, K, cfg: RefineConfig, size, top=None, contour=False):
     """Coarse-to-fine refinement from one start: the final ``(t, C)``. The coarser levels
     search ``coarse_em`` (a uniform subset of the model), the finest the points of ``em``
-    visible at its start (:func:`_active`)."""
-    for level in reversed(range(cfg.levels)):
+    visible at its start (:func:`_active`). ``top``: the coarsest level used (default the
+    pyramid's coarsest)."""
+    top = cfg.levels - 1 if top is None else top
+    for level in reversed(range(top + 1)):
+        # The coarse levels re-select their points at every iteration: the contour moves as
+        # a face turns edge-on (measured: selecting once per level loses a tube's outline).
         active = coarse_em if level else _active(t, C, em, K, size, cfg)
 
         def body(_, tc, level=level, active=active):
             t, C = tc
-            vis, e, found, nrm, H = _residuals(pyr, t, C, active, K, level, cfg, size)
+            vis, e, found, nrm, H = _residuals(pyr, t, C, active, K, level, cfg, size, contour)
             w = _weights(e, found, _scale(e, found, level, cfg), cfg.kernel)
             A, b = _normal_equations(e, found, nrm, H, w)
             dx = jnp.where(jnp.sum(found) >= 7, _solve(A, b), 0.0)
@@ -563,12 +583,27 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
     n_coarse = min(em.size, max(cfg.n_active, em.size // _COARSE_SHARE))
     coarse_em = _take(em, jax.lax.top_k(em.priority, n_coarse)[1]) if cfg.levels > 1 else em
 
-    def one(t, C):
-        t, C = _refine_from(pyr, t, C, em, coarse_em, K, cfg, size)
+    def one(t, C, top=None, contour=False):
+        t, C = _refine_from(pyr, t, C, em, coarse_em, K, cfg, size, top, contour)
         C = so3.exp(so3.log(C))  # re-orthonormalise
         return (t, C), _assess(pyr, t, C, em, K, cfg, size)
 
-    (ts, Cs), (oks, covs, rmss, nus, nvs, scores) = jax.vmap(one)(t0, C0)
+    n_starts = t0.shape[0]
+
+    def each(top=None, contour=False):
+        if n_starts == 1:  # one start: no batch axis to carry through the loops
+            return jax.tree.map(lambda x: x[None], one(t0[0], C0[0], top, contour))
+        return jax.vmap(lambda t, C: one(t, C, top, contour))(t0, C0)
+
+    # Every start refined along every path (PATHS); the lowest final score wins.
+    paths = [each(contour=mode == "contour") for mode in _coarse_modes(cfg)]
+    if cfg.fine_path and cfg.levels > 1:
+        # Each start also refined at the finest level alone: a start already in the finest
+        # level's basin keeps it, where the coarse levels' merged edges could move it out.
+        paths.append(each(top=0))
+    (ts, Cs), res = jax.tree.map(lambda *a: jnp.concatenate(a), *paths)
+    usable = jnp.concatenate([usable] * len(paths))
+    oks, covs, rmss, nus, nvs, scores = res
     scores = jnp.where(usable & jnp.isfinite(scores), scores, jnp.inf)
     best = jnp.argmin(scores)
     # A part without sharp edges (a ball, a smooth blob) is not trusted whatever its outline
@@ -583,7 +618,7 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
         n_used=nus[best],
         n_visible=nvs[best],
         score=scores[best],
-        start=best,
+        start=best % n_starts,
     )
     return T_out, info
 

@@ -232,7 +232,9 @@ def test_the_covariance_is_symmetric_positive_definite_and_scales_with_cov_scale
     em = edges.model(objects.get(name))
     scaled = edges.RefineConfig(cov_scale=3.0 * edges.RefineConfig().cov_scale)
     _, info3 = edges.refine(img, T32, em, K, scaled)
-    np.testing.assert_allclose(np.asarray(info3.cov), 3.0 * cov, rtol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(info3.cov), 3.0 * cov, rtol=1e-3
+    )  # float32, jitted against op by op
 
 
 def test_an_image_without_the_part_or_a_pose_behind_the_camera_gives_the_pose_back(cases, refiners):

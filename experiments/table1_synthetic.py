@@ -127,6 +127,7 @@ _SAME = (
     "te_max",
     "re_max_deg",
     "matmul_precision",
+    "refine_config",
     "experiment",
     "objects",
     "conditions",
@@ -137,6 +138,16 @@ _SAME = (
     "paper",
     "methods",
 )
+
+
+def _refine_config() -> dict:
+    """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`,
+    ``keypoint_net.closed_loop``'s), JSON-ready: shards refined with other settings do not
+    merge. Shards written before the key lack it and merge only with each other."""
+    from keypoint_net import closed_loop
+
+    return {k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(closed_loop.REFINE_CFG).items()}  # fmt: skip
 
 
 def _shard_scores(scores, batch, run_objects, objects) -> dict:
@@ -354,6 +365,8 @@ def main(argv=None) -> int:
         summary["covariance"] = args.covariance
         summary["refine"] = args.refine
         summary["matmul_precision"] = MATMUL_PRECISION
+        if args.refine == "edges" or "mbt" in methods:
+            summary["refine_config"] = _refine_config()
     summary.update(
         experiment=NAME,
         desired=args.desired,

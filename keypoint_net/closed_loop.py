@@ -58,6 +58,7 @@ __all__ = [
     "network_view",
     "image_config",
     "REFINES",
+    "REFINE_CFG",
     "MODES",
     "controller_K",
     "detectors",
@@ -221,7 +222,9 @@ MODES = ("network", "mbt")
 """The network detector's modes (:meth:`NetworkDetector.with_mode`): ``"network"`` detects in
 every frame; ``"mbt"`` is a model-based edge tracker initialised once from the network."""
 
-_REFINE_CFG = edges.RefineConfig()
+REFINE_CFG = edges.RefineConfig()
+"""The edge refinement's settings of the rendered loop (the defaults of
+:class:`jaxvs.edges.RefineConfig`); a network table records them (``refine_config``)."""
 
 _NOT_A_POSE = np.array(
     [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1.0], [0, 0, 0, 1.0]]
@@ -295,7 +298,7 @@ class NetworkDetector:
     covariance: str = "reported"
     refine: str = "none"
     mode: str = "network"
-    refine_cfg: edges.RefineConfig = _REFINE_CFG
+    refine_cfg: edges.RefineConfig = REFINE_CFG
     pnp_subsets: int = 3
     part: objects.UserPart | objects.ObjectModel | None = None
 
@@ -417,7 +420,7 @@ def network_detector(
     refine: str = "none",
     mode: str = "network",
     edge_model: edges.EdgeModel | None = None,
-    refine_cfg: edges.RefineConfig = _REFINE_CFG,
+    refine_cfg: edges.RefineConfig = REFINE_CFG,
     pnp_subsets: int = 3,
     part: objects.UserPart | objects.ObjectModel | None = None,
 ) -> detector.Detector:

@@ -8,6 +8,8 @@ starts (``--jitter``); with ``--visp`` ViSP 3.5's ``vpMbEdgeTracker`` runs on th
 keypoints, px), the share converged (< 1 px), the share ``info.ok``, the share ``ok`` but not
 converged (a wrong pose reported as good), and the median time of one jitted call.
 
+``--from-truth`` adds a row refined from the true pose itself: where the refinement's objective
+has its minimum (a case that does not stay within 1 px of the truth fails from any start).
 ``--basin N`` adds N cases per part from starts of 6-40 px (the network's PnP range) and prints
 the share converged per bin of start error. Calibration: over the ``ok`` cases, the share of model
 keypoints whose true projection lies inside the 95 % ellipse of ``edges.keypoints(...,
@@ -55,8 +57,9 @@ def _refiner(obj, K, jitter: int):
     return lambda img, T: _jitted_refine()(img, T, em, K, cfg=cfg)
 
 
-def _run(cases, obj, jitter: int):
-    """Refined poses (n, 4, 4), ok (n,), cov (n, 6, 6), ms per call (n,)."""
+def _run(cases, obj, jitter: int, from_truth: bool = False):
+    """Refined poses (n, 4, 4), ok (n,), cov (n, 6, 6), ms per call (n,); ``from_truth``:
+    started at the true pose instead of the case's start."""
     import jax
 
     K = np.asarray(cases[0].K, np.float64)
@@ -65,7 +68,7 @@ def _run(cases, obj, jitter: int):
     poses, oks, covs, ms = [], [], [], []
     for c in cases:
         t0 = time.perf_counter()
-        T, info = jax.block_until_ready(f(c.rgb, c.T_start))
+        T, info = jax.block_until_ready(f(c.rgb, c.T_true if from_truth else c.T_start))
         ms.append(1e3 * (time.perf_counter() - t0))
         poses.append(np.asarray(T, np.float64))
         oks.append(bool(info.ok))
@@ -160,6 +163,13 @@ def main(argv=None) -> None:
     ap.add_argument("--basin", type=int, default=0, help="cases per part from 6-40 px starts")
     ap.add_argument("--visp", action="store_true", help="ViSP's tracker on the same cases")
     ap.add_argument("--out", default=None, help="JSON of every row")
+    ap.add_argument(
+        "--from-truth",
+        action="store_true",
+        help="also refine from the true pose (where the objective's minimum lies)",
+    )
+    ap.add_argument("--seed", type=int, default=edge_cases.SEED,
+                    help="render seed of the cases (the basin's: seed + 1)")  # fmt: skip
     args = ap.parse_args(argv)
 
     from benchmarks import visp_mbt
@@ -174,7 +184,8 @@ def main(argv=None) -> None:
         X = np.asarray(obj.keypoints, np.float64)
         dist = (0.15, 0.3) if name == "l_bracket" else (0.1, 0.3)
         for cond in args.conditions.split(","):
-            cs = edge_cases.cases(obj, args.n, occluded=cond == "occluded", distance=dist)
+            cs = edge_cases.cases(obj, args.n, occluded=cond == "occluded", distance=dist,
+                                  seed=args.seed)  # fmt: skip
             K = cs[0].K
             T_true = np.stack([c.T_true for c in cs])
             start = np.array([c.start_px for c in cs])
@@ -195,6 +206,12 @@ def main(argv=None) -> None:
                 cover, factor = _coverage(cs, poses, oks, covs, X, K)
                 calib.append({"part": name, "condition": cond, "jitter": jitter,
                               "coverage_95": cover, "cov_factor_for_95": factor})  # fmt: skip
+            if args.from_truth:
+                poses, oks, _, ms = _run(cs, obj, 0, from_truth=True)
+                final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
+                r = _row(name, cond, "from-truth", final, np.zeros(len(cs)), oks, ms)
+                rows.append(r)
+                _print(r)
             if binary is not None:
                 with visp_mbt.tempfile.TemporaryDirectory() as tmp:
                     res = visp_mbt.run_job(cs, obj, visp_mbt.ROOT / "build" / "visp_mbt",
@@ -207,7 +224,7 @@ def main(argv=None) -> None:
                 _print(r)
         if args.basin:
             cs = edge_cases.cases(obj, args.basin, start_px=(6.0, 40.0), distance=dist,
-                                  seed=edge_cases.SEED + 1)  # fmt: skip
+                                  seed=args.seed + 1)  # fmt: skip
             T_true = np.stack([c.T_true for c in cs])
             start = np.array([c.start_px for c in cs])
             for jitter in sorted({0, args.jitter}):

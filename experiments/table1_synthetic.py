@@ -140,7 +140,7 @@ _SAME = (
 )
 
 
-def _refine_config() -> dict:
+def refine_config() -> dict:
     """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`,
     ``keypoint_net.closed_loop``'s), JSON-ready: shards refined with other settings do not
     merge. Shards written before the key lack it and merge only with each other."""
@@ -366,7 +366,7 @@ def main(argv=None) -> int:
         summary["refine"] = args.refine
         summary["matmul_precision"] = MATMUL_PRECISION
         if args.refine == "edges" or "mbt" in methods:
-            summary["refine_config"] = _refine_config()
+            summary["refine_config"] = refine_config()
     summary.update(
         experiment=NAME,
         desired=args.desired,

@@ -61,3 +61,15 @@ def test_the_committed_edge_refined_table_is_the_merge_of_its_shards():
     assert merged["results"] == committed["results"]
     runs = sorted((s["run_objects"][0], *s["methods"]) for s in merged["shards"])
     assert runs == sorted((o, m) for o in _common.OBJECTS for m in ("ibvs", "pbvs", "ekf"))
+
+
+@pytest.mark.parametrize("path", EDGE_SHARDS, ids=lambda p: p.parent.name)
+def test_each_edge_refined_shard_ran_the_refinement_and_weights_that_ship(path):
+    """A change to the rendered loop's refinement settings (keypoint_net.closed_loop.REFINE_CFG)
+    or to a part's weights needs the shards re-run (benchmarks/gpu_session.sh table1-parallel)
+    before the table may speak for the code."""
+    shard = json.loads(path.read_text())
+    assert shard["refine_config"] == table1_synthetic.refine_config(), path.parent.name
+    assert shard["trials"] == 30
+    for part, sha in shard["weights_sha256"].items():
+        assert sha == _common.weights_sha256(part), f"{path.parent.name}: {part}'s weights changed"

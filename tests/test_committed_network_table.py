@@ -73,3 +73,19 @@ def test_each_edge_refined_shard_ran_the_refinement_and_weights_that_ship(path):
     assert shard["trials"] == 30
     for part, sha in shard["weights_sha256"].items():
         assert sha == _common.weights_sha256(part), f"{path.parent.name}: {part}'s weights changed"
+
+
+MBT_SHARDS = sorted((RESULTS / "mbt_shards").glob("*/table1_network_edges_*.json"))
+
+
+@pytest.mark.parametrize("path", MBT_SHARDS, ids=lambda p: p.parent.name)
+def test_the_tracker_baseline_shards_share_the_edge_tables_trials_and_settings(path):
+    """MBT-PBVS (gear and zigzag) is compared with EKF-PBVS trial by trial: its shards must hold
+    the same trials as the edge table's and ran the same refinement settings."""
+    shard = json.loads(path.read_text())
+    part = shard["run_objects"][0]
+    (ekf,) = [p for p in EDGE_SHARDS if p.parent.name == f"{part}_ekf"]
+    ekf = json.loads(ekf.read_text())
+    assert shard["refine_config"] == ekf["refine_config"] == table1_synthetic.refine_config()
+    assert shard["per_trial"]["trial_index"] == ekf["per_trial"]["trial_index"]
+    assert list(shard["per_trial"]["scores"]) == ["mbt"]

@@ -47,23 +47,23 @@ def _jitted_refine():
     return jax.jit(edges.refine, static_argnames="cfg")
 
 
-def _refiner(obj, K, jitter: int):
+def _refiner(obj, K, jitter: int, settings=()):
     """``refine(image, T)`` for ``obj``; one compiled program per ``jitter`` serves every part
     (the edge models have the same shapes and are arguments, not constants)."""
     from jaxvs import edges
 
     em = edges.model(obj)
-    cfg = edges.RefineConfig(jitter=jitter)
+    cfg = edges.RefineConfig(**dict(settings), jitter=jitter)
     return lambda img, T: _jitted_refine()(img, T, em, K, cfg=cfg)
 
 
-def _run(cases, obj, jitter: int, from_truth: bool = False):
+def _run(cases, obj, jitter: int, from_truth: bool = False, settings=()):
     """Refined poses (n, 4, 4), ok (n,), cov (n, 6, 6), ms per call (n,); ``from_truth``:
     started at the true pose instead of the case's start."""
     import jax
 
     K = np.asarray(cases[0].K, np.float64)
-    f = _refiner(obj, K, jitter)
+    f = _refiner(obj, K, jitter, settings)
     jax.block_until_ready(f(cases[0].rgb, cases[0].T_start))  # compile
     poses, oks, covs, ms = [], [], [], []
     for c in cases:
@@ -96,6 +96,31 @@ def _coverage(cases, poses, oks, covs, X, K):
     d2 = np.concatenate(d2)
     chi2_95 = 5.991464547107979
     return float(np.mean(d2 <= chi2_95)), float(np.quantile(d2, 0.95) / chi2_95)
+
+
+def _settings(items, ap) -> tuple:
+    """``--set FIELD=VALUE`` items as sorted (field, value) pairs, values read as Python
+    literals where they parse (``False``, ``8``, ``4,4,5``) and as strings otherwise."""
+    import ast
+    import dataclasses
+
+    from jaxvs import edges
+
+    fields = {f.name for f in dataclasses.fields(edges.RefineConfig)} - {"jitter"}
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            ap.error(f"--set needs FIELD=VALUE with FIELD one of {sorted(fields)}, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    try:
+        edges.RefineConfig(**out)
+    except (TypeError, ValueError) as err:
+        ap.error(f"--set: {err}")
+    return tuple(sorted(out.items()))
 
 
 def _row(name, cond, method, final, start, oks, ms):
@@ -170,7 +195,11 @@ def main(argv=None) -> None:
     )
     ap.add_argument("--seed", type=int, default=edge_cases.SEED,
                     help="render seed of the cases (the basin's: seed + 1)")  # fmt: skip
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a jaxvs.edges.RefineConfig field for every refinement, e.g. "
+                    "coarse=contour, fine_path=False, iterations=4,4,5 (repeatable)")  # fmt: skip
     args = ap.parse_args(argv)
+    settings = _settings(args.set, ap)
 
     from benchmarks import visp_mbt
 
@@ -190,7 +219,7 @@ def main(argv=None) -> None:
             T_true = np.stack([c.T_true for c in cs])
             start = np.array([c.start_px for c in cs])
             for jitter in sorted({0, args.jitter}):
-                poses, oks, covs, ms = _run(cs, obj, jitter)
+                poses, oks, covs, ms = _run(cs, obj, jitter, settings=settings)
                 final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
                 r = _row(name, cond, f"edges+j{jitter}", final, start, oks, ms)
                 rows.append(r)
@@ -207,7 +236,7 @@ def main(argv=None) -> None:
                 calib.append({"part": name, "condition": cond, "jitter": jitter,
                               "coverage_95": cover, "cov_factor_for_95": factor})  # fmt: skip
             if args.from_truth:
-                poses, oks, _, ms = _run(cs, obj, 0, from_truth=True)
+                poses, oks, _, ms = _run(cs, obj, 0, from_truth=True, settings=settings)
                 final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
                 r = _row(name, cond, "from-truth", final, np.zeros(len(cs)), oks, ms)
                 rows.append(r)
@@ -228,7 +257,7 @@ def main(argv=None) -> None:
             T_true = np.stack([c.T_true for c in cs])
             start = np.array([c.start_px for c in cs])
             for jitter in sorted({0, args.jitter}):
-                poses, oks, _, _ = _run(cs, obj, jitter)
+                poses, oks, _, _ = _run(cs, obj, jitter, settings=settings)
                 final = edge_cases.keypoint_rms_px(poses, T_true, X, cs[0].K)
                 for lo, hi in zip(_BINS[:-1], _BINS[1:], strict=True):
                     sel = (start >= lo) & (start < hi)

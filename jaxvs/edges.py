@@ -595,7 +595,7 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
             return jax.tree.map(lambda x: x[None], one(t0[0], C0[0], top, contour))
         return jax.vmap(lambda t, C: one(t, C, top, contour))(t0, C0)
 
-    # Every start refined along every path (PATHS); the lowest final score wins.
+    # Every start refined along every path; the lowest final score wins.
     paths = [each(contour=mode == "contour") for mode in _coarse_modes(cfg)]
     if cfg.fine_path and cfg.levels > 1:
         # Each start also refined at the finest level alone: a start already in the finest

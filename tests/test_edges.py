@@ -280,6 +280,28 @@ def test_several_starts_keep_the_best(cases, refiners, scene_k):
     assert _kp_rms(np.asarray(T_r, np.float64), T, X, K) < 0.6
 
 
+def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
+    """Each start is refined on the contour, on every edge and at the finest level alone: the
+    default's final score is the lowest of the three single-path refinements' (it runs the same
+    paths and keeps the lowest)."""
+    _, K = scene_k
+    name, img, T = cases[1]
+    obj = objects.get(name)
+    em = edges.model(obj)
+    X = np.asarray(obj.keypoints, np.float64)
+    start = jnp.asarray(_start(T, X, K, 6.0), jnp.float32)
+    run = jax.jit(edges.refine, static_argnames="cfg")
+    single = [
+        edges.RefineConfig(coarse="contour", fine_path=False),
+        edges.RefineConfig(coarse="all", fine_path=False),
+        edges.RefineConfig(levels=1, iterations=8),
+    ]
+    scores = [float(run(img, start, em, K, cfg=cfg)[1].score) for cfg in single]
+    _, info = run(img, start, em, K, cfg=edges.RefineConfig())
+    assert float(info.score) <= min(scores) + 1e-5
+    assert float(info.score) >= min(scores) - 1e-3  # one of the three, not a better fourth
+
+
 def test_refine_is_vmappable(cases, scene_k):
     _, K = scene_k
     em = edges.model(objects.get("zigzag"))
@@ -330,6 +352,7 @@ def test_bad_poses_and_configurations_are_refused(scene_k):
         (dict(jitter=13), "jitter"),
         (dict(min_points=3), "min_points"),
         (dict(colour="yes"), "colour"),
+        (dict(fine_path=1), "fine_path"),
     ]:
         with pytest.raises(ValueError, match=word):
             edges.RefineConfig(**kw)

@@ -159,3 +159,20 @@ def test_install_copies_a_runs_weights_and_records_them_in_the_manifest(tmp_path
     assert rows[0].startswith("| gear | 1234 (Some GPU) | normal (150) | 50.0 % | 25.0 %")
     with pytest.raises(FileNotFoundError, match="cat"):
         train_all.install(run, ["cat"], directory=shipped)
+
+
+def test_a_users_mesh_may_not_take_a_built_in_parts_name(capsys, tmp_path):
+    """``--object gear --mesh bracket.stl`` would train into (or evaluate with) the shipped gear
+    weights: refused with one error line, exit status 2, nothing written."""
+    parser = argparse.ArgumentParser()
+    cli.add_commands(parser.add_subparsers(dest="cmd"))
+    mesh = tmp_path / "bracket.stl"
+    for cmd in ("train-keypoints", "eval-keypoints"):
+        args = parser.parse_args([cmd, "--object", "gear", "--mesh", str(mesh)])
+        with pytest.raises(SystemExit) as exc:
+            args.func(args)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --object gear is a built-in part")
+        assert "--object my_gear" in err
+    assert list(tmp_path.iterdir()) == []

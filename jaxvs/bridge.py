@@ -1007,7 +1007,7 @@ class _EdgeRefiner:
     is a traced argument (a ``configure`` of the intrinsics does not recompile).
     """
 
-    def __init__(self, object_name: str, mesh=None):
+    def __init__(self, object_name: str, mesh=None, refine_cfg=None):
         import jax
         import jax.numpy as jnp
 
@@ -1016,7 +1016,7 @@ class _EdgeRefiner:
         part = _part(mesh)
         obj = objects.get(object_name) if part is None else part.load(object_name)
         self.object = object_name
-        self.cfg = edges.RefineConfig()
+        self.cfg = edges.RefineConfig() if refine_cfg is None else refine_cfg
         self.edge_model = edges.model(obj, dtype=jnp.float32)
         X_o = jnp.asarray(_model_keypoints(object_name, mesh))
         n = int(X_o.shape[0])
@@ -1089,14 +1089,15 @@ class _EdgeRefiner:
         self._sizes.add(size)
 
 
-# Edge models and refinement programs per (object, mesh), shared by the servers of a process.
+# Edge models and refinement programs per (object, mesh, settings), shared by the servers of a
+# process.
 _REFINERS: dict[tuple, _EdgeRefiner] = {}
 
 
-def _edge_refiner(cfg: ServoConfig) -> _EdgeRefiner:
-    key = (cfg.object, _part(cfg.mesh))
+def _edge_refiner(cfg: ServoConfig, refine_cfg=None) -> _EdgeRefiner:
+    key = (cfg.object, _part(cfg.mesh), refine_cfg)
     if key not in _REFINERS:
-        _REFINERS[key] = _EdgeRefiner(cfg.object, cfg.mesh)
+        _REFINERS[key] = _EdgeRefiner(cfg.object, cfg.mesh, refine_cfg)
     return _REFINERS[key]
 
 
@@ -1440,9 +1441,13 @@ class Server:
         again for a ``configure`` of another object), on the host. It needs image frames (an
         image detector) and a ``K`` that is the intrinsics of the ``width`` x ``height`` images
         the client sends (principal point in the middle half of the image).
+      refine_cfg: the refinement's :class:`jaxvs.edges.RefineConfig` (None: its defaults;
+        :data:`jaxvs.edges.SINGLE_PATH` is about three times faster on a CPU and converges less
+        often; ``jaxvs serve --refine-paths one``).
 
     Raises:
-      ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; with
+      ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; a
+        ``refine_cfg`` that is not a :class:`jaxvs.edges.RefineConfig`; with
         ``refine="edges"``, a ``config`` whose ``K`` does not fit its image size
         (:class:`ProtocolError` naming ``K``).
       ImageDetectorUnavailable: named ``keypoint_weights`` that do not load, or
@@ -1461,9 +1466,19 @@ class Server:
         max_message_bytes: int = 16 * 2**20,
         clock: Callable[[], float] = time.time,
         refine: str = "none",
+        refine_cfg=None,
     ):
         if refine not in REFINES:
             raise ValueError(f"refine must be one of {list(REFINES)}, got {refine!r}")
+        if refine_cfg is not None:
+            from jaxvs import edges
+
+            if not isinstance(refine_cfg, edges.RefineConfig):
+                raise ValueError(
+                    f"refine_cfg must be a jaxvs.edges.RefineConfig or None, got "
+                    f"{type(refine_cfg).__name__}"
+                )
+        self.refine_cfg = refine_cfg
         if refine == "edges":
             _check_refine_camera(config)
         if curve is None and not is_local_endpoint(bind):
@@ -1493,7 +1508,7 @@ class Server:
                     f"edge refinement (refine 'edges') needs image frames, which are unavailable: "
                     f"{image_detector}"
                 )
-            refiner = _edge_refiner(config)
+            refiner = _edge_refiner(config, refine_cfg)
         self.servo = _Servo(config, image_detector, clock, refiner)
         self.requests = 0
         self._socket = None
@@ -1582,7 +1597,7 @@ class Server:
                     ) from None
                 detector = str(err)
         if self.refine == "edges":  # another part, another edge model (none: no image frames)
-            self.servo.refiner = _edge_refiner(cfg) if callable(detector) else None
+            self.servo.refiner = _edge_refiner(cfg, self.refine_cfg) if callable(detector) else None
         self.servo.apply_config(cfg)
         self.servo.image_detector = detector
         return _reply("configure", "ok", config=cfg.to_json())

@@ -56,6 +56,14 @@ def add_commands(sub) -> None:
         "frames, and images of --size taken with --intrinsics; see PROTOCOL.md)",
     )
     s.add_argument(
+        "--refine-paths",
+        choices=("three", "one"),
+        default="three",
+        help="--refine edges: refine each start along three paths (jaxvs.edges.RefineConfig's "
+        "defaults) or one (jaxvs.edges.SINGLE_PATH: two to three times faster on a CPU, converges "
+        "less often)",
+    )
+    s.add_argument(
         "--verbose",
         action="store_true",
         help="log a line per request and per change of a frame's status (default: warnings "
@@ -98,6 +106,15 @@ def _read_pose(path: str):
             raise ValueError(f"{path}: expected a 4x4 list or an object with 'T_cdo'")
         data = data["T_cdo"]
     return data
+
+
+def _refine_cfg(paths: str):
+    """``--refine-paths``: None (the defaults, three paths) or :data:`jaxvs.edges.SINGLE_PATH`."""
+    if paths == "three":
+        return None
+    from jaxvs import edges
+
+    return edges.SINGLE_PATH
 
 
 def configure_logging(verbose: bool) -> None:
@@ -190,6 +207,7 @@ def cmd_serve(args) -> int:
             curve=curve,
             keypoint_weights=args.keypoint_weights,
             refine=args.refine,
+            refine_cfg=_refine_cfg(args.refine_paths),
         )
         endpoint = server.start()
     except Exception as err:  # zmq.ZMQError (address in use), bad keys

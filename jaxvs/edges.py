@@ -68,6 +68,7 @@ __all__ = [
     "EdgeModel",
     "RefineConfig",
     "RefineInfo",
+    "SINGLE_PATH",
     "model",
     "refine",
     "keypoints",
@@ -223,6 +224,11 @@ class RefineInfo:
     n_visible: jax.Array
     score: jax.Array
     start: jax.Array
+
+
+SINGLE_PATH = RefineConfig(coarse="contour", fine_path=False, iterations=(4, 4, 5))
+"""One path per start (coarse to fine on the contour): two to three times faster than the
+defaults on a CPU, and converges less often (BENCHMARKS.md, "Edge refinement")."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -215,15 +215,16 @@ def _apt_install(packages, env_var: str, what: str) -> None:
 
 def refuse_to_serve(monkeypatch) -> dict:
     """Replace ``jaxvs.bridge.Server`` by a stand-in that records the configuration ``jaxvs
-    serve`` built (``seen["cfg"]``) and refuses to start (an ``OSError``, which the command
-    reports as one ``error:`` line): the command's parsing, without a server."""
+    serve`` built (``seen["cfg"]``, its keyword arguments in ``seen["kw"]``) and refuses to
+    start (an ``OSError``, which the command reports as one ``error:`` line): the command's
+    parsing, without a server."""
     from jaxvs import bridge
 
     seen = {}
 
     class Refuse:
         def __init__(self, cfg, **kw):
-            seen["cfg"] = cfg
+            seen["cfg"], seen["kw"] = cfg, kw
             raise OSError("not started in this test")
 
     monkeypatch.setattr(bridge, "Server", Refuse)

@@ -700,3 +700,36 @@ def test_a_pnp_that_keeps_failing_loses_the_per_frame_servos_after_lost_frames(m
     assert statuses == ["ok", "ok", "lost"]
     r = handle(server, kp_frame(seq=4, keypoints=good, stamp=time.time()))
     assert r["status"] == "ok", r  # re-initialised by PnP on the next good frame
+
+
+def test_the_refinement_settings_reach_the_server(monkeypatch, image_server):
+    """``Server(refine_cfg=...)`` (``jaxvs serve --refine-paths one``: jaxvs.edges.SINGLE_PATH)
+    is the refinement's configuration; anything but a RefineConfig is refused."""
+    from helpers import refuse_to_serve
+
+    from jaxvs import edges
+
+    _, fake = image_server
+    with pytest.raises(ValueError, match="refine_cfg must be a jaxvs.edges.RefineConfig"):
+        bridge.Server(CFG, image_detector=fake, refine="edges", refine_cfg={"levels": 1})
+    made = []
+
+    class Recording:  # a stand-in for the edge refiner: no edge model, no compiling
+        def __init__(self, object_name, mesh=None, refine_cfg=None):
+            self.cfg = refine_cfg
+            made.append(self)
+
+        def warm_up(self, cfg):
+            pass
+
+    monkeypatch.setattr(bridge, "_EdgeRefiner", Recording)
+    monkeypatch.setattr(bridge, "_REFINERS", {})
+    server = bridge.Server(CFG, image_detector=fake, refine="edges", refine_cfg=edges.SINGLE_PATH)
+    assert server.servo.refiner.cfg is edges.SINGLE_PATH
+    default = bridge.Server(CFG, image_detector=fake, refine="edges")
+    assert default.servo.refiner.cfg is None and len(made) == 2  # one refiner per setting
+    seen = refuse_to_serve(monkeypatch)
+    for paths, expected in (("one", edges.SINGLE_PATH), ("three", None)):
+        argv = ["serve", "--refine", "edges", "--refine-paths", paths, "--quiet"]
+        assert cli.main(argv) == 2  # the stand-in refuses to start
+        assert seen["kw"]["refine_cfg"] == expected

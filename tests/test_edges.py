@@ -52,7 +52,7 @@ def _perturbed(T, rot, trans):
 
 
 def _bracket():
-    """A user's part nobody tuned for: an L-profile bracket from an STL (benchmarks.visp_mbt)."""
+    """A user's part, not a built-in one: an L-profile bracket from an STL (benchmarks.visp_mbt)."""
     from benchmarks.visp_mbt import l_bracket
 
     return l_bracket("bracket")

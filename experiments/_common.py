@@ -73,11 +73,15 @@ def trial_batch(args, sizes):
     return evaluation.make_batch(keys(args.seed)[0], sizes.objects, list(CONDITIONS), sizes.trials)
 
 
-def parser(name: str, doc: str) -> argparse.ArgumentParser:
+def parser(name: str, doc: str, condition: bool = False) -> argparse.ArgumentParser:
+    """The experiments' command line: ``--quick``, ``--out``, ``--seed`` and, with
+    ``condition``, ``--condition`` (one of :data:`CONDITIONS`, default normal)."""
     p = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=doc)
     p.add_argument("--quick", action="store_true", help="test-suite size (minutes on a CPU)")
     p.add_argument("--out", default=os.path.join(RESULTS, name), help="output folder")
     p.add_argument("--seed", type=int, default=0)
+    if condition:
+        p.add_argument("--condition", choices=list(CONDITIONS), default="normal")
     return p
 
 

@@ -69,8 +69,7 @@ def _image_panels(batch, T_co0, T_cdo, T_final, condition, path):
 
 
 def main(argv=None) -> int:
-    p = c.parser(NAME, __doc__.splitlines()[0])
-    p.add_argument("--condition", choices=list(c.CONDITIONS), default="normal")
+    p = c.parser(NAME, __doc__.splitlines()[0], condition=True)
     args = p.parse_args(argv)
     sizes, timer = c.start(args)
     # A chunk of trials (the first, Table I's first trial of the part in this condition, is the

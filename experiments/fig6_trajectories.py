@@ -78,8 +78,7 @@ def _figure(results, goals, condition, path) -> str:
 
 
 def main(argv=None) -> int:
-    p = c.parser(NAME, __doc__.splitlines()[0])
-    p.add_argument("--condition", choices=list(c.CONDITIONS), default="normal")
+    p = c.parser(NAME, __doc__.splitlines()[0], condition=True)
     args = p.parse_args(argv)
     sizes, timer = c.start(args)
     k_batch, key = c.keys(args.seed)

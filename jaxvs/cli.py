@@ -91,7 +91,24 @@ def part_from_args(args):
     given = part_options(args)
     from jaxvs import objects
 
+    check_user_part_name(args.object, args.mesh)
     return objects.UserPart(args.mesh, **given)
+
+
+def check_user_part_name(name: str, mesh) -> None:
+    """A user's part (``--mesh PATH``) may not take a built-in part's name: it would read, or
+    overwrite, that part's shipped weights.
+
+    Raises:
+      ValueError: ``name`` is a built-in part and ``mesh`` is given, naming ``--object``.
+    """
+    from jaxvs import objects
+
+    if mesh is not None and name in objects.names():
+        raise ValueError(
+            f"--object {name} is a built-in part; name your part otherwise "
+            f"(e.g. --object my_{name} --mesh {mesh})"
+        )
 
 
 def demo_keypoints():

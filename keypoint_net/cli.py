@@ -131,11 +131,12 @@ def _check_part(args, parser_name: str) -> None:
     _object_path(args)
     builtin = args.object in _objects()
     mesh = getattr(args, "mesh", None)
-    if builtin and mesh is not None:  # it would read, or overwrite, the built-in part's weights
-        _fail(
-            f"--object {args.object} is a built-in part; name your part otherwise "
-            f"(e.g. --object my_{args.object} --mesh {mesh})"
-        )
+    from jaxvs.cli import check_user_part_name
+
+    try:
+        check_user_part_name(args.object, mesh)
+    except ValueError as err:
+        _fail(str(err))
     if hasattr(args, "units"):
         from jaxvs.cli import part_from_args
 

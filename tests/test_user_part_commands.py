@@ -418,3 +418,14 @@ def test_serve_takes_the_part_as_a_path(files, monkeypatch, capsys):
     assert seen["cfg"].mesh == objects.UserPart(str(files.stl), "mm").resolved()
     rc = cli.main(["serve", "--object", str(files.gear_stl), "--quiet"])
     assert rc == 2 and "my_gear.stl" in capsys.readouterr().err
+
+
+def test_serve_refuses_a_users_mesh_under_a_built_in_name(tmp_path, capsys):
+    """``jaxvs serve --object gear --mesh bracket.stl`` would load the shipped gear weights for
+    another part: one error line naming --object, exit status 2, before any server starts."""
+    from jaxvs import cli
+
+    rc = cli.main(["serve", "--object", "gear", "--mesh", str(tmp_path / "bracket.stl")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: --object gear is a built-in part") and "my_gear" in err

@@ -37,7 +37,9 @@ A search range of ``R`` level pixels is ``R 2^l`` full-resolution pixels: three 
 ``R = 6`` reach 24 px. Each start (given, or ``jitter`` ones about ``T_co``) is refined along
 several paths: coarse to fine on the contour alone (the wider basin), coarse to fine on every
 edge (the more precise from a near start), and at the finest level alone (a start already in
-its basin keeps it); the pose with the lowest final robust residual wins.
+its basin keeps it); the pose with the lowest final robust residual wins. The finest-level
+path runs first: where it is trusted and has hardly moved its start (a tracked pose), the
+coarse paths are skipped (:attr:`RefineConfig.early_accept_px`).
 
 ``info.cov`` is ``s^2 (sum_i w_i a_i^T a_i)^-1 n_used / n_ind`` (``a_i = n_i^T H_i``, ``s^2`` the
 weighted residual variance): neighbouring edge points share their errors (blur, the model's
@@ -125,13 +127,21 @@ class RefineConfig:
       fine_path: each start is also refined at the finest level alone (a start already in
         that level's basin keeps it where the coarse levels' merged edges would move it out),
         the lowest final score winning among all paths.
+      early_accept_px: with ``fine_path``, the finest level alone is tried first; where it
+        ends ``ok`` having moved its best start by at most this (the part's rim, px), the
+        coarse paths are skipped: a start already at that level's minimum (a tracked pose)
+        keeps it. Outside ``vmap`` the skipped work is not done (a CPU caller's gain); under
+        ``vmap`` both branches run. 0 disables it.
       n_active: edge points searched per iteration (the visible ones of highest priority).
       margin_px: edge points closer than this to the border are not used, px.
       jitter: extra starts about ``T_co`` (0-12; :func:`refine`), each ``jitter_px`` away.
       min_points: fewest edge points with an accepted edge for ``ok``.
-      max_rms_px: largest weighted RMS residual for ``ok``, px.
+      max_rms_px: largest weighted RMS residual for ``ok``, px. Converged fits on sharp
+        renders end at 0.2-0.5 px and wrong local minima at 0.4-0.8 px; a blurrier or noisier
+        camera needs a larger bound (and ``min_scale_px``, ``max_scale_px`` to match).
       max_score: largest final score (the share of the visible points left unexplained, a
-        Tukey-weighted count) for ``ok``.
+        Tukey-weighted count) for ``ok``: an occluder hides a share of the part's edges, so
+        this bound is loose and ``max_rms_px`` tells the right pose from a wrong one.
       independent_points: the edge points' errors are correlated along each edge (blur, the
         mesh's tessellation, shading), so the covariance is computed as if they carried the
         information of this many independent points (calibrated on held-out renders).
@@ -147,7 +157,7 @@ class RefineConfig:
     min_contrast: float = 4.0
     blur: float = 0.5
     min_points: int = 20
-    max_rms_px: float = 2.0
+    max_rms_px: float = 0.6
     cov_scale: float = 1.0
     independent_points: float = 15.0
     margin_px: float = 4.0
@@ -159,8 +169,9 @@ class RefineConfig:
     coarse: str = "both"
     jitter: int = 0
     jitter_px: float = 6.0
-    max_score: float = 0.35
+    max_score: float = 0.55
     fine_path: bool = True
+    early_accept_px: float = 0.5
 
     def __post_init__(self):
         int_at_least(self.levels, "levels", 1)
@@ -185,6 +196,10 @@ class RefineConfig:
             )
         finite_positive(self.jitter_px, "jitter_px")
         finite_positive(self.max_score, "max_score")
+        if not (math.isfinite(self.early_accept_px) and self.early_accept_px >= 0):
+            raise ValueError(
+                f"early_accept_px must be a finite number >= 0, got {self.early_accept_px!r}"
+            )
         for name in ("min_scale_px", "min_contrast", "max_rms_px", "cov_scale",
                      "independent_points"):  # fmt: skip
             finite_positive(getattr(self, name), name)
@@ -539,6 +554,20 @@ def _jittered(T_co, em: EdgeModel, K, cfg: RefineConfig):
     return jnp.stack(out)
 
 
+def _moved_px(T_a, T_b, em: EdgeModel, K):
+    """How far the part's rim moves between two poses, px: its centre's image displacement
+    plus the turn's angle times the rim's image radius (at ``T_b``)."""
+    C_a, t_a = se3.to_rt(T_a)
+    C_b, t_b = se3.to_rt(T_b)
+    c_a, c_b = C_a @ em.centre + t_a, C_b @ em.centre + t_b
+    z = jnp.maximum(c_b[2], 1e-3)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    shift = f * jnp.linalg.norm(c_a[:2] / jnp.maximum(c_a[2], 1e-3) - c_b[:2] / z)
+    grow = f * em.radius * jnp.abs(1.0 / jnp.maximum(c_a[2], 1e-3) - 1.0 / z)
+    turn = jnp.linalg.norm(so3.log(C_b @ C_a.T)) * f * em.radius / z
+    return shift + grow + turn
+
+
 def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConfig(), starts=None):
     """Refine a pose on an image by the part's edges; returns ``(T_co (4, 4), RefineInfo)``.
 
@@ -601,32 +630,41 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
             return jax.tree.map(lambda x: x[None], one(t0[0], C0[0], top, contour))
         return jax.vmap(lambda t, C: one(t, C, top, contour))(t0, C0)
 
-    # Every start refined along every path; the lowest final score wins.
-    paths = [each(contour=mode == "contour") for mode in _coarse_modes(cfg)]
-    if cfg.fine_path and cfg.levels > 1:
-        # Each start also refined at the finest level alone: a start already in the finest
-        # level's basin keeps it, where the coarse levels' merged edges could move it out.
-        paths.append(each(top=0))
-    (ts, Cs), res = jax.tree.map(lambda *a: jnp.concatenate(a), *paths)
-    usable = jnp.concatenate([usable] * len(paths))
-    oks, covs, rmss, nus, nvs, scores = res
-    scores = jnp.where(usable & jnp.isfinite(scores), scores, jnp.inf)
-    best = jnp.argmin(scores)
-    # A part without sharp edges (a ball, a smooth blob) is not trusted whatever its outline
-    # says: the outline alone leaves turns of such a part unobserved.
-    ok = oks[best] & usable[best] & jnp.any(em.crease & em.valid)
-    T_new = se3.from_rt(Cs[best], ts[best])
-    T_out = jnp.where(ok, T_new, T_co)
-    info = RefineInfo(
-        ok=ok,
-        cov=jnp.where(ok, covs[best], jnp.eye(6, dtype=dtype)),
-        rms_px=jnp.where(nus[best] > 0, rmss[best], jnp.inf),
-        n_used=nus[best],
-        n_visible=nvs[best],
-        score=scores[best],
-        start=best % n_starts,
-    )
-    return T_out, info
+    def pick(paths):
+        """The lowest final score among ``paths`` (each over every start)."""
+        (ts, Cs), res = jax.tree.map(lambda *a: jnp.concatenate(a), *paths)
+        use = jnp.concatenate([usable] * len(paths))
+        oks, covs, rmss, nus, nvs, scores = res
+        scores = jnp.where(use & jnp.isfinite(scores), scores, jnp.inf)
+        best = jnp.argmin(scores)
+        # A part without sharp edges (a ball, a smooth blob) is not trusted whatever its
+        # outline says: the outline alone leaves turns of such a part unobserved.
+        ok = oks[best] & use[best] & jnp.any(em.crease & em.valid)
+        T_new = se3.from_rt(Cs[best], ts[best])
+        return jnp.where(ok, T_new, T_co), RefineInfo(
+            ok=ok,
+            cov=jnp.where(ok, covs[best], jnp.eye(6, dtype=dtype)),
+            rms_px=jnp.where(nus[best] > 0, rmss[best], jnp.inf),
+            n_used=nus[best],
+            n_visible=nvs[best],
+            score=scores[best],
+            start=best % n_starts,
+        )
+
+    def coarse_paths():
+        return [each(contour=mode == "contour") for mode in _coarse_modes(cfg)]
+
+    if not (cfg.fine_path and cfg.levels > 1):
+        return pick(coarse_paths())
+    # Each start also refined at the finest level alone: a start already in the finest
+    # level's basin keeps it, where the coarse levels' merged edges could move it out. It
+    # runs first; a trusted result with a low score skips the coarse paths.
+    fine = each(top=0)
+    if cfg.early_accept_px <= 0:
+        return pick(coarse_paths() + [fine])
+    fast = pick([fine])
+    accept = fast[1].ok & (_moved_px(all_T[fast[1].start], fast[0], em, K) <= cfg.early_accept_px)
+    return jax.lax.cond(accept, lambda: fast, lambda: pick(coarse_paths() + [fine]))
 
 
 def keypoints(T_co, cov, X_o, K, *, inflate=None, floor_px: float = 0.1):

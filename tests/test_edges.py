@@ -302,6 +302,31 @@ def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
     assert float(info.score) >= min(scores) - 1e-3  # one of the three, not a better fourth
 
 
+def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scene_k):
+    """The finest level alone runs first: where it ends trusted having hardly moved its start,
+    that is the answer; from a start it has to move, the three paths decide as without the
+    early acceptance."""
+    _, K = scene_k
+    name, img, T = cases[0]
+    obj = objects.get(name)
+    em = edges.model(obj)
+    X = np.asarray(obj.keypoints, np.float64)
+    run = jax.jit(edges.refine, static_argnames="cfg")
+    fine = edges.RefineConfig(levels=1, iterations=8)
+    full = edges.RefineConfig(early_accept_px=0.0)
+    T_fix, _ = run(img, run(img, jnp.asarray(T, jnp.float32), em, K, cfg=fine)[0], em, K, cfg=fine)
+    T_a, info_a = run(img, T_fix, em, K, cfg=edges.RefineConfig())
+    T_f, info_f = run(img, T_fix, em, K, cfg=fine)
+    assert bool(info_a.ok)
+    np.testing.assert_allclose(np.asarray(T_a), np.asarray(T_f), atol=1e-6)
+    assert float(info_a.score) == pytest.approx(float(info_f.score), abs=1e-6)
+    start = jnp.asarray(_start(T, X, K, 6.0), jnp.float32)
+    T_b, info_b = run(img, start, em, K, cfg=edges.RefineConfig())
+    T_c, info_c = run(img, start, em, K, cfg=full)
+    np.testing.assert_allclose(np.asarray(T_b), np.asarray(T_c), atol=1e-6)
+    assert float(info_b.score) == pytest.approx(float(info_c.score), abs=1e-6)
+
+
 def test_refine_is_vmappable(cases, scene_k):
     _, K = scene_k
     em = edges.model(objects.get("zigzag"))
@@ -353,6 +378,9 @@ def test_bad_poses_and_configurations_are_refused(scene_k):
         (dict(min_points=3), "min_points"),
         (dict(colour="yes"), "colour"),
         (dict(fine_path=1), "fine_path"),
+        (dict(early_accept_px=-1.0), "early_accept_px"),
+        (dict(early_accept_px=float("nan")), "early_accept_px"),
+        (dict(max_rms_px=0.0), "max_rms_px"),
     ]:
         with pytest.raises(ValueError, match=word):
             edges.RefineConfig(**kw)

@@ -36,8 +36,18 @@ from jaxvs import evaluation, servo
 from jaxvs.detector import COVARIANCES
 
 NAME = "table1_synthetic"
-METHODS = ("ibvs", "pbvs", "ekf", "mbt")
-LABELS = {"ibvs": "IBVS", "pbvs": "PBVS", "ekf": "EKF-PBVS", "mbt": "MBT-PBVS"}
+METHODS = ("ibvs", "pbvs", "ekf", "ekf-reinit", "mbt")
+"""Every method this table may run, in its order; ``ekf-reinit`` (EKF-PBVS with the lockout
+recovery, ``servo.ekf_controller(reinit_after=15)``) only when asked for (``--methods``)."""
+DEFAULT_METHODS = ("ibvs", "pbvs", "ekf", "mbt")
+"""What runs without ``--methods`` (``mbt`` with ``--detector network`` only: it needs images)."""
+LABELS = {
+    "ibvs": "IBVS",
+    "pbvs": "PBVS",
+    "ekf": "EKF-PBVS",
+    "ekf-reinit": "EKF-PBVS+R",
+    "mbt": "MBT-PBVS",
+}
 
 
 def _fmt(mean, std, scale=1.0):
@@ -78,7 +88,7 @@ def format_side_by_side(summary) -> str:
                 f"{test[k]['p']:.2g}" if k in test else "n/a" for k in ("success", "success_camera")
             )
             lines.append(
-                f"{cond:<8} {LABELS[m]:<9} | {sr:<20} {cam:<20} "
+                f"{cond:<8} {LABELS[m]:<10} | {sr:<20} {cam:<20} "
                 f"{_fmt(s['te_mean'], s['te_std'], 1e3):<14} "
                 f"{_fmt(s['re_mean'], s['re_std'], 180 / math.pi):<13} "
                 f"{_fmt(s['lr_mean'], s['lr_std']):<12} {p_vs if test else '':<15} | {paper}"
@@ -272,8 +282,8 @@ def main(argv=None) -> int:
     p.add_argument("--render-workers", type=int, default=1, help="--detector network only")
     p.add_argument(
         "--methods", nargs="+", choices=METHODS, default=None, metavar="METHOD",
-        help=f"run these of {', '.join(METHODS)} only (default: all; shards to --merge must "
-        "run the same methods)",
+        help=f"run these of {', '.join(METHODS)} only (default: ibvs pbvs ekf, and mbt with "
+        "--detector network; shards to --merge together run each method on every part once)",
     )  # fmt: skip
     p.add_argument(
         "--run-objects", nargs="+", default=None, metavar="PART",
@@ -332,10 +342,11 @@ def main(argv=None) -> int:
     sizes.cfg = dataclasses.replace(sizes.cfg, desired=args.desired)
     if args.methods is not None and len(set(args.methods)) < len(args.methods):
         p.error(f"--methods must be distinct, got {args.methods}")
-    default = METHODS if args.detector == "network" else METHODS[:3]  # mbt needs images
-    methods = [m for m in default if args.methods is None or m in args.methods]  # table order
-    if args.methods is not None and len(methods) < len(args.methods):
-        p.error("--methods mbt is for --detector network")
+    if args.methods is not None and "mbt" in args.methods and args.detector != "network":
+        p.error("--methods mbt is for --detector network")  # it needs images
+    default = DEFAULT_METHODS if args.detector == "network" else DEFAULT_METHODS[:3]
+    chosen = default if args.methods is None else args.methods
+    methods = [m for m in METHODS if m in chosen]  # table order
     kw, detector = {}, "synthetic (jaxvs.detector.scene_detector; rates NORMAL / ADVERSE)"
     if args.detector == "network":
         from keypoint_net import closed_loop, weights

@@ -1442,8 +1442,8 @@ class Server:
         image detector) and a ``K`` that is the intrinsics of the ``width`` x ``height`` images
         the client sends (principal point in the middle half of the image).
       refine_cfg: the refinement's :class:`jaxvs.edges.RefineConfig` (None: its defaults;
-        :data:`jaxvs.edges.SINGLE_PATH` is two to three times faster on a CPU and converges less
-        often; ``jaxvs serve --refine-paths one``).
+        :data:`jaxvs.edges.SINGLE_PATH` is two to three times faster on a CPU from a start a
+        few pixels off and converges less often; ``jaxvs serve --refine-paths one``).
 
     Raises:
       ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; a

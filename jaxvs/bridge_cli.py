@@ -60,8 +60,8 @@ def add_commands(sub) -> None:
         choices=("three", "one"),
         default="three",
         help="--refine edges: refine each start along three paths (jaxvs.edges.RefineConfig's "
-        "defaults) or one (jaxvs.edges.SINGLE_PATH: two to three times faster on a CPU, converges "
-        "less often)",
+        "defaults) or one (jaxvs.edges.SINGLE_PATH: from a start a few pixels off two to three "
+        "times faster on a CPU, converges less often)",
     )
     s.add_argument(
         "--verbose",

@@ -242,8 +242,9 @@ class RefineInfo:
 
 
 SINGLE_PATH = RefineConfig(coarse="contour", fine_path=False, iterations=(4, 4, 5))
-"""One path per start (coarse to fine on the contour): two to three times faster than the
-defaults on a CPU, and converges less often (BENCHMARKS.md, "Edge refinement")."""
+"""One path per start (coarse to fine on the contour): from a start a few pixels off, two to
+three times faster than the defaults on a CPU, and converges less often (BENCHMARKS.md, "Edge
+refinement"); from a tracked pose the defaults often need their finest-level path alone."""
 
 
 # --------------------------------------------------------------------------------------------

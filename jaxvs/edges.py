@@ -556,8 +556,9 @@ def _jittered(T_co, em: EdgeModel, K, cfg: RefineConfig):
 
 
 def _moved_px(T_a, T_b, em: EdgeModel, K):
-    """How far the part's rim moves between two poses, px: its centre's image displacement
-    plus the turn's angle times the rim's image radius (at ``T_b``)."""
+    """How far the part's rim moves between two poses, px: its centre's image displacement,
+    the change of its image radius (a move in depth) and the turn's angle times that radius
+    (at ``T_b``)."""
     C_a, t_a = se3.to_rt(T_a)
     C_b, t_b = se3.to_rt(T_b)
     c_a, c_b = C_a @ em.centre + t_a, C_b @ em.centre + t_b
@@ -659,7 +660,7 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
         return pick(coarse_paths())
     # Each start also refined at the finest level alone: a start already in the finest
     # level's basin keeps it, where the coarse levels' merged edges could move it out. It
-    # runs first; a trusted result with a low score skips the coarse paths.
+    # runs first; a trusted result that hardly moved its start skips the coarse paths.
     fine = each(top=0)
     if cfg.early_accept_px <= 0:
         return pick(coarse_paths() + [fine])

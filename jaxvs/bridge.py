@@ -1095,7 +1095,10 @@ _REFINERS: dict[tuple, _EdgeRefiner] = {}
 
 
 def _edge_refiner(cfg: ServoConfig, refine_cfg=None) -> _EdgeRefiner:
-    key = (cfg.object, _part(cfg.mesh), refine_cfg)
+    from jaxvs import edges
+
+    # None and an explicit RefineConfig() are one setting: one edge model, one program.
+    key = (cfg.object, _part(cfg.mesh), edges.RefineConfig() if refine_cfg is None else refine_cfg)
     if key not in _REFINERS:
         _REFINERS[key] = _EdgeRefiner(cfg.object, cfg.mesh, refine_cfg)
     return _REFINERS[key]

@@ -728,6 +728,8 @@ def test_the_refinement_settings_reach_the_server(monkeypatch, image_server):
     assert server.servo.refiner.cfg is edges.SINGLE_PATH
     default = bridge.Server(CFG, image_detector=fake, refine="edges")
     assert default.servo.refiner.cfg is None and len(made) == 2  # one refiner per setting
+    same = bridge.Server(CFG, image_detector=fake, refine="edges", refine_cfg=edges.RefineConfig())
+    assert same.servo.refiner is default.servo.refiner  # the defaults, named or not: shared
     seen = refuse_to_serve(monkeypatch)
     for paths, expected in (("one", edges.SINGLE_PATH), ("three", None)):
         argv = ["serve", "--refine", "edges", "--refine-paths", paths, "--quiet"]

@@ -304,10 +304,11 @@ def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
 
 def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scene_k):
     """The finest level alone runs first: where it ends trusted having hardly moved its start,
-    that is the answer; from a start it has to move, the three paths decide as without the
-    early acceptance."""
+    that is the answer, even where a coarse path would have scored lower (this gear view: the
+    full refinement ends elsewhere); from a start it has to move, the three paths decide as
+    without the early acceptance."""
     _, K = scene_k
-    name, img, T = cases[0]
+    name, img, T = cases[3]
     obj = objects.get(name)
     em = edges.model(obj)
     X = np.asarray(obj.keypoints, np.float64)
@@ -320,6 +321,9 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
     assert bool(info_a.ok)
     np.testing.assert_allclose(np.asarray(T_a), np.asarray(T_f), atol=1e-6)
     assert float(info_a.score) == pytest.approx(float(info_f.score), abs=1e-6)
+    T_full, info_full = run(img, T_fix, em, K, cfg=full)
+    assert np.max(np.abs(np.asarray(T_full) - np.asarray(T_f))) > 1e-5  # a coarse path won there
+    assert float(info_full.score) < float(info_f.score)
     start = jnp.asarray(_start(T, X, K, 6.0), jnp.float32)
     T_b, info_b = run(img, start, em, K, cfg=edges.RefineConfig())
     T_c, info_c = run(img, start, em, K, cfg=full)

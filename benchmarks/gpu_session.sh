@@ -10,6 +10,9 @@
 #                                                the GPU (BUDGET seconds, all in, default 450;
 #                                                INIT=shipped trains the shipped files further,
 #                                                LR, BATCH: peak learning rate, batch size)
+#   bash benchmarks/gpu_session.sh train-zoom gear zigzag  # second-stage crop networks, one
+#                                                process per part (BUDGET, TOTAL: the schedule's
+#                                                seconds over all runs, RESUME=DIR, RUN, COUNT)
 #   bash benchmarks/gpu_session.sh bridge        # the image-frame bridge benchmark alone
 #   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
 #                                                rendered closed loop with the shipped weights
@@ -41,7 +44,7 @@
 # keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
 set -u
 t_call=$(date +%s)  # budgets count from here: the call's setup (debs, wheels) is on its clock
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | bridge | table1-network | table1-shard PART... | table1-parallel PART... | closed-loop | precision PART...}
+phase=${1:?phase: train-bench | train-rest | train-parallel PART... | train-zoom PART... | bridge | table1-network | table1-shard PART... | table1-parallel PART... | closed-loop | precision PART...}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -147,6 +150,33 @@ case "$phase" in
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     tail -40 "$OUT/logs.txt"
+    ;;
+  train-zoom)
+    # Second-stage (zoom-in crop) networks, one process per part sharing the GPU, each
+    # rendering its own camera-size data and training for BUDGET seconds in all (default 560)
+    # on a schedule of TOTAL seconds summed over runs (default 1200); RESUME=DIR resumes each
+    # part from DIR's checkpoint and weights (an earlier run's output: on a warm machine
+    # /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom). Each part comes back as
+    # zoom_PART.tar.gz (weights, checkpoint, summary, log), under /tmp/zoom/RUN too.
+    shift
+    n=$#
+    (( n )) || { echo "train-zoom: name at least one part"; exit 2; }
+    run=${RUN:-run1}
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 3))")
+    for part in "$@"; do
+      mkdir -p "/tmp/zoom/$run/$part"
+      left=$(( ${BUDGET:-560} - ($(date +%s) - t_call) ))
+      timeout "$left" python3 -m keypoint_net.train_zoom --out "/tmp/zoom/$run/$part" \
+        --objects "$part" --budget-s $(( left - 15 )) --total-s "${TOTAL:-1200}" \
+        --count "${COUNT:-3000}" --workers $(( 16 / n )) --reserve-s "${RESERVE:-70}" \
+        --compile-s 40 --stage1 ${RESUME:+--resume "$RESUME/$part"} 2>&1 | clean \
+        > "/tmp/zoom/$run/$part/log.txt" &
+    done
+    wait
+    for part in "$@"; do
+      (cd "/tmp/zoom/$run/$part" && tar czf "$OUT/zoom_$part.tar.gz" .)
+      grep -E "median|rror|Traceback" "/tmp/zoom/$run/$part/log.txt" | tail -4
+    done
     ;;
   table1-parallel)
     # The same shards, one process per part at once (the GPU and the 16 cores are shared; one

@@ -27,18 +27,49 @@ import numpy as np
 import optax
 
 from keypoint_net import _checks
+from keypoint_net import crop as _crop
 from keypoint_net import model as _model
 from keypoint_net._io import atomic_write
 
 __all__ = [
+    "Zoom",
     "TrainConfig",
     "TrainState",
     "init_state",
     "learning_rate",
     "loss_fn",
     "make_step",
+    "zoom_crops",
+    "run_record",
+    "save_checkpoint",
+    "load_checkpoint",
     "train",
 ]
+
+
+@dataclasses.dataclass(frozen=True)
+class Zoom:
+    """Training on zoom-in crops (the second stage, :mod:`keypoint_net.crop`): each sample is
+    cropped around the part's true window (its projected centre and image radius), jittered as
+    a filter's prediction or a first stage's detection would place it, and resampled to
+    ``crop.size`` square.
+
+    Attributes:
+      crop: the :class:`keypoint_net.crop.CropConfig` (size, fill, pyramid levels).
+      sigma_centre: standard deviation of the window's centre shift, per axis, as a share of
+        the part's image radius.
+      sigma_scale: standard deviation of the window's log-scale.
+    """
+
+    crop: _crop.CropConfig = _crop.CropConfig()
+    sigma_centre: float = 0.1
+    sigma_scale: float = 0.15
+
+    def __post_init__(self):
+        if not isinstance(self.crop, _crop.CropConfig):
+            raise ValueError(f"crop must be a CropConfig, got {type(self.crop).__name__}")
+        _checks.real(self.sigma_centre, "sigma_centre", 0.0)
+        _checks.real(self.sigma_scale, "sigma_scale", 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +91,8 @@ class TrainConfig:
         over the elapsed training time (the warm-up still over the first ``warmup`` steps) and
         ``steps`` is only a cap. A budget that holds whatever the step time turns out to be
         (another process sharing the GPU, a slower card); resuming continues the clock.
+      zoom: a :class:`Zoom` to train the second stage on crops around the part (the dataset's
+        windows: :func:`train`'s ``windows``), or None; not with ``crop``.
     """
 
     steps: int = 2000
@@ -75,6 +108,7 @@ class TrainConfig:
     ckpt_every: int = 500
     crop: tuple[int, int] | None = None
     seconds: float | None = None
+    zoom: Zoom | None = None
 
     def __post_init__(self):
         _checks.integer(self.steps, "steps", 0)
@@ -99,6 +133,11 @@ class TrainConfig:
                     raise ValueError(f"crop[{i}] must be a multiple of {s} (the stride), got {x}")
         if self.seconds is not None:
             _checks.real(self.seconds, "seconds", 0.0, lo_open=True)
+        if self.zoom is not None:
+            if not isinstance(self.zoom, Zoom):
+                raise ValueError(f"zoom must be None or a Zoom, got {type(self.zoom).__name__}")
+            if self.crop is not None:
+                raise ValueError("crop and zoom exclude each other: zoom crops around the part")
 
 
 class TrainState(NamedTuple):
@@ -173,6 +212,25 @@ def random_crop(key, rgb, mask, kp, size):
     return jax.vmap(one)(rgb, mask, kp, x0, y0)
 
 
+def zoom_crops(key, rgb, mask, kp, centre, radius, zoom: Zoom):
+    """Jittered zoom-in crops of a batch: ``rgb`` (B, H, W, 3) uint8, ``mask`` (B, H, W) bool,
+    ``kp`` (B, K, 2) px, the true windows ``centre`` (B, 2) px and ``radius`` (B,) px; returns
+    ``(rgb (B, S, S, 3), mask (B, S, S), kp (B, K, 2))`` in crop pixels (``S = zoom.crop.size``)."""
+    cfg = zoom.crop
+
+    def one(k, img, msk, kpi, c, r):
+        win = _crop.window(c, r, cfg)
+        win = _crop.jitter(k, win, zoom.sigma_centre, zoom.sigma_scale, cfg=cfg)
+        return (
+            _crop.sample(img, win, cfg),
+            _crop.sample_mask(msk, win, cfg),
+            _crop.to_crop(kpi, win).astype(kpi.dtype),
+        )
+
+    keys = jax.random.split(key, rgb.shape[0])
+    return jax.vmap(one)(keys, rgb, mask, kp, centre, radius)
+
+
 def learning_rate(cfg: TrainConfig, step: int, seconds: float = 0.0) -> float:
     """The learning rate of step ``step`` (0-based) after ``seconds`` of training.
 
@@ -207,10 +265,12 @@ _NOT_IN_STEP = dict(steps=2, lr=0.0, warmup=1, final_lr_ratio=0.0, seed=0, log_e
 
 
 def make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
-    """A jitted ``step(state, key, rgb, mask, kp, lr) -> (state, (loss, seg, vec))``.
+    """A jitted ``step(state, key, rgb, mask, kp, lr, windows=None) -> (state, (loss, seg,
+    vec))``.
 
     ``rgb``, ``mask``, ``kp`` are the whole dataset (N, ...); a batch of ``cfg.batch_size``
-    samples is drawn from it with ``key``. ``lr`` is this step's learning rate
+    samples is drawn from it with ``key``. With ``cfg.zoom``, ``windows`` is ``(centre (N, 2),
+    radius (N,))``, each sample's true window (:func:`zoom_crops`). ``lr`` is this step's learning rate
     (:func:`learning_rate`). ``state.seconds`` passes through (the host keeps the clock).
     Configurations that differ only in their schedule, seed or logging share one step (one
     compile, e.g. for several parts trained for different budgets).
@@ -223,12 +283,15 @@ def _make_step(cfg: TrainConfig, model_cfg: _model.ModelConfig):
     opt = make_optimizer(cfg)
 
     @jax.jit
-    def step(state: TrainState, key, rgb, mask, kp, lr):
+    def step(state: TrainState, key, rgb, mask, kp, lr, windows=None):
         k_idx, k_crop = jax.random.split(key)
         idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, rgb.shape[0])
         x, m, k = rgb[idx], mask[idx], kp[idx]
         if cfg.crop is not None:
             x, m, k = random_crop(k_crop, x, m, k, cfg.crop)
+        if cfg.zoom is not None:
+            centre, radius = windows
+            x, m, k = zoom_crops(k_crop, x, m, k, centre[idx], radius[idx], cfg.zoom)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (seg, vec)), g = grad_fn(
             state.params, x, m, k, model_cfg, cfg.seg_weight, cfg.seg_balance
@@ -262,27 +325,117 @@ def _check_init(init_params, like):
     return jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, a.dtype), like, init_params)
 
 
-def _load(path: Path, like: TrainState) -> TrainState:
-    """The checkpoint at ``path`` in ``like``'s structure; one written before the training clock
-    existed (no ``seconds``) resumes with the clock at 0.
+# What a checkpoint records of its run besides the state: a resumed run must continue the same
+# schedule on the same data and crops (a run of other settings trains another network).
+# (``steps`` is a cap a resumed run may raise.)
+_RESUME_KEYS = ("batch_size", "lr", "warmup", "final_lr_ratio", "seed", "crop", "seconds",
+                "zoom")  # fmt: skip
+
+
+def run_record(cfg: TrainConfig, data_seed=None) -> dict:
+    """What a checkpoint records of its run (:func:`save_checkpoint`): the schedule, seed,
+    crops and the data seed; a run resumes only a checkpoint of the same record."""
+    d = {k: getattr(cfg, k) for k in _RESUME_KEYS}
+    d["crop"] = None if cfg.crop is None else list(cfg.crop)
+    if cfg.zoom is not None:
+        z = dataclasses.asdict(cfg.zoom)
+        d["zoom"] = {**z, "crop": dict(z["crop"])}
+    d["data_seed"] = data_seed
+    return d
+
+
+def load_checkpoint(path, like: TrainState, cfg: TrainConfig | None = None, data_seed=None,
+                    params=None):  # fmt: skip
+    """The training state in the checkpoint file ``path``, cast to ``like``'s structure and
+    dtypes (a half-precision export comes back as float32), and the run's record.
+
+    A checkpoint written without its parameters (:func:`save_checkpoint`'s ``with_params``
+    False: they are in the weights file saved beside it) takes ``params`` (a tree like
+    ``like.params``). One written before the training clock existed (no ``seconds``) resumes
+    with the clock at 0; one without a record is not checked against ``cfg``.
 
     Raises:
-      ValueError: the file is not a checkpoint of this network and optimiser.
+      ValueError: the file is not a checkpoint of this network and optimiser, one without
+        parameters and no ``params``, or (with ``cfg``) it was written by a run of another
+        schedule, seed, crop or data seed (named).
     """
+    path = Path(path)
     try:
         raw = flax.serialization.msgpack_restore(path.read_bytes())
+        meta = raw.pop("meta", None)
         raw.setdefault("seconds", 0.0)
-        return flax.serialization.from_state_dict(like, raw)
-    except Exception as err:  # msgpack or structure mismatch: say which file and why
+        bare = raw.get("params") == {} or "params" not in raw
+    except Exception as err:  # msgpack: say which file and why
         raise ValueError(
             f"{path} is not a training checkpoint of this network and optimiser ({err}); "
             "remove it or train into another folder"
         ) from err
+    if bare:
+        if params is None:
+            raise ValueError(f"{path} holds no parameters: pass those of its weights file")
+        raw["params"] = flax.serialization.to_state_dict(_check_init(params, like.params))
+    try:
+        state = flax.serialization.from_state_dict(like, raw)
+        state = jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, jnp.asarray(a).dtype),
+                                       like, state)  # fmt: skip
+    except Exception as err:  # structure mismatch: say which file and why
+        raise ValueError(
+            f"{path} is not a training checkpoint of this network and optimiser ({err}); "
+            "remove it or train into another folder"
+        ) from err
+    if cfg is not None and meta is not None:
+        want = run_record(cfg, data_seed)
+        meta = {k: (None if v == {} else v) for k, v in meta.items()}
+        diff = [k for k in want if _plain(meta.get(k)) != _plain(want[k])]
+        if diff:
+            raise ValueError(
+                f"{path} was written by a run of other settings ({', '.join(diff)}: "
+                f"{ {k: meta.get(k) for k in diff} } against { ({k: want[k] for k in diff}) }); "
+                "resume with the same schedule and data, or train into another folder"
+            )
+    return state, meta
 
 
-def _save(path: Path, state: TrainState) -> None:
-    data = flax.serialization.to_bytes(jax.device_get(state))
-    atomic_write(path, lambda tmp: tmp.write_bytes(data))
+def _plain(x):
+    """JSON-like value for comparisons (msgpack gives lists for tuples, ints for floats)."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, bool | np.bool_) or x is None or isinstance(x, str):
+        return x
+    return float(x)
+
+
+def save_checkpoint(path, state: TrainState, meta: dict | None = None, dtype=None,
+                    with_params: bool = True) -> None:  # fmt: skip
+    """Write ``state`` (and the run's record ``meta``) to ``path``, atomically. ``dtype`` (e.g.
+    ``jnp.bfloat16``) stores the floating arrays at that precision, and ``with_params`` False
+    leaves the parameters out (the weights file saved beside it holds them): a file small
+    enough to bring back from a GPU run and to keep, resumed as float32 (:func:`load_checkpoint`;
+    Adam's two moments are twice the parameters)."""
+    state = jax.device_get(state)
+    if not with_params:
+        state = state._replace(params={})
+    if dtype is not None:
+        state = jax.tree_util.tree_map(
+            lambda a: np.asarray(jnp.asarray(a, dtype))
+            if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) and np.ndim(a) > 0 else a,
+            state,
+        )  # fmt: skip
+    d = flax.serialization.to_state_dict(state)
+    if meta is not None:
+        d = {**d, "meta": _msgpack_meta(meta)}
+    data = flax.serialization.msgpack_serialize(d)
+    atomic_write(Path(path), lambda tmp: tmp.write_bytes(data))
+
+
+def _msgpack_meta(meta):
+    if isinstance(meta, dict):
+        return {str(k): _msgpack_meta(v) for k, v in meta.items() if v is not None}
+    if isinstance(meta, list | tuple):
+        return [_msgpack_meta(v) for v in meta]
+    return meta
 
 
 def train(
@@ -295,19 +448,32 @@ def train(
     max_seconds: float | None = None,
     until: int | None = None,
     init_params=None,
+    windows=None,
+    resume_from: str | Path | None = None,
 ):
     """Train on ``dataset`` (a :class:`keypoint_net.data.Dataset`); return ``(params, history)``.
 
-    Resumes from ``out/checkpoint.msgpack`` if present. ``max_seconds`` stops early (with a
+    Resumes from ``out/checkpoint.msgpack`` if present, else from the checkpoint file
+    ``resume_from`` if given (e.g. one an earlier run on another machine brought back:
+    :func:`save_checkpoint`; one saved without its parameters takes ``init_params``, those of
+    the weights file beside it); a checkpoint of other settings is refused
+    (:func:`load_checkpoint`: the same schedule, seed, crops and data seed,
+    ``dataset.meta["seed"]``). ``max_seconds`` stops early (with a
     checkpoint) when the wall-clock budget is spent; ``until`` stops after that step (the
     schedule still spans ``cfg.steps``). ``history`` is the list of this call's loss-log rows.
 
     ``init_params``: start from these parameters (e.g. a weights file's, to train a shipped
     network further) instead of a random initialisation: a fresh optimiser, step 0 and the
-    schedule from its start (warm-up included). A checkpoint in ``out`` still wins (resuming).
+    schedule from its start (warm-up included). A checkpoint still wins (resuming).
+
+    ``windows``: with ``cfg.zoom``, ``(centre (N, 2) px, radius (N,) px)``, each sample's true
+    window (the part's projected centre and image radius); the network is built for the
+    ``cfg.zoom.crop.size`` square crops.
 
     Raises:
-      ValueError: ``init_params`` is not a parameter tree of ``model_cfg``'s network.
+      ValueError: ``init_params`` is not a parameter tree of ``model_cfg``'s network; a
+        checkpoint of another network or run; ``windows`` missing or mis-shaped with
+        ``cfg.zoom``.
     """
     from tqdm import tqdm
 
@@ -320,6 +486,20 @@ def train(
             f"the dataset has {dataset.keypoints.shape[1]} keypoints per image but "
             f"model_cfg.n_keypoints is {model_cfg.n_keypoints}"
         )
+    if cfg.zoom is not None:
+        n = len(dataset.rgb)
+        if windows is None:
+            raise ValueError("cfg.zoom needs windows=(centre (N, 2), radius (N,))")
+        centre, radius = (np.asarray(a, np.float32) for a in windows)
+        if centre.shape != (n, 2) or radius.shape != (n,):
+            raise ValueError(
+                f"windows must be (centre ({n}, 2), radius ({n},)), got {centre.shape} and "
+                f"{radius.shape}"
+            )
+        windows = (jnp.asarray(centre), jnp.asarray(radius))
+        h = w = cfg.zoom.crop.size
+    else:
+        windows = None
     step_fn, opt = make_step(cfg, model_cfg)
     key = jax.random.PRNGKey(cfg.seed)
     if init_params is None:
@@ -329,8 +509,12 @@ def train(
         params = _check_init(init_params, shapes)
     state = init_state(params, opt)
     ckpt = out / "checkpoint.msgpack"
+    data_seed = dataset.meta.get("seed") if isinstance(dataset.meta, dict) else None
+    meta = run_record(cfg, data_seed)
     if ckpt.exists():
-        state = _load(ckpt, state)
+        state, _ = load_checkpoint(ckpt, state, cfg, data_seed)
+    elif resume_from is not None:  # a checkpoint without parameters takes init_params
+        state, _ = load_checkpoint(resume_from, state, cfg, data_seed, init_params)
     start = int(state.step)
     rgb = jnp.asarray(dataset.rgb)
     mask = jnp.asarray(dataset.mask)
@@ -352,7 +536,7 @@ def train(
                 break
             lr = learning_rate(cfg, s, clock)
             state, (loss, seg, vec) = step_fn(
-                state, jax.random.fold_in(key, s), rgb, mask, kp, jnp.float32(lr)
+                state, jax.random.fold_in(key, s), rgb, mask, kp, jnp.float32(lr), windows
             )  # fmt: skip
             now = time.perf_counter()  # host time between dispatches: wall time over a run
             clock += 0.0 if t_prev is None else now - t_prev  # (the compiling call excluded)
@@ -367,10 +551,10 @@ def train(
                 bar.set_postfix(loss=f"{losses[0]:.4f}")
             bar.update(1)
             if done % cfg.ckpt_every == 0:
-                _save(ckpt, state._replace(seconds=jnp.float32(clock)))
+                save_checkpoint(ckpt, state._replace(seconds=jnp.float32(clock)), meta)
             if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
                 break
         bar.close()
     state = state._replace(seconds=jnp.float32(clock))
-    _save(ckpt, state)
+    save_checkpoint(ckpt, state, meta)
     return state.params, history

@@ -101,14 +101,13 @@ def test_clock_schedule_follows_the_seconds_not_the_steps():
 
 
 def test_clock_budget_stops_training_and_the_checkpoint_keeps_the_seconds(tiny_dataset, tmp_path):
-    import flax.serialization
-
     tc = dataclasses.replace(TC, steps=10**6, seconds=1.5, ckpt_every=10**9)
     _, history = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)
     assert 1 < len(history) < 10**6  # stopped by the clock, not by the step cap
     step_fn, opt = train.make_step(tc, TINY)
     like = train.init_state(model.init(jax.random.PRNGKey(0), TINY, (32, 48)), opt)
-    state = flax.serialization.from_bytes(like, (tmp_path / "checkpoint.msgpack").read_bytes())
+    state, record = train.load_checkpoint(tmp_path / "checkpoint.msgpack", like, tc, 0)
+    assert record["seconds"] == 1.5 and record["seed"] == tc.seed
     assert 1.5 <= float(state.seconds) < 60.0
     assert int(state.step) == history[-1][0]
     _, more = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)

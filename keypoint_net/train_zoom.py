@@ -1,0 +1,189 @@
+"""Train second-stage (zoom-in crop) networks on the clock, resuming across runs.
+
+``python -m keypoint_net.train_zoom --out DIR --objects gear zigzag [--resume DIR0] [--budget-s 480]``
+
+For each part: camera-size renders (640x480 by default: training, calibration, and held-out
+evaluation at the servo's range, normal and occluded), then training on jittered crops around the
+part (:class:`keypoint_net.train.Zoom`) with the learning-rate schedule on a clock of
+``--total-s`` seconds summed over every run, so that short runs add up: a run resumes the
+optimiser, step and clock from ``--resume DIR0/<part>.ckpt`` (the half-precision checkpoint an
+earlier run wrote, :func:`keypoint_net.train.save_checkpoint`) and trains for its share of
+``--budget-s``. It writes, per part, ``DIR/<part>_zoom.npz`` (calibrated weights),
+``DIR/<part>.ckpt`` (the optimiser state, step and clock the next run resumes, beside the
+weights' parameters) and ``DIR/summary_zoom.json`` (the
+held-out figures per window source, :func:`keypoint_net.zoom.evaluate`, and the learning curve:
+each run's total steps and figures, carried over from ``DIR0``'s summary).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+_SERVO_RANGE = (0.1, 0.3)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--objects", nargs="+", default=None)
+    ap.add_argument("--resume", default=None, metavar="DIR0",
+                    help="an earlier run's --out: resume from its checkpoints and curve")  # fmt: skip
+    ap.add_argument("--count", type=int, default=4000)
+    ap.add_argument("--calib-count", type=int, default=150)
+    ap.add_argument("--eval-count", type=int, default=150)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--size", type=int, default=128, help="crop side, px")
+    ap.add_argument("--fill", type=float, default=0.75)
+    ap.add_argument("--image", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    ap.add_argument("--distance", type=float, nargs=2, default=(0.1, 0.4))
+    ap.add_argument("--budget-s", type=float, default=480.0, help="this run's wall clock, all in")
+    ap.add_argument("--total-s", type=float, default=3600.0,
+                    help="training seconds of the whole schedule, over all runs")  # fmt: skip
+    ap.add_argument("--reserve-s", type=float, default=40.0, help="per part: calib, eval, save")
+    ap.add_argument("--compile-s", type=float, default=30.0)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--dtype", default="bfloat16", choices=("float32", "bfloat16"))
+    ap.add_argument(
+        "--widths",
+        type=int,
+        nargs=5,
+        default=(16, 24, 32, 64, 128),
+        help="channels at strides 1-16 (a crop needs less than a full frame)",
+    )
+    ap.add_argument(
+        "--context",
+        type=int,
+        nargs="+",
+        default=(2,),
+        help="dilations of the stride-16 blocks (a 128 px crop needs one)",
+    )
+    ap.add_argument("--stage1", action="store_true",
+                    help="also evaluate on the first stage's windows (the shipped weights)")  # fmt: skip
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxvs import objects
+    from keypoint_net import calibrate, crop, data, pipeline, render, train, voting, weights, zoom
+
+    names = args.objects or list(objects.names())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    prev = Path(args.resume) if args.resume else None
+    H, W = args.image
+    cfg = render.RenderConfig(height=H, width=W, distance=tuple(args.distance))
+    eval_cfg = render.RenderConfig(height=H, width=W, distance=_SERVO_RANGE)
+    ccfg = crop.CropConfig(size=args.size, fill=args.fill)
+    zcfg = train.Zoom(crop=ccfg)
+    summary_path = out / "summary_zoom.json"
+    old = json.loads((prev / "summary_zoom.json").read_text()) if prev else {}
+    summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
+
+    def dump():
+        summary_path.write_text(json.dumps(summary, indent=1, default=str))
+
+    t = time.perf_counter()
+    s = args.seed
+    specs = []
+    for name in names:
+        specs.append(pipeline.spec(name, s, args.count, cfg))
+        specs.append(pipeline.spec(name, s + pipeline.CALIB_OFFSET, args.calib_count, cfg))
+        for occ in (False, True):
+            specs.append(pipeline.spec(name, s + pipeline.EVAL_OFFSET, args.eval_count,
+                                       eval_cfg, occ))  # fmt: skip
+    data.generate_many(specs, args.workers, progress=args.progress)
+    summary["render_seconds"] = round(time.perf_counter() - t, 1)
+    mcfg = pipeline.ModelConfig(dtype=args.dtype, widths=tuple(args.widths),
+                                context=tuple(args.context))  # fmt: skip
+    dump()
+
+    for i, name in enumerate(names):
+        t = time.perf_counter()
+        obj = data.part(name)
+        left = args.budget_s - (t - t_start)
+        seconds_now = left / (len(names) - i) - args.reserve_s - args.compile_s
+        ds = data.load(specs[4 * i].out)
+        tc = train.TrainConfig(steps=10**8, batch_size=args.batch, lr=args.lr, seed=s,
+                               log_every=50, ckpt_every=10**9, seconds=args.total_s,
+                               zoom=zcfg)  # fmt: skip
+        run_dir = pipeline.cache_dir() / "runs" / f"{name}_zoom"
+        shutil.rmtree(run_dir, ignore_errors=True)
+        resume = prev / f"{name}.ckpt" if prev and (prev / f"{name}.ckpt").is_file() else None
+        # The checkpoint holds the optimiser and clock; the parameters are the weights file's.
+        init = weights.load(prev / f"{name}_zoom.npz").params if resume else None
+        wins = zoom.true_windows(ds.T_co, obj, ds.K)
+        mcfg_n = dataclasses.replace(mcfg, n_keypoints=int(ds.keypoints.shape[1]))
+        # This run's share: stop when it is spent (the schedule spans --total-s over all runs).
+        params, history = train.train(
+            ds, run_dir, tc, mcfg_n, progress=args.progress, max_seconds=max(seconds_now, 5.0),
+            windows=wins, resume_from=resume, init_params=init,
+        )  # fmt: skip
+        like = train.init_state(params, train.make_optimizer(tc))
+        state, _ = train.load_checkpoint(run_dir / "checkpoint.msgpack", like)
+        train.save_checkpoint(out / f"{name}.ckpt", state, train.run_record(tc, s), jnp.bfloat16,
+                              with_params=False)  # fmt: skip
+        steps_total = int(state.step)
+        # Calibration: crops from a tracking filter's predictions of held-out renders.
+        cal = data.load(specs[4 * i + 1].out)
+        mfloat = dataclasses.replace(mcfg_n, dtype="float32")
+        info = {"object": name, "keypoints": np.asarray(obj.keypoints).tolist(),
+                "data_seed": s, "n_train": len(ds), "steps": steps_total,
+                "steps_total": steps_total, "train_seconds_total": float(state.seconds),
+                "batch_size": args.batch, "lr": args.lr, "calib_seed": s + pipeline.CALIB_OFFSET,
+                "calib_count": args.calib_count, "device": summary["device"],
+                "zoom": {"crop": dataclasses.asdict(ccfg),
+                         "sigma_centre": zcfg.sigma_centre, "sigma_scale": zcfg.sigma_scale,
+                         "total_s": args.total_s},
+                "render": {**dataclasses.asdict(cfg), "distance": list(cfg.distance)}}  # fmt: skip
+        raw = weights.Weights(params, mfloat, voting.DEFAULT, 1.0, ds.K, (H, W), info)
+        key = jax.random.PRNGKey(s + 1)
+        wins_c = zoom.windows_from_poses(zoom.perturbed_poses(key, cal.T_co), obj, cal.K, ccfg)
+        kps = zoom.predict(raw, cal.rgb, wins_c, cov_scale=1.0)
+        eye = np.eye(2) * raw.vote_cfg.min_var
+        try:
+            scale = calibrate.fit_scale(kps.uv, kps.cov - eye, cal.keypoints, kps.ok,
+                                        raw.vote_cfg.min_var)  # fmt: skip
+            info["calibrated"] = True
+        except ValueError:
+            scale, info["calibrated"] = 1.0, False
+        path = out / f"{name}_zoom.npz"
+        weights.save(path, params, mfloat, raw.vote_cfg, scale, ds.K, (H, W), info)
+        w = weights.load(path)
+        stage1 = weights.load(name) if args.stage1 else None
+        if stage1 is not None and (H % stage1.image_size[0] or W % stage1.image_size[1]):
+            stage1 = None  # the first stage sees an integer fraction of the camera image
+        res = {}
+        for cond, spec in (("normal", specs[4 * i + 2]), ("occluded", specs[4 * i + 3])):
+            res[cond] = zoom.evaluate(w, data.load(spec.out), obj, stage1=stage1)
+        curve = list(old.get(name, {}).get("curve", []))
+        curve.append({"steps_total": steps_total, "train_seconds_total": float(state.seconds),
+                      **{f"{c}_{src}_median_px": res[c][src]["median_px"]
+                         for c in res for src in ("prior", "stage1") if src in res[c]}})  # fmt: skip
+        summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": info, "curve": curve,
+                         "seconds": round(time.perf_counter() - t, 1),
+                         "resumed_from_steps": None if resume is None else int(
+                             old.get(name, {}).get("info", {}).get("steps_total", 0))}  # fmt: skip
+        dump()
+        for cond in res:
+            r = res[cond]["prior"]
+            print(f"{name} {cond} (prior windows): median {r['median_px']:.2f} px, p90 "
+                  f"{r['p90_px']:.2f}, gross {100 * r['gross_rate']:.1f} %, cov95 "
+                  f"{100 * r['coverage95']:.1f} %, steps {steps_total}", flush=True)  # fmt: skip
+    summary["total_seconds"] = round(time.perf_counter() - t_start, 1)
+    dump()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

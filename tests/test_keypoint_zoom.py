@@ -1,0 +1,160 @@
+"""Specification of the second stage: training on zoom-in crops (keypoint_net.train.Zoom),
+checkpoints that carry a run over to another machine, and keypoint_net.zoom's figures."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from keypoint_net import crop, data, model, render, train, voting, weights, zoom  # noqa: E402
+
+TINY = model.ModelConfig(widths=(8, 8, 16, 16, 16))
+CFG = render.RenderConfig(height=48, width=64, distance=(0.12, 0.2))
+CROP = crop.CropConfig(size=32, fill=0.75, levels=2)
+ZOOM = train.Zoom(crop=CROP)
+TC = train.TrainConfig(steps=12, batch_size=4, lr=3e-3, warmup=2, log_every=1, ckpt_every=10**9,
+                       zoom=ZOOM)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("kpz") / "ds"
+    data.generate(out, "gear", 6, 0, CFG, shard_size=6, workers=0, progress=False)
+    ds = data.load(out)
+    obj = data.part("gear")
+    return ds, obj, zoom.true_windows(ds.T_co, obj, ds.K)
+
+
+def test_true_windows_centre_on_the_parts_centre_keypoint(tiny):
+    ds, obj, (centre, radius) = tiny
+    np.testing.assert_allclose(centre, ds.keypoints[:, -1], atol=1e-3)
+    # the part's keypoints lie within its window sphere's image radius (about: perspective)
+    spread = np.linalg.norm(ds.keypoints - ds.keypoints[:, -1:], axis=-1).max(-1)
+    assert np.all(spread < 1.3 * radius) and np.all(radius > 0)
+
+
+def test_zoom_crops_move_keypoints_and_mask_with_the_window(tiny):
+    ds, _, (centre, radius) = tiny
+    quiet = train.Zoom(crop=CROP, sigma_centre=0.0, sigma_scale=0.0)
+    x, m, k = train.zoom_crops(jax.random.PRNGKey(0), jnp.asarray(ds.rgb), jnp.asarray(ds.mask),
+                               jnp.asarray(ds.keypoints), jnp.asarray(centre),
+                               jnp.asarray(radius), quiet)  # fmt: skip
+    assert x.shape == (6, 32, 32, 3) and x.dtype == jnp.uint8 and m.shape == (6, 32, 32)
+    # unjittered, the centre keypoint sits at the crop's centre pixel
+    np.testing.assert_allclose(np.asarray(k[:, -1]), 15.5, atol=1e-3)
+    # and the part's mask covers it
+    assert np.asarray(m)[:, 15:17, 15:17].mean() > 0.5
+    # with jitter the centre moves, by about sigma_centre of the radius
+    xj, _, kj = train.zoom_crops(jax.random.PRNGKey(1), jnp.asarray(ds.rgb), jnp.asarray(ds.mask),
+                                 jnp.asarray(ds.keypoints), jnp.asarray(centre),
+                                 jnp.asarray(radius), ZOOM)  # fmt: skip
+    assert not np.allclose(np.asarray(kj[:, -1]), 15.5, atol=0.1)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny, tmp_path_factory):
+    ds, _, wins = tiny
+    a, b = tmp_path_factory.mktemp("za"), tmp_path_factory.mktemp("zb")
+    _, first = train.train(ds, a, TC, TINY, progress=False, until=6, windows=wins)
+    # carried to "another machine": a half-precision export, resumed in an empty folder
+    like = train.init_state(model.init(jax.random.PRNGKey(0), TINY, (32, 32)),
+                            train.make_optimizer(TC))  # fmt: skip
+    state, _ = train.load_checkpoint(a / "checkpoint.msgpack", like)
+    exported = a / "gear.ckpt"  # the optimiser and clock; the parameters ride in the weights
+    record = train.run_record(TC, ds.meta["seed"])
+    train.save_checkpoint(exported, state, record, jnp.bfloat16, with_params=False)
+    params, second = train.train(ds, b, TC, TINY, progress=False, windows=wins,
+                                 resume_from=exported, init_params=state.params)  # fmt: skip
+    return params, first, second, exported, a
+
+
+def test_zoom_training_reduces_the_loss_on_crops(trained):
+    params, first, second, _, _ = trained
+    losses = np.array([row[1] for row in first + second])
+    assert losses[-3:].mean() < 0.8 * losses[:3].mean()
+    out = model.apply(params, jnp.zeros((1, 32, 32, 3), jnp.uint8), TINY)
+    assert out.seg.shape == (1, 32, 32)  # a network of the crop's size
+
+
+def test_a_resumed_run_continues_the_steps_and_the_clock(trained):
+    _, first, second, exported, a = trained
+    assert [row[0] for row in first] == list(range(1, 7))
+    assert [row[0] for row in second] == list(range(7, 13))
+    full = (a / "checkpoint.msgpack").stat().st_size
+    assert exported.stat().st_size < 0.4 * full  # two of three trees, at half precision
+
+
+def test_a_checkpoint_of_other_settings_is_refused_naming_them(tiny, trained, tmp_path):
+    ds, _, wins = tiny
+    _, _, _, exported, _ = trained
+    other = dataclasses.replace(TC, seed=3)
+    like = train.init_state(model.init(jax.random.PRNGKey(0), TINY, (32, 32)),
+                            train.make_optimizer(TC))  # fmt: skip
+    with pytest.raises(ValueError, match="other settings.*seed"):
+        train.train(ds, tmp_path, other, TINY, progress=False, windows=wins, resume_from=exported,
+                    init_params=like.params)  # fmt: skip
+
+
+def test_a_checkpoint_without_parameters_needs_them(tiny, trained, tmp_path):
+    ds, _, wins = tiny
+    _, _, _, exported, _ = trained
+    with pytest.raises(ValueError, match="holds no parameters"):
+        train.train(ds, tmp_path, TC, TINY, progress=False, windows=wins, resume_from=exported)
+
+
+def test_zoom_needs_the_windows(tiny, tmp_path):
+    ds, _, _ = tiny
+    with pytest.raises(ValueError, match="windows"):
+        train.train(ds, tmp_path, TC, TINY, progress=False)
+    with pytest.raises(ValueError, match="windows must be"):
+        train.train(ds, tmp_path, TC, TINY, progress=False, windows=(np.zeros((6, 2)), np.ones(5)))
+    with pytest.raises(ValueError, match="crop and zoom"):
+        train.TrainConfig(crop=(16, 16), zoom=ZOOM)
+
+
+def test_second_stage_keypoints_come_back_in_image_pixels(tiny, trained, tmp_path):
+    ds, obj, _ = tiny
+    params, *_ = trained
+    info = {"zoom": {"crop": dataclasses.asdict(CROP)}}
+    path = weights.save(tmp_path / "w.npz", params, TINY, voting.DEFAULT, 1.0, ds.K, (48, 64), info)
+    w = weights.load(path)
+    assert zoom.is_zoom(w) and zoom.crop_config(w) == CROP
+    wins = zoom.windows_from_poses(ds.T_co, obj, ds.K, CROP)
+    kps = zoom.predict(w, ds.rgb, wins, batch=4)
+    assert kps.uv.shape == (6, 9, 2) and np.all(np.isfinite(kps.uv))
+    # a window that is not usable gives no keypoints
+    bad = crop.Crop(A=wins.A, ok=np.zeros(6, bool))
+    assert not zoom.predict(w, ds.rgb, bad, batch=4).ok.any()
+    res = zoom.evaluate(w, ds, obj)
+    assert set(res) >= {"true", "prior", "n_images"} and res["n_images"] == 6
+
+
+def test_gross_errors_count_far_keypoints_of_otherwise_accurate_images():
+    truth = np.zeros((2, 5, 2))
+    uv = truth.copy()
+    uv[0, :, 0] = [0.5, 0.5, 0.5, 0.5, 30.0]  # accurate image, one keypoint on the wrong tooth
+    uv[1, :, 0] = [5.0, 6.0, 7.0, 8.0, 30.0]  # an inaccurate image: not a gross error
+    kps = voting.Keypoints(uv=uv, cov=np.broadcast_to(np.eye(2), (2, 5, 2, 2)),
+                           ok=np.ones((2, 5), bool), detected=np.ones(2, bool),
+                           n_foreground=np.ones(2, int), inlier_ratio=np.ones((2, 5)))  # fmt: skip
+    e = zoom.errors(kps, truth)
+    assert e["gross_rate"] == pytest.approx(1 / 10)
+    assert e["median_px"] == pytest.approx(np.median(uv[..., 0]))
+
+
+def test_a_full_frame_network_is_not_a_second_stage(tmp_path):
+    params = model.init(jax.random.PRNGKey(0), TINY, (16, 16))
+    path = weights.save(
+        tmp_path / "f.npz", params, TINY, voting.DEFAULT, 1.0, np.eye(3), (16, 16), {}
+    )
+    w = weights.load(path)
+    assert not zoom.is_zoom(w)
+    with pytest.raises(ValueError, match="not a second stage"):
+        zoom.crop_config(w)

@@ -173,10 +173,13 @@ case "$phase" in
         > "/tmp/zoom/$run/$part/log.txt" &
     done
     wait
+    failed=0
     for part in "$@"; do
       (cd "/tmp/zoom/$run/$part" && tar czf "$OUT/zoom_$part.tar.gz" .)
       grep -E "median|rror|Traceback" "/tmp/zoom/$run/$part/log.txt" | tail -4
+      [[ -f "/tmp/zoom/$run/$part/${part}_zoom.npz" ]] || { echo "$part: no weights"; failed=1; }
     done
+    exit "$failed"
     ;;
   table1-parallel)
     # The same shards, one process per part at once (the GPU and the 16 cores are shared; one

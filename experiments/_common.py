@@ -266,11 +266,17 @@ def finish(out: str, name: str, data: dict, timer) -> int:
 
 def weights_sha256(name: str) -> str:
     """SHA-256 of part ``name``'s shipped weights file (which file a result was made with)."""
-    import hashlib
-
     from keypoint_net import weights
 
-    return hashlib.sha256(weights.resolve(name).read_bytes()).hexdigest()
+    return file_sha256(weights.resolve(name))
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of the file ``path`` (a second stage's weights, say)."""
+    import hashlib
+    from pathlib import Path
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def write_json(out: str, name: str, data: dict) -> str:

@@ -134,6 +134,7 @@ _SAME = (
     "desired",
     "covariance",
     "refine",
+    "zoom",
     "te_max",
     "re_max_deg",
     "matmul_precision",
@@ -193,6 +194,7 @@ def merge(paths) -> dict:
         with open(path) as f:
             shards.append(json.load(f))
         shards[-1].setdefault("covariance", "reported")  # shards made before the option
+        shards[-1].setdefault("zoom", False)
         shards[-1].setdefault("matmul_precision", "default")  # before full precision
     first = shards[0]
     method_opts: dict = {}
@@ -258,6 +260,7 @@ def merge(paths) -> dict:
         seconds=round(sum(sh["seconds"] for sh in shards), 1),
         shards=[
             {k: sh.get(k) for k in ("run_objects", "seconds", "weights_sha256")}
+            | {k: sh[k] for k in ("zoom_weights_sha256",) if k in sh}
             | {"methods": list(sh["methods"])}
             for sh in shards
         ],
@@ -303,6 +306,11 @@ def main(argv=None) -> int:
         "from the network's and the filter's prior (edges, the default) or the network's (none)",
     )  # fmt: skip
     p.add_argument(
+        "--zoom", action="store_true",
+        help="--detector network: the keypoints of each part's second stage (crops placed by "
+        "the filter's prediction or the full-frame network; keypoint_net/weights/zoom)",
+    )  # fmt: skip
+    p.add_argument(
         "--desired", choices=servo.DESIRED, default="given",
         help="the trial's desired pose (given, the paper's) or teach-by-showing (taught)",
     )  # fmt: skip
@@ -321,6 +329,7 @@ def main(argv=None) -> int:
         name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
         name += "_isotropic" if summary.get("covariance") == "isotropic" else ""
         name += "_edges" if summary.get("refine") == "edges" else ""
+        name += "_zoom" if summary.get("zoom") else ""
         _write(summary, args.out, f"{name}.json", "jaxvs (network)")
         return 0
     sizes, timer = c.start(args)
@@ -331,6 +340,8 @@ def main(argv=None) -> int:
         p.error("--covariance is for --detector network")
     if args.refine is not None and args.detector != "network":
         p.error("--refine is for --detector network")
+    if args.zoom and args.detector != "network":
+        p.error("--zoom is for --detector network")
     if args.detector == "network":
         args.refine = args.refine or "edges"
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
@@ -355,6 +366,7 @@ def main(argv=None) -> int:
         dets, K = closed_loop.detectors(
             names, workers=args.render_workers, covariance=args.covariance,
             refine=args.refine, with_edges=args.refine == "edges" or "mbt" in methods,
+            zoom=args.zoom,
         )  # fmt: skip
         kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
@@ -375,6 +387,11 @@ def main(argv=None) -> int:
     if args.detector == "network":
         summary["covariance"] = args.covariance
         summary["refine"] = args.refine
+        summary["zoom"] = bool(args.zoom)
+        if args.zoom:
+            summary["zoom_weights_sha256"] = {
+                o: c.file_sha256(closed_loop.ZOOM_DIR / f"{o}_zoom.npz") for o in names
+            }
         summary["matmul_precision"] = MATMUL_PRECISION
         if args.refine == "edges" or "mbt" in methods:
             summary["refine_config"] = refine_config()
@@ -394,6 +411,7 @@ def main(argv=None) -> int:
     taught = "_taught" if args.desired == "taught" else ""
     taught += "_isotropic" if args.covariance == "isotropic" else ""
     taught += "_edges" if args.refine == "edges" else ""
+    taught += "_zoom" if args.zoom else ""
     name = (
         f"table1{taught}.json" if args.detector == "synthetic" else f"table1_network{taught}.json"
     )

@@ -343,6 +343,9 @@ def cmd_evaluate(args) -> int:
     if args.refine is not None and args.detector != "network":
         print("error: --refine applies to --detector network only", file=sys.stderr)
         return 2
+    if args.zoom and args.detector != "network":
+        print("error: --zoom applies to --detector network only", file=sys.stderr)
+        return 2
     modal = [m for m in methods if m in evaluation.DETECTOR_MODES]
     if modal and args.detector != "network":
         print(
@@ -366,7 +369,7 @@ def cmd_evaluate(args) -> int:
             cov = "reported" if args.covariance is None else args.covariance
             detectors, K = closed_loop.detectors(
                 parts, workers=workers, covariance=cov, refine=refine,
-                with_edges=refine == "edges" or bool(modal),
+                with_edges=refine == "edges" or bool(modal), zoom=args.zoom,
             )  # fmt: skip
         except (WeightsNotFoundError, ValueError) as err:
             print(f"error: --detector network: {err}", file=sys.stderr)
@@ -404,6 +407,7 @@ def cmd_evaluate(args) -> int:
         world=world,
         detector=args.detector,
         refine=refine if args.detector == "network" else None,
+        zoom=bool(args.zoom),
         persistent=args.persistent,
         steps=args.steps,
         v_tol_lin=cfg.v_tol_lin,
@@ -554,6 +558,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="--detector network: refine the pose on the image's edges from the controller's "
         "prediction and PnP on the network's keypoints and report the refined pose's keypoints "
         "(edges, the default: jaxvs.edges.refine), or report the network's keypoints (none)",
+    )
+    e.add_argument(
+        "--zoom",
+        action="store_true",
+        help="--detector network: the keypoints of each part's second stage, a network on a "
+        "crop around the part placed by the filter's prediction or the full-frame network "
+        "(keypoint_net/weights/zoom; keypoint_net.train_zoom trains one)",
     )
     e.add_argument("--steps", type=int, default=300, help="frames per episode at 30 Hz")
     e.add_argument(

@@ -48,8 +48,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvs import camera, detector, edges, objects, pnp
+from keypoint_net import crop as _crop
 from keypoint_net import render, scene, voting
 from keypoint_net import weights as _weights
+from keypoint_net import zoom as _zoom
 
 __all__ = [
     "NetworkDetector",
@@ -226,6 +228,17 @@ REFINE_CFG = edges.RefineConfig()
 """The edge refinement's settings of the rendered loop (the defaults of
 :class:`jaxvs.edges.RefineConfig`); a network table records them (``refine_config``)."""
 
+@dataclasses.dataclass(frozen=True)
+class Stage2:
+    """The static half of a second stage (:mod:`keypoint_net.zoom`): its network's and voting's
+    configurations and the crop's; the weights' parameters and covariance scale are runtime
+    arguments (:class:`NetworkDetector`)."""
+
+    model_cfg: object
+    vote_cfg: object
+    crop_cfg: _crop.CropConfig
+
+
 _NOT_A_POSE = np.array(
     [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1.0], [0, 0, 0, 1.0]]
 )  # behind the camera: a start that jaxvs.edges.refine leaves out
@@ -286,6 +299,8 @@ class NetworkDetector:
       refine_cfg: the edge refinement's :class:`jaxvs.edges.RefineConfig`.
       pnp_subsets: the refinement's extra starts: PnP on each of this many fixed subsets of
         the network's keypoints (:func:`network_detector`).
+      stage2: a :class:`Stage2` (the runtime arguments then end with its parameters and
+        covariance scale), or None: the full-frame network's keypoints.
     """
 
     name: str
@@ -301,6 +316,7 @@ class NetworkDetector:
     refine_cfg: edges.RefineConfig = REFINE_CFG
     pnp_subsets: int = 3
     part: objects.UserPart | objects.ObjectModel | None = None
+    stage2: Stage2 | None = None
 
     def __post_init__(self):
         _check_options(self.covariance, self.refine, self.mode)
@@ -338,6 +354,12 @@ class NetworkDetector:
                 )
         params, cov_scale, *rest = args
         edge_model = rest[0] if rest else None
+        params2, scale2 = (rest[1], rest[2]) if len(rest) >= 3 else (None, 1.0)
+        if self.stage2 is not None and params2 is None:
+            raise ValueError(
+                "stage2 needs the second stage's parameters and covariance scale in the runtime "
+                "arguments (closed_loop.detectors(..., zoom=True))"
+            )
         if self.needs_edges and edge_model is None:
             raise ValueError(
                 f"refine={self.refine!r}, mode={self.mode!r} needs the part's edge model in the "
@@ -348,7 +370,7 @@ class NetworkDetector:
             workers=self.workers, width=self.width, height=self.height,
             covariance=self.covariance, refine=self.refine, mode=self.mode,
             edge_model=edge_model, refine_cfg=self.refine_cfg, pnp_subsets=self.pnp_subsets,
-            part=self.part,
+            part=self.part, stage2=self.stage2, stage2_params=params2, stage2_cov_scale=scale2,
         )  # fmt: skip
 
 
@@ -423,6 +445,9 @@ def network_detector(
     refine_cfg: edges.RefineConfig = REFINE_CFG,
     pnp_subsets: int = 3,
     part: objects.UserPart | objects.ObjectModel | None = None,
+    stage2: Stage2 | None = None,
+    stage2_params=None,
+    stage2_cov_scale=1.0,
 ) -> detector.Detector:
     """The rendered-image detector of part ``name`` (a :class:`jaxvs.detector.Detector`): the
     built-in part, or with ``part`` (a :class:`jaxvs.objects.UserPart` or an
@@ -467,6 +492,14 @@ def network_detector(
     (:class:`NetworkDetectorState`). Everything is fixed-shape and jittable; ``vmap`` renders
     a batch of trials in one host call.
 
+    ``stage2`` (with ``stage2_params`` and ``stage2_cov_scale``, a second-stage weights file's:
+    :mod:`keypoint_net.zoom`): the keypoints are the second stage's, on a crop of the
+    controller image around the part: the window of the ``prior``'s pose where it has one (the
+    filter tells the network where to look; a pose turned the wrong way still places the window
+    right), else of the first stage's (the full-frame network's) Cauchy-robust PnP pose, else of
+    its keypoints (:func:`keypoint_net.crop.from_keypoints`). Everything above then uses them in
+    place of the full-frame network's.
+
     Raises:
       ValueError: an unknown ``covariance``, ``refine`` or ``mode``; ``refine="edges"`` or
         ``mode="mbt"`` without ``edge_model``; ``width`` x ``height`` not an integer multiple
@@ -481,7 +514,9 @@ def network_detector(
     full = image_config(render_cfg, width, height)
     s = width // render_cfg.width
     K_np = render.camera_matrix(full)
-    X_np = np.asarray(_part_model(name, part).keypoints, np.float64)
+    obj_np = _part_model(name, part)
+    X_np = np.asarray(obj_np.keypoints, np.float64)
+    sphere = (X_np[-1], 0.5 * float(obj_np.diameter))  # the second stage's window sphere
     n = X_np.shape[0]
     subsets = np.stack([np.arange(n) % pnp_subsets != j for j in range(pnp_subsets)])
     host = functools.partial(_host_render, name, full, int(workers), part=part)
@@ -508,15 +543,43 @@ def network_detector(
             st.distractor, st.adverse, jnp.asarray(active, bool), vmap_method="broadcast_all",
         )  # fmt: skip
 
-    def from_network(image, key, dtype) -> detector.Measurement:
-        kp = voting.detect(params, network_view(image, s), key, model_cfg, vote_cfg, cov_scale)
-        z, Q = voting.upscale(kp.uv, kp.cov, s)
+    def measurement(z, Q, ok, dtype) -> detector.Measurement:
         z, Q = z.astype(dtype), Q.astype(dtype)
-        ok = kp.ok & jnp.all(jnp.isfinite(z), -1) & camera.in_image(z, width, height)
+        ok = ok & jnp.all(jnp.isfinite(z), -1) & camera.in_image(z, width, height)
         z = jnp.where(ok[:, None], z, 0.0)
         Q = jnp.where(ok[:, None, None], Q, jnp.eye(2, dtype=dtype))
         meas = detector.Measurement(z=z, Q=Q, mask=ok, frame_ok=jnp.any(ok))
         return detector.isotropic(meas) if covariance == "isotropic" else meas
+
+    def first_stage(image, key, dtype) -> detector.Measurement:
+        kp = voting.detect(params, network_view(image, s), key, model_cfg, vote_cfg, cov_scale)
+        z, Q = voting.upscale(kp.uv, kp.cov, s)
+        return measurement(z, Q, kp.ok, dtype)
+
+    def from_network(image, key, dtype, prior=None) -> detector.Measurement:
+        """The keypoints: the full-frame network's, or with ``stage2`` the second stage's in
+        the window of ``prior`` (where ``prior.ok``) or of the first stage's detection."""
+        if stage2 is None:
+            return first_stage(image, key, dtype)
+        k1, k2 = jax.random.split(key)
+        K, X_o = consts(dtype)
+        meas1 = first_stage(image, k1, dtype)
+        Q1 = detector.isotropic(meas1).Q
+        T1, info1 = pnp.solve(meas1.z, Q1, X_o, K, mask=meas1.mask, robust="cauchy")
+        c_o, r_o = jnp.asarray(sphere[0], dtype), jnp.asarray(sphere[1], dtype)
+        by_pose = _crop.from_pose(T1, c_o, r_o, K, stage2.crop_cfg)
+        by_kp = _crop.from_keypoints(meas1.z, meas1.mask, stage2.crop_cfg)
+        use1 = info1.ok & by_pose.ok
+        win = _crop.Crop(jnp.where(use1, by_pose.A, by_kp.A), use1 | by_kp.ok)
+        if prior is not None:
+            by_prior = _crop.from_pose(prior.T_co.astype(dtype), c_o, r_o, K, stage2.crop_cfg)
+            take = prior.ok & by_prior.ok
+            win = _crop.Crop(jnp.where(take, by_prior.A, win.A), take | win.ok)
+        x = _crop.sample(image, win, stage2.crop_cfg)
+        kp = voting.detect(stage2_params, x, k2, stage2.model_cfg, stage2.vote_cfg,
+                           stage2_cov_scale)  # fmt: skip
+        z, Q = _crop.to_image(kp.uv.astype(dtype), kp.cov.astype(dtype), win)
+        return measurement(z, Q, kp.ok & win.ok, dtype)
 
     def pnp_starts(meas: detector.Measurement, K, X_o):
         """PnP on all the network's keypoints (4, 4) and on each subset (pnp_subsets, 4, 4);
@@ -550,9 +613,10 @@ def network_detector(
 
     def refine_with_network(image, key, dtype, T_first, first_ok):
         """Network, PnP starts and one refinement; ``T_first`` (where ``first_ok``) is the
-        first start, the full PnP the next."""
+        first start (and the second stage's window), the full PnP the next."""
         K, X_o = consts(dtype)
-        meas_n = from_network(image, key, dtype)
+        guess = detector.Prior(T_co=T_first, P=jnp.eye(6, dtype=dtype), ok=first_ok)
+        meas_n = from_network(image, key, dtype, guess)
         T_pnp, pnp_ok, T_sub = pnp_starts(meas_n, K, X_o)
         bad = jnp.asarray(_NOT_A_POSE, dtype)
         start0 = jnp.where(first_ok, T_first, T_pnp)
@@ -625,6 +689,8 @@ def detectors(
     covariance: str = "reported",
     refine: str = "none",
     with_edges: bool | None = None,
+    zoom: bool = False,
+    zoom_weights: dict | None = None,
 ) -> tuple[dict, np.ndarray]:
     """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, keyed
     by the parts' names, and the controller intrinsics ``K`` (3, 3) they report in.
@@ -642,6 +708,12 @@ def detectors(
     edge_model)``; ``with_edges`` (default: ``refine == "edges"``) builds each part's
     :func:`jaxvs.edges.model` (host side, seconds for a fine mesh, cached), which the edge
     refinement and the ``"mbt"`` mode need; without it ``edge_model`` is None.
+
+    ``zoom``: each part's keypoints come from its second stage (:mod:`keypoint_net.zoom`,
+    :func:`network_detector`'s ``stage2``): ``zoom_weights`` maps a part's name to its
+    second-stage weights file, by default ``keypoint_net/weights/zoom/NAME_zoom.npz``; they
+    must be trained for the controller camera (``K`` and image size). ``args`` then ends with
+    the second stage's parameters and covariance scale.
 
     Raises:
       keypoint_net.weights.WeightsNotFoundError: a part has no weights (the message names the
@@ -681,8 +753,44 @@ def detectors(
                                   SCALE * size[1], SCALE * size[0], covariance, refine,
                                   part=part)  # fmt: skip
         em = edges.model(_part_model(name, part)) if with_edges else None
-        out[name] = (factory, (w.params, jnp.float32(w.cov_scale), em))
+        args = (w.params, jnp.float32(w.cov_scale), em)
+        if zoom:
+            w2 = _zoom_weights(name, (zoom_weights or {}).get(name), factory)
+            if part is not None:
+                _weights.check_keypoints(w2, _part_model(name, part).keypoints, f"part {name!r}")
+            stage2 = Stage2(w2.model_cfg, w2.vote_cfg, _zoom.crop_config(w2))
+            factory = dataclasses.replace(factory, stage2=stage2)
+            args = (*args, w2.params, jnp.float32(w2.cov_scale))
+        out[name] = (factory, args)
     return out, controller_K(K_r)
+
+
+ZOOM_DIR = _weights.WEIGHTS_DIR / "zoom"
+"""Where the shipped second-stage weights (``NAME_zoom.npz``) and their training checkpoints
+(``NAME.ckpt``, :mod:`keypoint_net.train_zoom`) are."""
+
+
+def _zoom_weights(name: str, path, factory: NetworkDetector):
+    """Part ``name``'s second-stage weights (``path``, default :data:`ZOOM_DIR`'s), checked to
+    be a second stage for the controller camera of ``factory``."""
+    path = ZOOM_DIR / f"{name}_zoom.npz" if path is None else path
+    try:
+        w2 = _weights.load(path)
+    except _weights.WeightsNotFoundError as err:
+        raise _weights.WeightsNotFoundError(
+            f"no second-stage weights for part {name!r} ({path}); train them with "
+            f"`python -m keypoint_net.train_zoom --objects {name} --out DIR`"
+        ) from err
+    if not _zoom.is_zoom(w2):
+        raise ValueError(f"{path} is a full-frame network, not a second stage")
+    cam = factory.image_cfg
+    want = render.camera_matrix(cam)
+    if tuple(w2.image_size) != (cam.height, cam.width) or not np.allclose(w2.K, want, atol=1e-6):
+        raise ValueError(
+            f"{path} was trained for the camera {np.asarray(w2.K).tolist()} at {w2.image_size}, "
+            f"not the controller's {want.tolist()} at {(cam.height, cam.width)}"
+        )
+    return w2
 
 
 def _sources(object_names) -> list[tuple[str, object]]:

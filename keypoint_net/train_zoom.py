@@ -87,7 +87,8 @@ def main(argv=None) -> int:
     ccfg = crop.CropConfig(size=args.size, fill=args.fill)
     zcfg = train.Zoom(crop=ccfg)
     summary_path = out / "summary_zoom.json"
-    old = json.loads((prev / "summary_zoom.json").read_text()) if prev else {}
+    found = prev / "summary_zoom.json" if prev else None
+    old = json.loads(found.read_text()) if found and found.is_file() else {}
     summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
 
     def dump():

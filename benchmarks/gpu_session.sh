@@ -29,7 +29,8 @@
 #                                                the same shards, every part at once, METHODS
 #                                                (default "ekf pbvs ibvs") one after another,
 #                                                one shard per part and method (EACH=1: a
-#                                                process per part and method, all at once)
+#                                                process per part and method, all at once;
+#                                                ZOOM=1: the second stages' keypoints)
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
 #                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
 #                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
@@ -211,7 +212,7 @@ case "$phase" in
           timeout "$left" python3 -m experiments.table1_synthetic --detector network \
             --run-objects "$part" --methods "$m" --render-workers "${WORKERS:-$(( 16 / n ))}" \
             --out "/tmp/shards/${part}_$m" --desired "${DESIRED:-given}" \
-            --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS}
+            --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS} ${ZOOM:+--zoom}
           echo "exit status $? at $(( $(date +%s) - t_call )) s"
         done
       } 2>&1 | clean > "/tmp/shards/log_${job/:/_}.txt" &

@@ -1,6 +1,7 @@
 """Train second-stage (zoom-in crop) networks on the clock, resuming across runs.
 
 ``python -m keypoint_net.train_zoom --out DIR --objects gear zigzag [--resume DIR0] [--budget-s 480]``
+``python -m keypoint_net.train_zoom --install DIR`` ships a run (:func:`install`)
 
 For each part: camera-size renders (640x480 by default: training, calibration, and held-out
 evaluation at the servo's range, normal and occluded), then training on jittered crops around the
@@ -27,9 +28,61 @@ from pathlib import Path
 _SERVO_RANGE = (0.1, 0.3)
 
 
+def install(src, names=None, directory=None) -> list[str]:
+    """Ship second stages a run wrote: copy ``SRC[/PART]/PART_zoom.npz`` and ``PART.ckpt`` into
+    ``directory`` (default ``keypoint_net/weights/zoom``, where the rendered loop and the next
+    run's ``--resume`` find them) and record each part's training, held-out figures and
+    learning curve in its ``manifest.json``; return one line per part.
+
+    Raises:
+      FileNotFoundError: a named part has no weights, checkpoint or summary entry in ``src``.
+    """
+    from keypoint_net import closed_loop, weights
+
+    src = Path(src)
+    directory = closed_loop.ZOOM_DIR if directory is None else Path(directory)
+    found = {}
+    for f in sorted(src.glob("**/summary_zoom.json")):
+        for k, v in json.loads(f.read_text()).items():
+            if isinstance(v, dict) and "metrics" in v:
+                found[k] = (v, f.parent)
+    names = list(found) if names is None else list(names)
+    directory.mkdir(parents=True, exist_ok=True)
+    man_path = directory / "manifest.json"
+    man = json.loads(man_path.read_text()) if man_path.is_file() else {}
+    rows = []
+    for name in names:
+        if name not in found:
+            raise FileNotFoundError(f"{src} has no summary entry for {name!r}")
+        rec, where = found[name]
+        for f in (f"{name}_zoom.npz", f"{name}.ckpt"):
+            if not (where / f).is_file():
+                raise FileNotFoundError(f"{where} has no {f}")
+        weights.load(where / f"{name}_zoom.npz")  # checks the file
+        for f in (f"{name}_zoom.npz", f"{name}.ckpt"):
+            shutil.copyfile(where / f, directory / f)
+        info = rec["info"]
+        man[name] = {
+            "file": f"{name}_zoom.npz", "checkpoint": f"{name}.ckpt",
+            **{k: info.get(k) for k in ("steps_total", "train_seconds_total", "n_train",
+                                        "batch_size", "lr", "device", "zoom", "data_seed")},
+            "cov_scale": rec["cov_scale"], "metrics": rec["metrics"], "curve": rec["curve"],
+        }  # fmt: skip
+        r = rec["metrics"]
+        rows.append(f"{name}: {info.get('steps_total')} steps, " + ", ".join(
+            f"{c} {src_}: median {r[c][src_]['median_px']:.2f} px"
+            for c in ("normal", "occluded") for src_ in ("prior", "stage1") if src_ in r[c]
+        ))  # fmt: skip
+    man_path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", default=None, help="output folder (required unless --install)")
+    ap.add_argument("--install", default=None, metavar="DIR",
+                    help="instead of training: ship DIR's second stages (weights, checkpoints, "
+                    "manifest with the learning curve) into keypoint_net/weights/zoom")  # fmt: skip
     ap.add_argument("--objects", nargs="+", default=None)
     ap.add_argument("--resume", default=None, metavar="DIR0",
                     help="an earlier run's --out: resume from its checkpoints and curve")  # fmt: skip
@@ -68,6 +121,12 @@ def main(argv=None) -> int:
                     help="also evaluate on the first stage's windows (the shipped weights)")  # fmt: skip
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.install is not None:
+        for row in install(args.install, args.objects):
+            print(row)
+        return 0
+    if args.out is None:
+        ap.error("--out is required (or --install DIR)")
     t_start = time.perf_counter()
 
     import jax

@@ -158,3 +158,30 @@ def test_a_full_frame_network_is_not_a_second_stage(tmp_path):
     assert not zoom.is_zoom(w)
     with pytest.raises(ValueError, match="not a second stage"):
         zoom.crop_config(w)
+
+
+def test_install_ships_weights_checkpoint_and_the_learning_curve(tiny, trained, tmp_path):
+    import json
+
+    from keypoint_net import train_zoom
+
+    ds, _, _ = tiny
+    params, _, _, exported, _ = trained
+    run = tmp_path / "run" / "gear"
+    run.mkdir(parents=True)
+    info = {"zoom": {"crop": dataclasses.asdict(CROP)}, "steps_total": 12}
+    weights.save(run / "gear_zoom.npz", params, TINY, voting.DEFAULT, 1.0, ds.K, (48, 64), info)
+    (run / "gear.ckpt").write_bytes(exported.read_bytes())
+    fig = {"median_px": 3.0}
+    curve = [{"steps_total": 6}, {"steps_total": 12}]
+    summ = {"gear": {"metrics": {"normal": {"prior": fig}, "occluded": {"prior": fig}},
+                     "cov_scale": 1.0, "info": info, "curve": curve}}  # fmt: skip
+    (run / "summary_zoom.json").write_text(json.dumps(summ))
+    ship = tmp_path / "ship"
+    rows = train_zoom.install(tmp_path / "run", directory=ship)
+    assert rows == ["gear: 12 steps, normal prior: median 3.00 px, occluded prior: median 3.00 px"]
+    man = json.loads((ship / "manifest.json").read_text())
+    assert man["gear"]["curve"] == curve and man["gear"]["checkpoint"] == "gear.ckpt"
+    assert zoom.is_zoom(weights.load(ship / "gear_zoom.npz")) and (ship / "gear.ckpt").is_file()
+    with pytest.raises(FileNotFoundError, match="no summary entry"):
+        train_zoom.install(tmp_path / "run", ["pipe"], directory=ship)

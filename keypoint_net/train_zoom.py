@@ -119,6 +119,8 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--stage1", action="store_true",
                     help="also evaluate on the first stage's windows (the shipped weights)")  # fmt: skip
+    ap.add_argument("--no-eval", action="store_true",
+                    help="skip the held-out evaluation (evaluate the weights elsewhere)")  # fmt: skip
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
     if args.install is not None:
@@ -162,7 +164,8 @@ def main(argv=None) -> int:
         for occ in (False, True):
             specs.append(pipeline.spec(name, s + pipeline.EVAL_OFFSET, args.eval_count,
                                        eval_cfg, occ))  # fmt: skip
-    data.generate_many(specs, args.workers, progress=args.progress)
+    todo = [sp for i, sp in enumerate(specs) if not (args.no_eval and i % 4 >= 2)]
+    data.generate_many(todo, args.workers, progress=args.progress)
     summary["render_seconds"] = round(time.perf_counter() - t, 1)
     mcfg = pipeline.ModelConfig(dtype=args.dtype, widths=tuple(args.widths),
                                 context=tuple(args.context))  # fmt: skip
@@ -225,7 +228,8 @@ def main(argv=None) -> int:
             stage1 = None  # the first stage sees an integer fraction of the camera image
         res = {}
         for cond, spec in (("normal", specs[4 * i + 2]), ("occluded", specs[4 * i + 3])):
-            res[cond] = zoom.evaluate(w, data.load(spec.out), obj, stage1=stage1)
+            if not args.no_eval:
+                res[cond] = zoom.evaluate(w, data.load(spec.out), obj, stage1=stage1)
         curve = list(old.get(name, {}).get("curve", []))
         curve.append({"steps_total": steps_total, "train_seconds_total": float(state.seconds),
                       **{f"{c}_{src}_median_px": res[c][src]["median_px"]

@@ -228,6 +228,7 @@ REFINE_CFG = edges.RefineConfig()
 """The edge refinement's settings of the rendered loop (the defaults of
 :class:`jaxvs.edges.RefineConfig`); a network table records them (``refine_config``)."""
 
+
 @dataclasses.dataclass(frozen=True)
 class Stage2:
     """The static half of a second stage (:mod:`keypoint_net.zoom`): its network's and voting's

@@ -159,7 +159,10 @@ case "$phase" in
     # on a schedule of TOTAL seconds summed over runs (default 1200); RESUME=DIR resumes each
     # part from DIR's checkpoint and weights (an earlier run's output: on a warm machine
     # /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom; EVAL=0: no held-out
-    # evaluation, all the budget to rendering and training). Each part comes back as
+    # evaluation, all the budget to rendering and training; RESERVE: seconds per part kept
+    # for calibration and saving, 90 by default: five processes compiling at once on one GPU
+    # took over 25). Rendering 3000 + 150 camera-size samples per part, five parts at once,
+    # took 240-260 s on one H100 or H200; a warm machine reuses them. Each part comes back as
     # zoom_PART.tar.gz (weights, checkpoint, summary, log), under /tmp/zoom/RUN too.
     shift
     n=$#
@@ -171,7 +174,7 @@ case "$phase" in
       left=$(( ${BUDGET:-560} - ($(date +%s) - t_call) ))
       timeout "$left" python3 -m keypoint_net.train_zoom --out "/tmp/zoom/$run/$part" \
         --objects "$part" --budget-s $(( left - 15 )) --total-s "${TOTAL:-1200}" \
-        --count "${COUNT:-3000}" --workers $(( 16 / n )) --reserve-s "${RESERVE:-70}" \
+        --count "${COUNT:-3000}" --workers $(( 16 / n )) --reserve-s "${RESERVE:-90}" \
         --compile-s 40 --stage1 ${RESUME:+--resume "$RESUME/$part"} \
         $( [[ ${EVAL:-1} == 0 ]] && echo --no-eval ) 2>&1 | clean \
         > "/tmp/zoom/$run/$part/log.txt" &

@@ -77,6 +77,30 @@ def install(src, names=None, directory=None) -> list[str]:
     return rows
 
 
+def evaluate_weights(paths: dict, count: int = 150, seed: int = 0, workers=None,
+                     stage1: bool = True, progress: bool = False) -> dict:  # fmt: skip
+    """Held-out figures of second-stage weights files ``paths`` (part name -> file) on
+    ``count`` camera-size renders per condition (normal, occluded) at the servo's range
+    (0.1-0.3 m), seed ``seed + EVAL_OFFSET`` (:func:`keypoint_net.zoom.evaluate`, beside the
+    shipped full-frame network with ``stage1``): ``{part: {"steps_total", "normal",
+    "occluded"}}``."""
+    from keypoint_net import data, pipeline, render, weights, zoom
+
+    out = {}
+    for name, path in paths.items():
+        w = weights.load(path)
+        H, W = w.image_size
+        cfg = render.RenderConfig(height=H, width=W, distance=_SERVO_RANGE)
+        res = {"steps_total": w.info.get("steps_total"), "file": str(path)}
+        w1 = weights.load(name) if stage1 else None
+        for cond, occ in (("normal", False), ("occluded", True)):
+            ds = pipeline.dataset(name, seed + pipeline.EVAL_OFFSET, count, cfg, occlude=occ,
+                                  workers=workers, progress=progress)  # fmt: skip
+            res[cond] = zoom.evaluate(w, ds, data.part(name), stage1=w1)
+        out[name] = res
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="output folder (required unless --install)")
@@ -84,6 +108,9 @@ def main(argv=None) -> int:
                     help="instead of training: ship DIR's second stages (weights, checkpoints, "
                     "manifest with the learning curve) into keypoint_net/weights/zoom")  # fmt: skip
     ap.add_argument("--objects", nargs="+", default=None)
+    ap.add_argument("--evaluate", nargs="+", default=None, metavar="FILE",
+                    help="instead of training: held-out figures of these second-stage weights "
+                    "files (PART_zoom.npz), beside the shipped first stage, into --out")  # fmt: skip
     ap.add_argument("--resume", default=None, metavar="DIR0",
                     help="an earlier run's --out: resume from its checkpoints and curve")  # fmt: skip
     ap.add_argument("--count", type=int, default=4000)
@@ -129,6 +156,18 @@ def main(argv=None) -> int:
         return 0
     if args.out is None:
         ap.error("--out is required (or --install DIR)")
+    if args.evaluate is not None:
+        paths = {Path(f).name.removesuffix("_zoom.npz"): f for f in args.evaluate}
+        res = evaluate_weights(paths, args.eval_count, args.seed, args.workers,
+                               progress=args.progress)  # fmt: skip
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "eval_zoom.json").write_text(json.dumps(res, indent=1))
+        for name, r in res.items():
+            for cond in ("normal", "occluded"):
+                line = ", ".join(f"{k} {r[cond][k]['median_px']:.2f}/{r[cond][k]['p90_px']:.2f}"
+                                 for k in ("first_stage", "stage1", "prior", "true"))  # fmt: skip
+                print(f"{name} {cond} ({r['steps_total']} steps) median/p90 px: {line}")
+        return 0
     t_start = time.perf_counter()
 
     import jax
@@ -194,8 +233,6 @@ def main(argv=None) -> int:
         )  # fmt: skip
         like = train.init_state(params, train.make_optimizer(tc))
         state, _ = train.load_checkpoint(run_dir / "checkpoint.msgpack", like)
-        train.save_checkpoint(out / f"{name}.ckpt", state, train.run_record(tc, s), jnp.bfloat16,
-                              with_params=False)  # fmt: skip
         steps_total = int(state.step)
         # Calibration: crops from a tracking filter's predictions of held-out renders.
         cal = data.load(specs[4 * i + 1].out)
@@ -210,6 +247,13 @@ def main(argv=None) -> int:
                          "total_s": args.total_s},
                 "render": {**dataclasses.asdict(cfg), "distance": list(cfg.distance)}}  # fmt: skip
         raw = weights.Weights(params, mfloat, voting.DEFAULT, 1.0, ds.K, (H, W), info)
+        path = out / f"{name}_zoom.npz"
+        # The parameters reach the disk first (uncalibrated), then the checkpoint that needs
+        # them: a run cut short between the two still leaves a pair the next run resumes.
+        weights.save(path, params, mfloat, raw.vote_cfg, 1.0, ds.K, (H, W),
+                     {**info, "calibrated": False})  # fmt: skip
+        train.save_checkpoint(out / f"{name}.ckpt", state, train.run_record(tc, s), jnp.bfloat16,
+                              with_params=False)  # fmt: skip
         key = jax.random.PRNGKey(s + 1)
         wins_c = zoom.windows_from_poses(zoom.perturbed_poses(key, cal.T_co), obj, cal.K, ccfg)
         kps = zoom.predict(raw, cal.rgb, wins_c, cov_scale=1.0)
@@ -220,7 +264,6 @@ def main(argv=None) -> int:
             info["calibrated"] = True
         except ValueError:
             scale, info["calibrated"] = 1.0, False
-        path = out / f"{name}_zoom.npz"
         weights.save(path, params, mfloat, raw.vote_cfg, scale, ds.K, (H, W), info)
         w = weights.load(path)
         stage1 = weights.load(name) if args.stage1 else None

@@ -36,6 +36,7 @@ __all__ = [
     "true_windows",
     "windows_from_poses",
     "perturbed_poses",
+    "first_stage",
     "stage1_windows",
     "detect",
     "predict",
@@ -116,11 +117,11 @@ def _pnp_all(z, Q, ok, X_o, K):
     return jax.vmap(one)(z, Q, ok)
 
 
-def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8) -> _crop.Crop:
-    """The crops the first stage gives: the full-frame network ``w1`` on ``rgb`` (N, H, W, 3)
-    uint8 (area-averaged to ``w1``'s size when ``H`` is an integer multiple of it), a
-    Cauchy-robust PnP on its keypoints, the window at that pose; where PnP fails, the keypoints'
-    own window (:func:`keypoint_net.crop.from_keypoints`).
+def first_stage(w1, rgb, batch: int = 8):
+    """The full-frame network ``w1`` on camera images ``rgb`` (N, H, W, 3) uint8, area-averaged
+    to ``w1``'s size (``H`` an integer multiple of it): numpy
+    :class:`keypoint_net.voting.Keypoints` in the camera image's pixels, and that image's ``K``
+    (3, 3) (:func:`keypoint_net.closed_loop.controller_K` of the weights').
 
     Raises:
       ValueError: ``rgb`` is not a multiple of the weights' image size.
@@ -138,6 +139,19 @@ def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8) -> _crop
     K = np.asarray(w1.K, np.float64) * np.array([[s, 1, s], [1, s, s], [1, 1, 1]])
     K[0, 2] += 0.5 * (s - 1)
     K[1, 2] += 0.5 * (s - 1)
+    return kps._replace(uv=uv, cov=cov), K
+
+
+def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8) -> _crop.Crop:
+    """The crops the first stage gives: the full-frame network ``w1`` on ``rgb`` (N, H, W, 3)
+    uint8 (:func:`first_stage`), a Cauchy-robust PnP on its keypoints, the window at that pose;
+    where PnP fails, the keypoints' own window (:func:`keypoint_net.crop.from_keypoints`).
+
+    Raises:
+      ValueError: ``rgb`` is not a multiple of the weights' image size.
+    """
+    kps, K = first_stage(w1, rgb, batch)
+    uv, cov = kps.uv, kps.cov
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     T, solved = _pnp_all(jnp.asarray(uv, jnp.float32), jnp.asarray(cov, jnp.float32),
                          jnp.asarray(kps.ok), X_o, jnp.asarray(K, jnp.float32))  # fmt: skip
@@ -240,7 +254,9 @@ def evaluate(w, dataset, obj, stage1=None, seed: int = 0, sigma_t=0.005, sigma_r
     :class:`keypoint_net.data.Dataset` of camera-size renders of part ``obj``), per window
     source: ``"prior"``, a tracking filter's prediction (:func:`perturbed_poses`, ``sigma_t``
     m and ``sigma_r`` rad); ``"stage1"`` (with the full-frame weights ``stage1``), the first
-    stage's detection (:func:`stage1_windows`); and ``"true"``, the unperturbed window."""
+    stage's detection (:func:`stage1_windows`); and ``"true"``, the unperturbed window. With
+    ``stage1``, ``"first_stage"`` holds the full-frame network's own figures on the same
+    images, for comparison."""
     cfg = crop_config(w)
     key = jax.random.PRNGKey(seed)
     out = {"n_images": int(len(dataset))}
@@ -252,6 +268,7 @@ def evaluate(w, dataset, obj, stage1=None, seed: int = 0, sigma_t=0.005, sigma_r
     }
     if stage1 is not None:
         sources["stage1"] = stage1_windows(stage1, dataset.rgb, obj, cfg)
+        out["first_stage"] = errors(first_stage(stage1, dataset.rgb)[0], dataset.keypoints)
     for name, wins in sources.items():
         kps = predict(w, dataset.rgb, wins, seed=seed)
         out[name] = errors(kps, dataset.keypoints)

@@ -157,8 +157,8 @@ case "$phase" in
     # Second-stage (zoom-in crop) networks, one process per part sharing the GPU, each
     # rendering its own camera-size data and training for BUDGET seconds in all (default 560)
     # on a schedule of TOTAL seconds summed over runs (default 1200); RESUME=DIR resumes each
-    # part from DIR's checkpoint and weights (an earlier run's output: on a warm machine
-    # /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom; EVAL=0: no held-out
+    # part from DIR's checkpoint and weights (DIR/PART or DIR: an earlier run's output, on a
+    # warm machine /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom; EVAL=0: no held-out
     # evaluation, all the budget to rendering and training; RESERVE: seconds per part kept
     # for calibration and saving, 90 by default: five processes compiling at once on one GPU
     # took over 25). Rendering 3000 + 150 camera-size samples per part, five parts at once,
@@ -175,7 +175,7 @@ case "$phase" in
       timeout "$left" python3 -m keypoint_net.train_zoom --out "/tmp/zoom/$run/$part" \
         --objects "$part" --budget-s $(( left - 15 )) --total-s "${TOTAL:-1200}" \
         --count "${COUNT:-3000}" --workers $(( 16 / n )) --reserve-s "${RESERVE:-90}" \
-        --compile-s 40 --stage1 ${RESUME:+--resume "$RESUME/$part"} \
+        --compile-s 40 --stage1 ${RESUME:+--resume "$RESUME"} \
         $( [[ ${EVAL:-1} == 0 ]] && echo --no-eval ) 2>&1 | clean \
         > "/tmp/zoom/$run/$part/log.txt" &
     done

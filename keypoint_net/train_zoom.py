@@ -69,12 +69,29 @@ def install(src, names=None, directory=None) -> list[str]:
             "cov_scale": rec["cov_scale"], "metrics": rec["metrics"], "curve": rec["curve"],
         }  # fmt: skip
         r = rec["metrics"]
-        rows.append(f"{name}: {info.get('steps_total')} steps, " + ", ".join(
-            f"{c} {src_}: median {r[c][src_]['median_px']:.2f} px"
-            for c in ("normal", "occluded") for src_ in ("prior", "stage1") if src_ in r[c]
-        ))  # fmt: skip
+        figs = [f"{c} {src_}: median {r[c][src_]['median_px']:.2f} px"
+                for c in ("normal", "occluded") if c in r
+                for src_ in ("prior", "stage1") if src_ in r[c]]  # fmt: skip
+        rows.append(f"{name}: {info.get('steps_total')} steps, " + (", ".join(figs) or
+                                                                   "not evaluated"))  # fmt: skip
     man_path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
     return rows
+
+
+def _earlier(prev, names) -> dict:
+    """Each part's record in an earlier run's output ``prev`` (``--resume``): its
+    ``summary_zoom.json`` (also per part, ``prev/PART/``) or, for a shipped folder
+    (:func:`install`), its ``manifest.json``; ``{}`` where there is none."""
+    if prev is None:
+        return {}
+    old: dict = {}
+    files = [prev / "summary_zoom.json", prev / "manifest.json"]
+    files += [prev / n / "summary_zoom.json" for n in names]
+    for f in files:
+        if f.is_file():
+            rec = json.loads(f.read_text())
+            old.update({k: v for k, v in rec.items() if k in names and isinstance(v, dict)})
+    return old
 
 
 def evaluate_weights(paths: dict, count: int = 150, seed: int = 0, workers=None,
@@ -112,7 +129,9 @@ def main(argv=None) -> int:
                     help="instead of training: held-out figures of these second-stage weights "
                     "files (PART_zoom.npz), beside the shipped first stage, into --out")  # fmt: skip
     ap.add_argument("--resume", default=None, metavar="DIR0",
-                    help="an earlier run's --out: resume from its checkpoints and curve")  # fmt: skip
+                    help="an earlier run's --out (or a folder --install wrote, e.g. "
+                    "keypoint_net/weights/zoom): resume from its checkpoints and curve; a part's "
+                    "files are looked for in DIR0/PART/, else DIR0")  # fmt: skip
     ap.add_argument("--count", type=int, default=4000)
     ap.add_argument("--calib-count", type=int, default=150)
     ap.add_argument("--eval-count", type=int, default=150)
@@ -187,8 +206,7 @@ def main(argv=None) -> int:
     ccfg = crop.CropConfig(size=args.size, fill=args.fill)
     zcfg = train.Zoom(crop=ccfg)
     summary_path = out / "summary_zoom.json"
-    found = prev / "summary_zoom.json" if prev else None
-    old = json.loads(found.read_text()) if found and found.is_file() else {}
+    old = _earlier(prev, names)
     summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
 
     def dump():
@@ -221,9 +239,11 @@ def main(argv=None) -> int:
                                zoom=zcfg)  # fmt: skip
         run_dir = pipeline.cache_dir() / "runs" / f"{name}_zoom"
         shutil.rmtree(run_dir, ignore_errors=True)
-        resume = prev / f"{name}.ckpt" if prev and (prev / f"{name}.ckpt").is_file() else None
+        where = None if prev is None else (prev / name if (prev / name).is_dir() else prev)
+        ckpt = None if where is None else where / f"{name}.ckpt"
+        resume = ckpt if ckpt is not None and ckpt.is_file() else None
         # The checkpoint holds the optimiser and clock; the parameters are the weights file's.
-        init = weights.load(prev / f"{name}_zoom.npz").params if resume else None
+        init = weights.load(where / f"{name}_zoom.npz").params if resume else None
         wins = zoom.true_windows(ds.T_co, obj, ds.K)
         mcfg_n = dataclasses.replace(mcfg, n_keypoints=int(ds.keypoints.shape[1]))
         # This run's share: stop when it is spent (the schedule spans --total-s over all runs).
@@ -280,7 +300,8 @@ def main(argv=None) -> int:
         summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": info, "curve": curve,
                          "seconds": round(time.perf_counter() - t, 1),
                          "resumed_from_steps": None if resume is None else int(
-                             old.get(name, {}).get("info", {}).get("steps_total", 0))}  # fmt: skip
+                             old.get(name, {}).get("info", old.get(name, {}))
+                             .get("steps_total") or 0)}  # fmt: skip
         dump()
         for cond in res:
             r = res[cond]["prior"]

@@ -13,6 +13,9 @@ every frame of every trial it
    batched over trials, on the image's box average at the network's size
    (:func:`network_view`);
 3. maps the keypoints and covariances from the network's pixels to the controller's camera;
+   with a second stage (``zoom``, :mod:`keypoint_net.zoom`) a second network then sees a crop
+   of the full image around the part, placed by the controller's prediction or by step 2's
+   detection, and its keypoints replace step 2's;
 4. optionally (``refine="edges"``) refines the pose on the full image's edges from the
    controller's prediction and PnP on the keypoints (:func:`jaxvs.edges.refine`) and reports
    the keypoints of the refined pose;

@@ -97,3 +97,17 @@ def test_a_stage2_factory_without_its_parameters_is_refused(gear_zoom):
     (factory, args), K = gear_zoom
     with pytest.raises(ValueError, match="second stage's parameters"):
         factory(None, K, args[:3])
+
+
+def test_cli_refuses_zoom_without_the_network_or_without_a_second_stage(tmp_path, capsys,
+                                                                        monkeypatch):  # fmt: skip
+    from jaxvs import cli
+
+    base = ["evaluate", "--objects", "gear", "--trials", "1", "--steps", "2", "--quiet",
+            "--no-plots", "--out", str(tmp_path)]  # fmt: skip
+    assert cli.main(base + ["--zoom"]) == 2
+    assert "error: --zoom applies to --detector network only" in capsys.readouterr().err
+    monkeypatch.setattr(closed_loop, "ZOOM_DIR", tmp_path / "none")
+    assert cli.main(base + ["--detector", "network", "--zoom"]) == 2
+    err = capsys.readouterr().err
+    assert "no second-stage weights for part 'gear'" in err and "train_zoom" in err

@@ -14,7 +14,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from jaxvs import detector, objects, scenarios, se3  # noqa: E402
+from jaxvs import detector, edges, objects, scenarios, se3  # noqa: E402
 from keypoint_net import closed_loop, crop, model, render, voting, weights  # noqa: E402
 
 TINY = model.ModelConfig(widths=(8, 8, 16, 16, 16), context=(2,))
@@ -45,10 +45,10 @@ def gear_zoom(tmp_path_factory):
 def test_the_crop_follows_the_prior_and_else_the_first_stage(gear_zoom):
     (factory, args), K = gear_zoom
     assert factory.stage2 is not None and factory.stage2.crop_cfg == CROP
-    # the refinement never trusted: the measurement is the second stage's own keypoints
-    never = dataclasses.replace(
-        factory, refine_cfg=dataclasses.replace(factory.refine_cfg, max_rms_px=1e-9)
-    )(None, K, args)
+    # the refinement never trusted (and cheap to compile: one level, one iteration): the
+    # measurement is the second stage's own keypoints
+    cheap = edges.RefineConfig(levels=1, iterations=1, n_active=64, max_rms_px=1e-9)
+    never = dataclasses.replace(factory, refine_cfg=cheap)(None, K, args)
     X = jnp.asarray(objects.get("gear").keypoints, jnp.float32)
     Kc = jnp.asarray(closed_loop.controller_K(render.camera_matrix(render.DEFAULT)), jnp.float32)
     sc = scenarios.sample(jax.random.PRNGKey(3), X, Kc, False)

@@ -5,9 +5,13 @@ vectors and the unit vectors to the true keypoints, averaged over mask pixels an
 channels; plus the binary cross-entropy of the mask logits over all pixels.
 
 The dataset sits on the device as uint8 and batches are drawn inside the jitted step, so a step
-is one XLA call. ``train`` writes into ``out``: ``checkpoint.msgpack`` (parameters, optimiser
-state, step, every ``ckpt_every`` steps and at the end; a later call with the same ``out``
-resumes from it) and ``loss_log.csv`` (step, loss, seg, vec, lr, seconds).
+is one XLA call. A batch is whole images, random crops of them (``TrainConfig.crop``) or
+zoom-in crops around the part (``TrainConfig.zoom``, :class:`Zoom`: the second stage).
+``train`` writes into ``out``: ``checkpoint.msgpack`` (parameters, optimiser state, step,
+training clock and the run's record, every ``ckpt_every`` steps and at the end; a later call
+with the same ``out`` resumes from it) and ``loss_log.csv`` (step, loss, seg, vec, lr,
+seconds). :func:`save_checkpoint` and :func:`load_checkpoint` carry a run to another machine
+(half precision, optionally without the parameters that the weights file beside it holds).
 """
 
 from __future__ import annotations

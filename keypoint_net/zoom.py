@@ -144,14 +144,17 @@ def first_stage(w1, rgb, batch: int = 8):
 
 def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8) -> _crop.Crop:
     """The crops the first stage gives: the full-frame network ``w1`` on ``rgb`` (N, H, W, 3)
-    uint8 (:func:`first_stage`), a Cauchy-robust PnP on its keypoints, the window at that pose;
+    uint8 (:func:`first_stage`), a Cauchy-robust PnP on its keypoints (one covariance per
+    image, :func:`keypoint_net.evaluate.isotropic_covariances`), the window at that pose;
     where PnP fails, the keypoints' own window (:func:`keypoint_net.crop.from_keypoints`).
 
     Raises:
       ValueError: ``rgb`` is not a multiple of the weights' image size.
     """
+    from keypoint_net import evaluate
+
     kps, K = first_stage(w1, rgb, batch)
-    uv, cov = kps.uv, kps.cov
+    uv, cov = kps.uv, evaluate.isotropic_covariances(kps)  # as the rendered loop solves it
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
     T, solved = _pnp_all(jnp.asarray(uv, jnp.float32), jnp.asarray(cov, jnp.float32),
                          jnp.asarray(kps.ok), X_o, jnp.asarray(K, jnp.float32))  # fmt: skip

@@ -160,9 +160,9 @@ case "$phase" in
     # part from DIR's checkpoint and weights (DIR/PART or DIR: an earlier run's output, on a
     # warm machine /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom; EVAL=0: no held-out
     # evaluation, all the budget to rendering and training; RESERVE: seconds per part kept
-    # for calibration and saving, 90 by default: five processes compiling at once on one GPU
-    # took over 25). Rendering 3000 + 150 camera-size samples per part, five parts at once,
-    # took 240-260 s on one H100 or H200; a warm machine reuses them. Each part comes back as
+    # for calibration and saving, 90 by default: five processes compile at once). Rendering
+    # takes a large share of a call (BENCHMARKS.md, "Second stage"); a warm machine reuses the
+    # renders. Each part comes back as
     # zoom_PART.tar.gz (weights, checkpoint, summary, log), under /tmp/zoom/RUN too.
     shift
     n=$#

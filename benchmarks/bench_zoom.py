@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -25,16 +24,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks.bench_keypoints import _rate  # noqa: E402
 from keypoint_net import closed_loop, crop, model, voting, weights, zoom  # noqa: E402
-
-
-def _rate(fn, frames: int) -> float:
-    jax.block_until_ready(fn(0))
-    jax.block_until_ready(fn(1))
-    t = time.perf_counter()
-    for i in range(frames):
-        jax.block_until_ready(fn(i))
-    return frames / (time.perf_counter() - t)
 
 
 def _second_stage(name: str, w1):

@@ -72,10 +72,12 @@ def predict(w, rgb: np.ndarray, batch: int = 8, seed: int = 0, cov_scale=None):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *outs)
 
 
-@jax.jit
-def _solve_all(z, Q, ok, X_o, K):
+@functools.partial(jax.jit, static_argnames=("robust",))
+def _solve_all(z, Q, ok, X_o, K, robust="huber"):
+    """PnP of each image's keypoints: ``(T (N, 4, 4), ok (N,))``."""
+
     def one(zi, Qi, oki):
-        T, info = pnp.solve(zi, Qi, X_o, K, mask=oki, robust="huber")
+        T, info = pnp.solve(zi, Qi, X_o, K, mask=oki, robust=robust)
         return T, info.ok
 
     return jax.vmap(one)(z, Q, ok)

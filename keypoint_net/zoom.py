@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import pnp
 from keypoint_net import _checks, calibrate, voting
 from keypoint_net import crop as _crop
 
@@ -108,15 +107,6 @@ def perturbed_poses(key, T_co, sigma_t: float = 0.005, sigma_r: float = 0.05) ->
     return np.asarray(out)
 
 
-@jax.jit
-def _pnp_all(z, Q, ok, X_o, K):
-    def one(zi, Qi, oki):
-        T, info = pnp.solve(zi, Qi, X_o, K, mask=oki, robust="cauchy")
-        return T, info.ok
-
-    return jax.vmap(one)(z, Q, ok)
-
-
 def first_stage(w1, rgb, batch: int = 8):
     """The full-frame network ``w1`` on camera images ``rgb`` (N, H, W, 3) uint8, area-averaged
     to ``w1``'s size (``H`` an integer multiple of it): numpy
@@ -142,22 +132,25 @@ def first_stage(w1, rgb, batch: int = 8):
     return kps._replace(uv=uv, cov=cov), K
 
 
-def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8) -> _crop.Crop:
+def stage1_windows(w1, rgb, obj, cfg: _crop.CropConfig, batch: int = 8, first=None) -> _crop.Crop:
     """The crops the first stage gives: the full-frame network ``w1`` on ``rgb`` (N, H, W, 3)
     uint8 (:func:`first_stage`), a Cauchy-robust PnP on its keypoints (one covariance per
     image, :func:`keypoint_net.evaluate.isotropic_covariances`), the window at that pose;
     where PnP fails, the keypoints' own window (:func:`keypoint_net.crop.from_keypoints`).
+
+    ``first``: :func:`first_stage`'s result for these images, where the caller has it.
 
     Raises:
       ValueError: ``rgb`` is not a multiple of the weights' image size.
     """
     from keypoint_net import evaluate
 
-    kps, K = first_stage(w1, rgb, batch)
+    kps, K = first_stage(w1, rgb, batch) if first is None else first
     uv, cov = kps.uv, evaluate.isotropic_covariances(kps)  # as the rendered loop solves it
     X_o = jnp.asarray(obj.keypoints, jnp.float32)
-    T, solved = _pnp_all(jnp.asarray(uv, jnp.float32), jnp.asarray(cov, jnp.float32),
-                         jnp.asarray(kps.ok), X_o, jnp.asarray(K, jnp.float32))  # fmt: skip
+    T, solved = evaluate._solve_all(jnp.asarray(uv, jnp.float32), jnp.asarray(cov, jnp.float32),
+                                    jnp.asarray(kps.ok), X_o, jnp.asarray(K, jnp.float32),
+                                    robust="cauchy")  # fmt: skip
     by_pose = _windows(T, obj, K, cfg)
     by_kp = jax.vmap(lambda z, m: _crop.from_keypoints(z, m, cfg))(
         jnp.asarray(uv, jnp.float32), jnp.asarray(kps.ok)
@@ -270,8 +263,9 @@ def evaluate(w, dataset, obj, stage1=None, seed: int = 0, sigma_t=0.005, sigma_r
         ),
     }
     if stage1 is not None:
-        sources["stage1"] = stage1_windows(stage1, dataset.rgb, obj, cfg)
-        out["first_stage"] = errors(first_stage(stage1, dataset.rgb)[0], dataset.keypoints)
+        first = first_stage(stage1, dataset.rgb)  # once: its figures and its windows
+        sources["stage1"] = stage1_windows(stage1, dataset.rgb, obj, cfg, first=first)
+        out["first_stage"] = errors(first[0], dataset.keypoints)
     for name, wins in sources.items():
         kps = predict(w, dataset.rgb, wins, seed=seed)
         out[name] = errors(kps, dataset.keypoints)

@@ -26,3 +26,22 @@ from jaxvs.cli import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 enable_compilation_cache()
+
+
+import gc  # noqa: E402
+import sys  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_each_modules_programs():
+    """After each test module, drop its compiled programs and render contexts: a worker runs
+    dozens of modules, and programs kept from all of them take several GB (a program another
+    module needs again comes back from the persistent cache)."""
+    yield
+    loop = sys.modules.get("keypoint_net.closed_loop")
+    if loop is not None:
+        loop.close_pools()
+    jax.clear_caches()
+    gc.collect()

@@ -24,6 +24,7 @@ def gear():
     return evaluate.add_ceiling(objects.get("gear"), sigmas_px=SIGMAS, count=COUNT, seed=3)
 
 
+@pytest.mark.slow
 def test_exact_keypoints_recover_every_pose(gear):
     assert gear["add_01d"][0] == 1.0
     assert gear["proj2d_5px"][0] == 1.0
@@ -58,6 +59,7 @@ def test_the_distance_bins_partition_the_poses(gear):
     assert len(bins["add_01d"]) == len(SIGMAS)
 
 
+@pytest.mark.slow
 def test_a_symmetric_part_is_scored_by_add_s():
     sym = dataclasses.replace(objects.get("pipe"), symmetric=True)
     r = evaluate.add_ceiling(sym, sigmas_px=(1.0,), count=8)

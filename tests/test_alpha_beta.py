@@ -106,6 +106,7 @@ def _scene(noise, seed=0):
     return X, K, T, frames
 
 
+@pytest.mark.slow
 def test_pbvs_on_alpha_beta_with_unit_gains_is_pbvs():
     X, K, T, frames = _scene(1.0)
     T_cdo = se3.from_rt(jnp.eye(3), jnp.array([0.0, 0.0, 0.2]))
@@ -119,6 +120,7 @@ def test_pbvs_on_alpha_beta_with_unit_gains_is_pbvs():
         np.testing.assert_allclose(v_a, v_p, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_pbvs_on_alpha_beta_commands_a_steadier_velocity_than_pbvs():
     X, K, T, frames = _scene(2.0)
     T_cdo = se3.from_rt(jnp.eye(3), jnp.array([0.0, 0.0, 0.2]))
@@ -140,6 +142,7 @@ def test_pbvs_on_alpha_beta_commands_a_steadier_velocity_than_pbvs():
     assert np.all(jitter_a < 0.7 * jitter_p), (jitter_a, jitter_p)
 
 
+@pytest.mark.slow
 def test_pbvs_on_alpha_beta_stops_after_lost_frames_and_restarts_on_a_pose():
     X, K, T, frames = _scene(1.0)
     T_cdo = se3.from_rt(jnp.eye(3), jnp.array([0.0, 0.0, 0.2]))

@@ -15,6 +15,7 @@ TINY = ["--quick", "--batches", "64", "--chunk", "0", "--scan-trials", "8", "--s
 TINY += ["--numpy-trials", "10"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jacobian", ["jacfwd", "analytic"])
 def test_bench_step_agrees_with_numpy_in_float64_and_runs(jacobian):
     cmd = [sys.executable, "-m", "benchmarks.bench_step", *TINY, "--dtypes", "float64"]

@@ -215,6 +215,7 @@ def handle(server, header, *payloads):
     return server.handle([json.dumps(header).encode(), *payloads])
 
 
+@pytest.mark.slow
 def test_image_frame_runs_the_detector_on_the_payload(image_server):
     server, det = image_server
     server.handle([b'{"type": "reset"}'])
@@ -268,6 +269,7 @@ def test_without_keypoint_net_the_detector_is_unavailable_with_a_reason():
         pytest.skip("keypoint_net is installed")
 
 
+@pytest.mark.slow
 def test_shipped_keypoint_net_detector_serves_image_frames_of_its_size():
     pytest.importorskip("keypoint_net")
     from keypoint_net import weights
@@ -376,6 +378,7 @@ def refine_case():
     return refining, plain, det, image, T_true, K
 
 
+@pytest.mark.slow
 def test_refined_image_frame_is_closer_to_the_truth_than_the_network_alone(refine_case):
     refining, plain, det, image, T_true, K = refine_case
     assert handle(refining, {"type": "ping"})["refine"] == "edges"
@@ -403,6 +406,7 @@ def test_refined_image_frame_is_closer_to_the_truth_than_the_network_alone(refin
     assert _kp_rms(r1["pose"], T_true, K) < 1.0
 
 
+@pytest.mark.slow
 def test_a_black_image_frame_falls_back_to_the_network_keypoints(refine_case):
     refining, _, det, image, _, K = refine_case
     black = np.zeros_like(image)
@@ -448,6 +452,7 @@ def test_edge_refinement_options_are_validated(monkeypatch, capsys, image_server
     assert last.startswith("error: ") and "needs image frames" in last and "no weights" in last
 
 
+@pytest.mark.slow
 def test_configure_keeps_the_camera_fit_for_edge_refinement(refine_case):
     refining = refine_case[0]
     before = refining.servo.cfg
@@ -518,6 +523,7 @@ def user_part(tmp_path_factory):
     return str(path)
 
 
+@pytest.mark.slow
 def test_a_users_part_is_served_with_its_own_keypoints(user_part):
     from jaxvs import objects
 
@@ -607,6 +613,7 @@ def test_a_vanishing_gain_stops_the_robot_rather_than_reply_an_infinite_entropy(
         handle(server, {"type": "configure", "gain": 1.0})
 
 
+@pytest.mark.slow
 def test_every_teach_reply_counts_its_own_frames_keypoints_and_the_last_adds_the_total(
     keypoint_server,
 ):
@@ -683,6 +690,7 @@ def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_se
     assert np.trace(P1) >= 0.99 * np.trace(P0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["pbvs", "ibvs"])
 def test_a_pnp_that_keeps_failing_loses_the_per_frame_servos_after_lost_frames(method):
     # Nine keypoints on one pixel: enough keypoints, no pose. The reply used to stay ok (zero

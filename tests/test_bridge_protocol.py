@@ -168,6 +168,7 @@ def episode(client):
     return cam, e0, replies
 
 
+@pytest.mark.slow
 def test_ping_answers_with_the_configuration_and_model(client):
     r = client.ping()
     assert r.ok and r.raw["protocol"] == bridge.PROTOCOL_VERSION
@@ -239,6 +240,7 @@ def test_the_server_filter_is_jaxvs_evaluates_ekf_by_default():
     assert (cfg.gate, cfg.init_robust) == (opts["gate"], opts["init_robust"])
 
 
+@pytest.mark.slow
 def test_configure_gate_and_init_robust_compile_a_second_filter(fresh):
     assert fresh.configure(gate=None, init_robust="none").ok
     assert Camera(fresh).send(fresh).ok
@@ -252,6 +254,7 @@ def _first_frame(client, z, Q):
     return client.frame(z, Q, dt=DT)
 
 
+@pytest.mark.slow
 def test_isotropic_covariances_compile_their_own_program_and_weight_keypoints_equally(fresh):
     cam = Camera(fresh, noise_px=0.0)
     z = cam.keypoints()
@@ -442,6 +445,7 @@ def test_teach_collects_teach_frames_then_servo_goes_to_the_taught_pose(fresh):
     assert te < 0.003 and re < math.radians(1.0), (te, math.degrees(re))
 
 
+@pytest.mark.slow
 def test_teach_without_a_pose_is_lost_and_keeps_the_desired_pose(fresh):
     assert fresh.configure(teach_frames=3).ok
     before = fresh.ping().raw["config"]["T_cdo"]

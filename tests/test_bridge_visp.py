@@ -15,6 +15,8 @@ import pytest
 from helpers import require_visp
 from test_bridge_protocol import start_server, stop_server
 
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "examples" / "visp_client"
 PACKAGES = ["libvisp-dev", "libzmq3-dev", "nlohmann-json3-dev", "pkg-config", "cmake", "g++"]

@@ -17,6 +17,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from jaxvs import cli, detector, evaluation, objects, scenarios, servo  # noqa: E402
 from keypoint_net import closed_loop, render, scene, weights  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 CFG = render.RenderConfig(height=64, width=80)
 
 

@@ -17,6 +17,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from jaxvs import detector, edges, objects, scenarios, se3  # noqa: E402
 from keypoint_net import closed_loop, crop, model, render, voting, weights  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 TINY = model.ModelConfig(widths=(8, 8, 16, 16, 16), context=(2,))
 CROP = crop.CropConfig(size=32)
 

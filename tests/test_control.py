@@ -362,6 +362,7 @@ def test_bad_input_raises_value_error_naming_the_argument(call, match):
         call()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "fn",
     [control.velocity_covariance, lambda *a: control.velocity_and_covariance(*a)[1]],
@@ -456,6 +457,7 @@ def test_pbvs_gain_must_be_a_scalar():
         control.pbvs_velocity(T_CO, T_CDO, np.ones(2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jacobian", control.VELOCITY_JACOBIANS)
 def test_a_float64_gain_keeps_a_float32_filter_in_float32(jacobian):
     # The docstrings promise the state's dtype; a NumPy float64 gain (from a config) used to

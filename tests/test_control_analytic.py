@@ -159,6 +159,7 @@ def _first_ekf_step(velocity_jacobian):
     return jax.device_get(jax.jit(c.step)(state0, meas))
 
 
+@pytest.mark.slow
 def test_ekf_controller_with_the_analytic_jacobian_commands_the_same_twist_and_covariance():
     (s_a, v_a, ex_a), (s_j, v_j, ex_j) = _first_ekf_step("analytic"), _first_ekf_step("jacfwd")
     assert np.linalg.norm(v_j) > 1e-2

@@ -195,6 +195,7 @@ def test_model_refuses_bad_options(tmp_path):
 # Refinement
 
 
+@pytest.mark.slow
 def test_refinement_converges_from_a_filter_like_prior(cases, refiners, scene_k, parts):
     _, K = scene_k
     for name, img, T in cases:
@@ -219,6 +220,7 @@ def test_refinement_from_the_truth_stays_there(cases, refiners, scene_k, parts):
         assert _kp_rms(np.asarray(T_r, np.float64), T, X, K) < 0.4
 
 
+@pytest.mark.slow
 def test_the_covariance_is_symmetric_positive_definite_and_scales_with_cov_scale(
     cases, refiners, scene_k
 ):
@@ -252,6 +254,7 @@ def test_an_image_without_the_part_or_a_pose_behind_the_camera_gives_the_pose_ba
         np.testing.assert_array_equal(np.asarray(info.cov), np.eye(6))
 
 
+@pytest.mark.slow
 def test_a_smooth_part_without_creases_is_not_trusted(tmp_path, scene_k):
     cfg, K = scene_k
     path = tmp_path / "ball.stl"
@@ -267,6 +270,7 @@ def test_a_smooth_part_without_creases_is_not_trusted(tmp_path, scene_k):
     np.testing.assert_array_equal(np.asarray(T_r), T)
 
 
+@pytest.mark.slow
 def test_several_starts_keep_the_best(cases, refiners, scene_k):
     _, K = scene_k
     name, img, T = cases[1]
@@ -280,6 +284,7 @@ def test_several_starts_keep_the_best(cases, refiners, scene_k):
     assert _kp_rms(np.asarray(T_r, np.float64), T, X, K) < 0.6
 
 
+@pytest.mark.slow
 def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
     """Each start is refined on the contour, on every edge and at the finest level alone: the
     default's final score is the lowest of the three single-path refinements' (it runs the same
@@ -302,6 +307,7 @@ def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
     assert float(info.score) >= min(scores) - 1e-3  # one of the three, not a better fourth
 
 
+@pytest.mark.slow
 def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scene_k):
     """The finest level alone runs first: where it ends trusted having hardly moved its start,
     that is the answer, even where a coarse path would have scored lower (this gear view: the
@@ -331,6 +337,7 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
     assert float(info_b.score) == pytest.approx(float(info_c.score), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_refine_is_vmappable(cases, scene_k):
     _, K = scene_k
     em = edges.model(objects.get("zigzag"))
@@ -423,6 +430,7 @@ def test_keypoint_covariances_are_the_pose_covariance_pushed_through_the_project
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_refinement_in_float64_agrees_with_float32(cases, refiners, scene_k):
     _, K = scene_k
     name, img, T = cases[0]

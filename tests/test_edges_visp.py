@@ -28,6 +28,8 @@ from helpers import require_visp  # noqa: E402
 from benchmarks import edge_cases, visp_mbt  # noqa: E402
 from jaxvs import objects  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 PACKAGES = ["libvisp-dev", "nlohmann-json3-dev", "cmake", "g++"]
 HEADERS = ["/usr/include/nlohmann/json.hpp"]
 TOOLS = ("cmake", "g++")

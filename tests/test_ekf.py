@@ -424,6 +424,7 @@ def _map_cost(state, z, Q, x):
     return jnp.sum(r * jnp.linalg.solve(Q, r[..., None])[..., 0]) + e @ jnp.linalg.solve(state.P, e)
 
 
+@pytest.mark.slow
 def test_iterated_update_converges_to_the_map_estimate_under_a_correlated_rotation_prior():
     # A prior 0.47 rad off with an anisotropic, correlated rotation block: the prior residual's
     # Jacobian diag(I, J_l^-1(e_rot)) matters (with it taken as I the fixed point is off the MAP
@@ -633,6 +634,7 @@ def _long_run():
     return _long_float32_run(s0, jnp.asarray(v, jnp.float32), jnp.asarray(z, jnp.float32))
 
 
+@pytest.mark.slow
 def test_P_stays_symmetric_positive_definite_over_1e5_float32_cycles():
     s, all_finite, all_applied, min_rel_eig, max_asym, _ = _long_run()
     assert s.P.dtype == jnp.float32
@@ -710,6 +712,7 @@ def _nees_monte_carlo(T_est, P0, Q, n, xi, v_c, propagation):
     return jax.vmap(run)(T_est, n, xi)  # (runs, steps)
 
 
+@pytest.mark.slow
 def test_nees_of_consistent_propagation_is_chi_square_consistent():
     inputs = _nees_inputs()
     lo, hi = (stats.chi2.ppf(q, 6 * NEES_RUNS) / NEES_RUNS for q in (0.005, 0.995))
@@ -794,6 +797,7 @@ def _assert_trees_close(got, want, rtol, atol):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=rtol, atol=atol)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(EKF_CASES))
 def test_jit_vmap_over_trials_equals_python_loop(name):
     f = EKF_CASES[name]

@@ -49,6 +49,7 @@ def cli_run(tmp_path_factory):
     return rc, out
 
 
+@pytest.mark.slow
 def test_cli_evaluate_exits_zero_and_writes_the_summary(cli_run):
     rc, out = cli_run
     assert rc == 0
@@ -67,6 +68,7 @@ def test_cli_evaluate_exits_zero_and_writes_the_summary(cli_run):
     assert summary["v_tol_lin"] == 5e-3  # the stop tolerance it ran with (the default)
 
 
+@pytest.mark.slow
 def test_cli_evaluate_writes_the_figures(cli_run):
     _, out = cli_run
     pngs = sorted(p.name for p in out.glob("*.png"))
@@ -118,6 +120,7 @@ def test_cli_desired_choices_are_the_engines():
     assert tuple(action.choices) == servo.DESIRED and action.default == "given"
 
 
+@pytest.mark.slow
 def test_persistent_noise_changes_the_episodes_and_the_default_is_white_noise():
     key = jax.random.PRNGKey(5)
     white = evaluation.evaluate(key, methods=["ekf"], cfg=CFG, **SMALL)[1]["ekf"]
@@ -178,6 +181,7 @@ def test_trials_of_one_condition_differ_from_each_other():
     assert len({tuple(np.round(r, 6)) for r in T}) == 4
 
 
+@pytest.mark.slow
 def test_run_method_scores_a_trial_the_same_in_any_batch_that_holds_it():
     key_b, key_r = jax.random.split(jax.random.PRNGKey(2))
     whole = evaluation.make_batch(
@@ -234,6 +238,7 @@ def test_evaluate_refuses_repeated_objects_naming_object_names():
         evaluation.evaluate(jax.random.PRNGKey(0), ["gear", "gear"], ["ekf"], ["normal"], 1)
 
 
+@pytest.mark.slow
 def test_list_and_array_options_run_as_the_tuple_they_hold():
     batch = evaluation.make_batch(jax.random.PRNGKey(1), ["gear"], ["normal"], 1)
     floor = (2e-3, 2e-3, 2e-3, 0.03, 0.03, 0.03)
@@ -287,6 +292,7 @@ _SHARDED = textwrap.dedent(
 ).replace("STEPS", str(STEPS))
 
 
+@pytest.mark.slow
 def test_sharded_over_four_cpu_devices_equals_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env.pop("JAX_PLATFORMS", None)
@@ -401,6 +407,7 @@ def test_run_objects_is_checked(kw, match):
         )
 
 
+@pytest.mark.slow
 def test_a_shard_needs_detectors_only_for_its_own_objects():
     summary = evaluation.evaluate(
         jax.random.PRNGKey(0), ["gear", "pipe"], ["ekf"], ["normal"], 1, cfg=CFG, chunk=4,

@@ -15,6 +15,8 @@ from helpers import run_experiment  # noqa: E402
 
 from experiments import ablations  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def abl(tmp_path_factory):

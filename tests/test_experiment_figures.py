@@ -14,6 +14,8 @@ from helpers import run_experiment  # noqa: E402
 
 from experiments import fig5_episode, fig6_trajectories, fig7_uncertainty  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def fig5(tmp_path_factory):

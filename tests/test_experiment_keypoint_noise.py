@@ -17,6 +17,8 @@ from helpers import run_experiment  # noqa: E402
 from experiments import keypoint_noise  # noqa: E402
 from jaxvs import evaluation  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):

@@ -13,6 +13,8 @@ from helpers import run_experiment  # noqa: E402
 from experiments import pnp_weighting as experiment  # noqa: E402
 from keypoint_net import evaluate, pipeline, render, voting, weights  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):

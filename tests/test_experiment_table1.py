@@ -16,6 +16,8 @@ from helpers import run_experiment  # noqa: E402
 
 from experiments import _common, table1_synthetic  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def table1(tmp_path_factory):

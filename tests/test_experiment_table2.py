@@ -18,6 +18,8 @@ from helpers import run_experiment  # noqa: E402
 from experiments import table2_grasping as t2  # noqa: E402
 from jaxvs import evaluation, trials  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 OBJECTS = ("zigzag", "pipe", "gear", "cat", "connector")
 
 

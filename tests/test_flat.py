@@ -197,6 +197,7 @@ def _servo_problem(dtype):
     return carry, (z, Q, c(X_O), c(K), c(T_cdo))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_flat_recurrence_equals_the_pytree_step_bit_for_bit(dtype):
     # A regression sentinel: XLA may in principle fuse the packed program differently; with
@@ -212,6 +213,7 @@ def test_flat_recurrence_equals_the_pytree_step_bit_for_bit(dtype):
         _assert_same_tree(layout.view(x), reference)
 
 
+@pytest.mark.slow
 def test_flat_recurrence_vmaps_over_a_batch_of_vectors():
     carry, inputs = _servo_problem(jnp.float32)
     f, layout = flat.flat_recurrence(_servo_step, carry)
@@ -227,6 +229,7 @@ def test_flat_recurrence_vmaps_over_a_batch_of_vectors():
     assert not np.allclose(viewed[1][0], viewed[1][1])  # the rows are different trials
 
 
+@pytest.mark.slow
 def test_wrap_composes_with_scan_as_the_jitted_recurrence():
     carry, inputs = _servo_problem(jnp.float64)
     f, layout = flat.flat_recurrence(_servo_step, carry)

@@ -375,6 +375,7 @@ def _central_difference(f, x, h):
     return np.stack(cols, -1).reshape(*np.shape(f(x)), *x.shape)
 
 
+@pytest.mark.slow
 def test_velocity_derivatives_are_finite_and_exact_at_repeated_singular_values():
     s = jnp.asarray(SQUARE, jnp.float64)
     sig = np.linalg.svd(

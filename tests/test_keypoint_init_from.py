@@ -16,6 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from keypoint_net import data, model, pipeline, render, train, train_all, weights  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 TINY = model.ModelConfig(widths=(8, 8, 16, 16, 16))
 OTHER = model.ModelConfig(widths=(8, 8, 16, 16, 24))
 CFG = render.RenderConfig(height=32, width=48, distance=(0.12, 0.2))

@@ -35,6 +35,7 @@ def trained(tiny_dataset, tmp_path_factory):
     return out, params, first, second
 
 
+@pytest.mark.slow
 def test_a_few_steps_reduce_the_loss(trained):
     _, _, first, second = trained
     losses = np.array([row[1] for row in first + second])
@@ -42,6 +43,7 @@ def test_a_few_steps_reduce_the_loss(trained):
     assert losses[-3:].mean() < 0.8 * losses[:3].mean()
 
 
+@pytest.mark.slow
 def test_loss_log_and_checkpoint_are_written(trained):
     out, _, _, _ = trained
     rows = (out / "loss_log.csv").read_text().strip().splitlines()
@@ -49,6 +51,7 @@ def test_loss_log_and_checkpoint_are_written(trained):
     assert (out / "checkpoint.msgpack").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_training_resumes_from_the_checkpoint(trained):
     _, _, first, second = trained
     assert [row[0] for row in first] == list(range(1, 7))
@@ -73,6 +76,7 @@ def test_random_crops_shift_keypoints_with_the_image(tiny_dataset):
     np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1], shift.shape), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_network_outputs_have_input_resolution(trained):
     _, params, _, _ = trained
     f = lambda x: model.apply(params, x, TINY)  # noqa: E731
@@ -100,6 +104,7 @@ def test_clock_schedule_follows_the_seconds_not_the_steps():
     assert train.learning_rate(tc, 10**5, 1e4) == pytest.approx(2e-5)  # past the end: the floor
 
 
+@pytest.mark.slow
 def test_clock_budget_stops_training_and_the_checkpoint_keeps_the_seconds(tiny_dataset, tmp_path):
     tc = dataclasses.replace(TC, steps=10**6, seconds=1.5, ckpt_every=10**9)
     _, history = train.train(tiny_dataset, tmp_path, tc, TINY, progress=False)

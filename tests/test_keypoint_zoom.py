@@ -40,6 +40,7 @@ def test_true_windows_centre_on_the_parts_centre_keypoint(tiny):
     assert np.all(spread < 1.3 * radius) and np.all(radius > 0)
 
 
+@pytest.mark.slow
 def test_zoom_crops_move_keypoints_and_mask_with_the_window(tiny):
     ds, _, (centre, radius) = tiny
     quiet = train.Zoom(crop=CROP, sigma_centre=0.0, sigma_scale=0.0)
@@ -75,6 +76,7 @@ def trained(tiny, tmp_path_factory):
     return params, first, second, exported, a
 
 
+@pytest.mark.slow
 def test_zoom_training_reduces_the_loss_on_crops(trained):
     params, first, second, _, _ = trained
     losses = np.array([row[1] for row in first + second])
@@ -83,6 +85,7 @@ def test_zoom_training_reduces_the_loss_on_crops(trained):
     assert out.seg.shape == (1, 32, 32)  # a network of the crop's size
 
 
+@pytest.mark.slow
 def test_a_resumed_run_continues_the_steps_and_the_clock(trained):
     _, first, second, exported, a = trained
     assert [row[0] for row in first] == list(range(1, 7))
@@ -91,6 +94,7 @@ def test_a_resumed_run_continues_the_steps_and_the_clock(trained):
     assert exported.stat().st_size < 0.4 * full  # two of three trees, at half precision
 
 
+@pytest.mark.slow
 def test_a_checkpoint_of_other_settings_is_refused_naming_them(tiny, trained, tmp_path):
     ds, _, wins = tiny
     _, _, _, exported, _ = trained
@@ -102,6 +106,7 @@ def test_a_checkpoint_of_other_settings_is_refused_naming_them(tiny, trained, tm
                     init_params=like.params)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_checkpoint_without_parameters_needs_them(tiny, trained, tmp_path):
     ds, _, wins = tiny
     _, _, _, exported, _ = trained
@@ -119,6 +124,7 @@ def test_zoom_needs_the_windows(tiny, tmp_path):
         train.TrainConfig(crop=(16, 16), zoom=ZOOM)
 
 
+@pytest.mark.slow
 def test_second_stage_keypoints_come_back_in_image_pixels(tiny, trained, tmp_path):
     ds, obj, _ = tiny
     params, *_ = trained
@@ -160,6 +166,7 @@ def test_a_full_frame_network_is_not_a_second_stage(tmp_path):
         zoom.crop_config(w)
 
 
+@pytest.mark.slow
 def test_install_ships_weights_checkpoint_and_the_learning_curve(tiny, trained, tmp_path):
     import json
 

@@ -377,6 +377,7 @@ _CAMERA_CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("limits", list(_CAMERA_CASES), ids=str)
 def test_camera_success_just_inside_and_outside_each_threshold(limits, dtype):
@@ -399,6 +400,7 @@ def test_camera_success_just_inside_and_outside_each_threshold(limits, dtype):
         np.testing.assert_array_equal(metrics.camera_success(T_co, T_cdo), expected)
 
 
+@pytest.mark.slow
 def test_camera_success_broadcasts_one_desired_pose_over_a_batch():
     T_co, T_cdo = _camera_case(0.004, 2.0)
     far, _ = _camera_case(0.02, 2.0)

@@ -194,6 +194,7 @@ def mjx_runs(trial_batch):
     )
 
 
+@pytest.mark.slow
 def test_ik_reaches_sampled_trials_and_flags_unreachable(kinematic_runs, trial_batch):
     states, T_co = kinematic_runs[0], kinematic_runs[1]
     pos, rot, ok, q = states.ik_pos_err, states.ik_rot_err, states.ik_ok, states.q
@@ -246,6 +247,7 @@ def test_kinematic_limits_respected_under_aggressive_command(kinematic_runs):
     assert np.all(np.abs(qd) <= CFG.velocity_fraction * panda.QDOT_MAX * (1 + 1e-9))
 
 
+@pytest.mark.slow
 def test_mjx_pure_twist_moves_camera_as_commanded(mjx_runs):
     """mjx.step adds the inertial coupling of the joints: a few degrees of direction error and
     some rotation during a translation (~0.3 deg per cm) while the joints accelerate."""
@@ -269,6 +271,7 @@ def test_mjx_and_kinematic_worlds_agree(kinematic_runs, mjx_runs):
 # ------------------------------------------------------------------------------ episodes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["kinematic", "mjx"])
 def test_ekf_episode_converges_in_arm_world(backend, trial_batch):
     X_o = jnp.asarray(X_O)

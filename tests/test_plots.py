@@ -171,6 +171,7 @@ def _suptitle(fig) -> str:
     return fig._suptitle.get_text() if fig._suptitle is not None else ""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", plots.FILES)
 def test_every_figure_has_a_title_naming_the_part_and_the_condition(figures, name):
     title = _suptitle(figures[name])
@@ -191,6 +192,7 @@ def test_the_pooled_figure_names_every_part_and_condition_it_pools(figures):
         assert word in title, title
 
 
+@pytest.mark.slow
 def test_the_titles_follow_the_example_when_another_part_comes_first(tmp_path):
     figs = draw(tmp_path, first_part=1)
     assert "pipe, normal condition, trial 0" in _suptitle(figs["episode.png"])

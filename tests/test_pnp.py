@@ -166,6 +166,7 @@ def _subset_problems(rng, subsets, n):
     return np.array(Ts), np.array(zs), Qs, np.array(ms)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "n_points, subsets", [(4, SUBSETS_4_SOLID), (5, SUBSETS_5)], ids=["4-solid", "5"]
 )
@@ -213,6 +214,7 @@ def test_fewer_than_four_keypoints_fail_to_identity_never_nan(n_valid):
     assert np.all(np.isfinite(np.asarray(info.cov)))
 
 
+@pytest.mark.slow
 def test_fewer_than_four_keypoints_with_init_return_init():
     z = project(K, T_CO, X_O)
     init = pose(rot([0.1, -0.1, 0.05]) @ T_CO[:3, :3], T_CO[:3, 3] + 0.01)
@@ -255,6 +257,7 @@ def test_non_finite_or_invalid_keypoints_are_ignored_like_masked_ones(where):
     assert np.all(np.asarray(info_a.weights)[bad] == 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robust", ["huber", "cauchy"])
 @pytest.mark.parametrize("seed", range(4))
 def test_robust_kernels_reject_gross_outliers(robust, seed):
@@ -302,6 +305,7 @@ DEGENERATE = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("noise_px", [0.0, 1.0])
 @pytest.mark.parametrize("name", list(DEGENERATE))
@@ -353,6 +357,7 @@ def test_iterations_must_be_an_int_of_at_least_zero(iterations):
         pnp.solve(project(K, T_CO, X_O), I2, X_O, K, iterations=iterations)
 
 
+@pytest.mark.slow
 def test_iterations_may_be_a_numpy_int():
     z = project(K, T_CO, X_O)
     T_np, _ = pnp.solve(z, I2, X_O, K, iterations=np.int64(5))
@@ -561,6 +566,7 @@ def _lapack_calls_are_chained(hlo_text):
     return n, ok
 
 
+@pytest.mark.slow
 def test_batched_solve_runs_its_lapack_calls_one_after_another():
     # Two batched LAPACK calls at once can deadlock XLA's CPU thread pool (seen with 1024 trials
     # on 2 cores): the compiled program must order all of them by data.
@@ -572,6 +578,7 @@ def test_batched_solve_runs_its_lapack_calls_one_after_another():
     assert n >= 2 and chained
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
 def test_batched_episodes_run_their_lapack_calls_one_after_another(method):
     # The same property for whole episodes (start, and the per-frame PnP and IBVS pseudo-inverse).
@@ -587,6 +594,7 @@ def test_batched_episodes_run_their_lapack_calls_one_after_another(method):
     assert n >= 2 and chained
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
 def test_batched_teachers_run_their_lapack_calls_one_after_another(method):
     # Teach-by-showing: a PnP of all frames, then (PBVS, IBVS) one per frame started from it.
@@ -606,6 +614,7 @@ def test_batched_teachers_run_their_lapack_calls_one_after_another(method):
     assert n >= 2 and chained
 
 
+@pytest.mark.slow
 def test_batched_taught_episodes_run_their_lapack_calls_one_after_another():
     # The episode's own PnP start must follow the teach's PnPs.
     from jaxvs import detector, servo, trials, worlds

@@ -65,6 +65,7 @@ def test_a_users_own_product_keeps_the_users_precision():
     }
 
 
+@pytest.mark.slow
 def test_the_episode_engine_traces_the_controllers_products_at_full_precision():
     X = jnp.asarray(X_O, F32)
     Kj = jnp.asarray(K, F32)

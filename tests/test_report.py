@@ -281,6 +281,7 @@ def evaluate_cli(tmp_path_factory):
     return runs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plots", [True, False], ids=["figures", "no-plots"])
 def test_evaluate_writes_the_report_and_prints_every_path(evaluate_cli, plots):
     rc, out, stdout = evaluate_cli[plots]

@@ -45,6 +45,7 @@ def _measure_many(sc, frames, key=0, persistent=0.0):
     return _measure_fn(frames, persistent)(jax.random.split(jax.random.PRNGKey(key), n), sc)
 
 
+@pytest.mark.slow
 def test_normal_scenes_have_no_occluders_and_adverse_scenes_have_two(batches):
     normal, adverse = batches
     assert not bool(jnp.any(normal.occluders.valid))
@@ -98,6 +99,7 @@ def test_batch_size_must_be_an_int_of_at_least_zero(n):
         scenarios.sample_batch(jax.random.PRNGKey(0), n, X_O, K, False)
 
 
+@pytest.mark.slow
 def test_normal_scene_reports_every_visible_keypoint_but_the_dropouts(batches):
     normal, _ = batches
     ms = _measure_many(normal, 60)
@@ -106,6 +108,7 @@ def test_normal_scene_reports_every_visible_keypoint_but_the_dropouts(batches):
     assert bool(jnp.all(ms.frame_ok))
 
 
+@pytest.mark.slow
 def test_keypoints_hidden_by_an_occluder_are_missing_or_displaced():
     # A box hovering between a camera straight above and the object hides every keypoint.
     box = raycast.Boxes(
@@ -156,6 +159,7 @@ def _fixed_scene(cond, n, occluders=None, height=0.3):
     return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), sc)
 
 
+@pytest.mark.slow
 def test_burst_frames_have_inflated_noise():
     quiet = dataclasses.replace(detector.NORMAL, p_dropout=0.0, burst_outlier=0.0)
     burst = dataclasses.replace(quiet, p_burst_start=1.0, burst_frames=1e6)
@@ -191,6 +195,7 @@ def _errors(persistent, n=256, frames=6):
     return np.asarray(ms.z) - np.asarray(uv), np.asarray(ms.Q)
 
 
+@pytest.mark.slow
 def test_fully_persistent_noise_is_the_same_offset_in_every_frame():
     e, Q = _errors(1.0)
     np.testing.assert_allclose(e, np.broadcast_to(e[:, :1], e.shape), atol=1e-4)
@@ -198,12 +203,14 @@ def test_fully_persistent_noise_is_the_same_offset_in_every_frame():
     assert np.std(e[:, 0]) > 0.5  # but differs from episode to episode
 
 
+@pytest.mark.slow
 def test_white_noise_changes_from_frame_to_frame():
     e, _ = _errors(0.0)
     r = np.corrcoef(e[:, 0].ravel(), e[:, 1].ravel())[0, 1]
     assert abs(r) < 0.1
 
 
+@pytest.mark.slow
 def test_half_persistent_noise_correlates_frames_by_one_half():
     e, _ = _errors(0.5)
     r = np.corrcoef(e[:, 0].ravel(), e[:, 1].ravel())[0, 1]
@@ -244,6 +251,7 @@ def test_scene_detector_refuses_a_bad_image_size_depth_or_model_naming_it(kw, ma
         detector.scene_detector(**args)
 
 
+@pytest.mark.slow
 def test_a_distractor_behind_the_camera_attracts_no_keypoint(batches):
     # It projects to a mirrored pixel inside the image; with p_clutter 1 every keypoint used
     # to be reported there.

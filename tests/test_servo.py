@@ -108,6 +108,7 @@ def test_moderate_trial_is_in_view_and_sizeable():
     assert 0.03 < te0 < 0.1 and 15.0 < re0 < 25.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_episode_converges_from_a_moderate_start(method):
     ep = ep_at(batch_episodes(method), MODERATE)
@@ -143,6 +144,7 @@ def loop_episodes(method):
     return [jax.device_get(f(keys[i], trial_at(i))) for i in range(B)]
 
 
+@pytest.mark.slow
 def test_vmapped_run_equals_per_trial_episode_loop():
     method = "ekf"
     ep_b = batch_episodes(method)
@@ -197,6 +199,7 @@ def test_after_convergence_velocity_is_zero_and_world_frozen(method):
         np.testing.assert_array_equal(ep.T_co_final, T[n - 1])
 
 
+@pytest.mark.slow
 def test_engine_tells_a_detector_which_steps_it_discards():
     """``Detector.measure_active`` is told ``active`` False exactly after the stop, and what it
     returns then (here keypoints 50 px off, with their nominal covariance) never reaches the
@@ -277,6 +280,7 @@ def _assert_spd(P):
     assert np.all(np.isfinite(P)) and np.linalg.eigvalsh(P.astype(np.float64)).min() > 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["ekf", "pbvs"])
 def test_a_guided_detector_is_told_no_prediction_at_the_first_frame(method):
     _, rows = guided_episode(method)
@@ -350,6 +354,7 @@ def test_a_detector_without_measure_guided_is_never_given_a_prediction(active):
     assert program(_refuses_to_predict) == program(None)
 
 
+@pytest.mark.slow
 def test_a_guided_detector_that_ignores_the_prior_gives_the_plain_episode():
     """``measure_guided`` gets the true pose, the frame's key and ``active`` as
     ``measure_active`` does: one that ignores the prior (and returns keypoints 50 px off once
@@ -384,6 +389,7 @@ def _no_keypoints(meas):
     return dataclasses.replace(meas, mask=jnp.zeros_like(meas.mask), frame_ok=jnp.array(False))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "method, kw, first_seen, ok_after_good",
     [
@@ -497,6 +503,7 @@ def first_steps():
     })  # fmt: skip
 
 
+@pytest.mark.slow
 def test_ekf_slowdown_above_threshold_scales_the_first_command():
     out = first_steps()
     _, v0, ex0 = out["none"]
@@ -521,6 +528,7 @@ def inflated_steps():
     )
 
 
+@pytest.mark.slow
 def test_ekf_q_inflation_leaves_a_larger_posterior_and_velocity_covariance():
     out = inflated_steps()
     (s1, _, e1), (s10, _, e10) = out[1.0], out[10.0]
@@ -556,6 +564,7 @@ def initialised_on_a_frame_with_displaced_keypoints():
     return out
 
 
+@pytest.mark.slow
 def test_ekf_robust_initialisation_is_not_pulled_by_confidently_wrong_keypoints():
     err = initialised_on_a_frame_with_displaced_keypoints()
     assert err["cauchy"] < 2e-3  # m: the six correct keypoints decide
@@ -808,6 +817,7 @@ def test_episode_tells_the_controller_the_twist_the_world_executed():
     np.testing.assert_allclose(np.asarray(ep.T_co[1]), T1, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_ekf_controller_takes_the_executed_twist_as_its_motion_prior():
     ctrl = servo.ekf_controller(X32, K32, 1 / 30)
     T_co, T_cdo = _moderate_trial()
@@ -837,6 +847,7 @@ def _pnp_teacher64():
     return jax.jit(servo.pnp_teacher(jnp.asarray(X_O, jnp.float64), jnp.asarray(K, jnp.float64)))
 
 
+@pytest.mark.slow
 def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
     T_co, T_cdo = (jnp.asarray(T, jnp.float64) for T in _moderate_trial())
     X = jnp.asarray(X_O, jnp.float64)
@@ -854,6 +865,7 @@ def test_pnp_teacher_recovers_the_desired_pose_from_exact_frames():
     np.testing.assert_allclose(np.asarray(T), np.asarray(T_cdo), atol=1e-8)
 
 
+@pytest.mark.slow
 def test_pnp_teacher_says_when_no_frame_gives_a_pose():
     X = jnp.asarray(X_O, jnp.float64)
     F, N = 3, X.shape[0]
@@ -876,6 +888,7 @@ def _biased_detect(k, T_co):
     return detector.Measurement(z=m.z + bias, Q=m.Q, mask=m.mask, frame_ok=m.frame_ok)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_teaching_cancels_a_detector_bias_that_repeats_at_the_same_view(method):
     tr, ctrl = trial_at(MODERATE), controller(method)
@@ -907,6 +920,7 @@ def _blind_detect(k, T_co):
     )
 
 
+@pytest.mark.slow
 def test_a_teach_that_finds_no_pose_aborts_the_episode_and_says_so():
     tr, ctrl = trial_at(MODERATE), controller("ekf")
     cfg = servo.EpisodeConfig(steps=20, desired="taught", teach_frames=3)
@@ -995,6 +1009,7 @@ def ekf_episode_with_first_frames_dropped(n, reinit_after, init_retry=True):
     return jax.device_get(run(KEY))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reinit_after", [None, 15])
 def test_ekf_without_a_first_pose_waits_then_starts_from_a_later_frame(reinit_after):
     ep = ekf_episode_with_first_frames_dropped(3, reinit_after)
@@ -1027,6 +1042,7 @@ def test_only_where_under_vmap_skips_fn_in_a_step_in_which_no_trial_needs_it():
     assert calls
 
 
+@pytest.mark.slow
 def test_ekf_without_init_retry_stays_without_a_pose_for_its_caller_to_start():
     ep = ekf_episode_with_first_frames_dropped(3, None, init_retry=False)
     assert np.all(np.asarray(ep.v) == 0.0) and not np.any(np.asarray(ep.ok))

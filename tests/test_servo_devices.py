@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow
+
 _TWO_DEVICES = """
 import jax
 jax.config.update("jax_num_cpu_devices", 2)

@@ -55,6 +55,7 @@ def run(offset_m, reinit_after=None, n_seen=9):
     return jax.device_get(out)
 
 
+@pytest.mark.slow
 def test_without_recovery_a_locked_out_filter_stays_off_and_uses_no_keypoint():
     err, n_used, bad, _ = run(0.08)
     assert np.all(n_used == 0)
@@ -62,6 +63,7 @@ def test_without_recovery_a_locked_out_filter_stays_off_and_uses_no_keypoint():
     np.testing.assert_array_equal(bad, 0)  # not counted without reinit_after
 
 
+@pytest.mark.slow
 def test_recovery_restarts_the_filter_at_the_pnp_pose_after_reinit_after_frames():
     err, n_used, bad, _ = run(0.08, reinit_after=3)
     assert np.all(np.abs(err[:2]) > 0.05)  # two locked frames: still off
@@ -71,12 +73,14 @@ def test_recovery_restarts_the_filter_at_the_pnp_pose_after_reinit_after_frames(
     assert np.all(n_used[3:] == len(X_O))  # tracking again
 
 
+@pytest.mark.slow
 def test_too_few_keypoints_in_view_is_not_a_lockout():
     err, n_used, bad, _ = run(0.08, reinit_after=1, n_seen=3)
     np.testing.assert_array_equal(bad, 0)
     assert np.all(np.abs(err) > 0.05)  # three keypoints cannot be a PnP: no restart
 
 
+@pytest.mark.slow
 def test_a_tracking_filter_steps_as_without_recovery():
     *_, v_plain = run(0.002)
     err, n_used, bad, v = run(0.002, reinit_after=1)

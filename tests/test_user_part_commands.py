@@ -31,6 +31,8 @@ from jaxvs import cli, evaluation, objects  # noqa: E402
 from keypoint_net import closed_loop, pipeline, render, scene, weights  # noqa: E402
 from keypoint_net import data as kp_data  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 # fmt: off
 RUN = ["--trials", "2", "--methods", "ekf", "--conditions", "normal", "--steps", "40",
        "--world", "free", "--chunk", "2", "--quiet", "--no-plots"]

@@ -155,6 +155,7 @@ def test_a_dataset_recorded_without_options_was_made_with_the_defaults(files, tm
                       mesh=objects.UserPart(files.m, units="m"))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_keypoint_count_reaches_the_weights(trained):
     n = MM["n_keypoints"] + 1
     assert trained.w.model_cfg.n_keypoints == n
@@ -199,6 +200,7 @@ def test_a_detector_for_other_keypoints_is_refused(trained):
         bridge.load_image_detector("plate", str(trained.path), default)
 
 
+@pytest.mark.slow
 def test_symmetric_reaches_the_metrics_as_add_s(files):
     """A box, seen from ``T_seen`` while the truth is ``T_seen @ Rz(pi)`` (a half-turn that maps
     the box onto itself): the PnP pose, ``T_seen``, is a miss by ADD and a hit by ADD-S, the
@@ -286,12 +288,14 @@ def test_part_flags_reach_the_servers_model(files, monkeypatch, capsys):
         bridge.parse_configure({"type": "configure", "min_keypoints": 7}, seen["cfg"])
 
 
+@pytest.mark.slow
 def test_eval_of_weights_for_a_symmetric_user_part_scores_add_s(trained, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXVS_CACHE_DIR", str(tmp_path))
     res = pipeline.eval_object("plate", trained.path, count=1, workers=0, progress=False)
     assert res["normal"]["add_metric"] == res["occluded"]["add_metric"] == "add-s"
 
 
+@pytest.mark.slow
 def test_eval_reports_add_per_depth_bin_over_every_image(trained, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXVS_CACHE_DIR", str(tmp_path))
     res = pipeline.eval_object("plate", trained.path, count=2, workers=0, progress=False)

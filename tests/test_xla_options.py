@@ -25,6 +25,7 @@ def test_options_are_a_fresh_dict_each_call():
     assert xla_options.CPU_OPTIONS["xla_cpu_multi_thread_eigen"] is False
 
 
+@pytest.mark.slow
 def test_episodes_compiled_with_the_options_equal_the_defaults_to_rounding():
     X_o = jnp.asarray(X_O, jnp.float32)
     Kj = jnp.asarray(K, jnp.float32)

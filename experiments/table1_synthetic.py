@@ -19,6 +19,16 @@ instead of the paper's given ``T_cdo``; its files are named ``..._taught`` and s
 two protocols do not merge. ``--covariance isotropic`` gives the network's keypoints one
 covariance per frame (:func:`jaxvs.detector.isotropic`) instead of the voting's; its files are
 named ``..._isotropic``, and shards of the two do not merge either.
+
+``--world arm`` runs the same trials, methods and settings on the Panda arm with the pure-JAX
+kinematic backend (:mod:`jaxvs.panda`: each trial's start reached by inverse kinematics, the
+twist mapped to joint velocities through the arm's Jacobian under its joint position and
+velocity limits, a first-order actuation lag) instead of the free-flying camera; ``--world mjx``
+the arm stepped by ``mjx.step`` (milliseconds a step on a CPU: for an accelerator). Its files
+are named ``..._arm`` (``..._mjx``), shards of two worlds do not merge, and the summary adds
+``unreachable``: per condition, the trials whose initial pose the arm does not reach, per part,
+and how many of them each method still brought home. The network detector takes it too (each
+frame rendered at the camera pose the arm reached).
 """
 
 from __future__ import annotations
@@ -151,6 +161,40 @@ _SAME = (
 )
 
 
+def variant_suffix(desired="given", covariance="reported", refine=None, zoom=False,
+                   world="free") -> str:  # fmt: skip
+    """The suffix of a table's files for its options: ``_taught``, ``_isotropic``, ``_edges``,
+    ``_zoom`` and ``_arm`` / ``_mjx`` (the free camera and the paper's other defaults add
+    none), in that order."""
+    suffix = "_taught" if desired == "taught" else ""
+    suffix += "_isotropic" if covariance == "isotropic" else ""
+    suffix += "_edges" if refine == "edges" else ""
+    suffix += "_zoom" if zoom else ""
+    return suffix + ("" if world == "free" else f"_{world}")
+
+
+def unreachable(per_trial, reach, object_id, adverse, objects, conditions, ran=None) -> dict:
+    """Per condition, the run trials whose initial camera pose the arm does not reach
+    (``reach`` (B,) bool, :func:`jaxvs.evaluation.reachable`; they run from the closest pose
+    the inverse kinematics found): ``trials``, ``per_object`` (their count per part) and, per
+    method, ``success`` and ``success_camera`` (how many of them succeeded by each rule)."""
+    reach, object_id = np.asarray(reach, bool), np.asarray(object_id)
+    adverse = np.asarray(adverse, bool)
+    ran = np.ones(reach.shape, bool) if ran is None else np.asarray(ran, bool)
+    out = {}
+    for cond in conditions:
+        sel = ran & ~reach & (adverse == (cond == "adverse"))
+        out[cond] = {
+            "trials": int(sel.sum()),
+            "per_object": {o: int(np.sum(sel & (object_id == i))) for i, o in enumerate(objects)},
+            **{
+                k: {m: int(np.sum(np.asarray(sc[k], bool)[sel])) for m, sc in per_trial.items()}
+                for k in ("success", "success_camera")
+            },
+        }
+    return out
+
+
 def refine_config() -> dict:
     """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`,
     ``keypoint_net.closed_loop``'s), JSON-ready: shards refined with other settings do not
@@ -161,14 +205,15 @@ def refine_config() -> dict:
             for k, v in dataclasses.asdict(closed_loop.REFINE_CFG).items()}  # fmt: skip
 
 
-def _shard_scores(scores, batch, run_objects, objects) -> dict:
+def _shard_scores(scores, batch, run_objects, objects, reach=None) -> dict:
     """The run trials' scores, JSON-ready: their indices into the whole table's batch, their
-    objects and conditions, and per method the ``SCORE_KEYS`` arrays at those indices."""
+    objects and conditions, and per method the ``SCORE_KEYS`` arrays at those indices; with
+    ``reach`` ((B,) bool, an arm world's), ``reachable``, each trial's."""
     obj_id = np.asarray(batch.object_id)
     idx = np.nonzero(np.isin(obj_id, [objects.index(o) for o in run_objects]))[0]
     first = next(iter(scores.values()))
     keys = [k for k in SCORE_KEYS if k in first]
-    return {
+    out = {
         "trial_index": idx.tolist(),
         "object_id": obj_id[idx].tolist(),
         "adverse": np.asarray(batch.adverse)[idx].tolist(),
@@ -177,6 +222,9 @@ def _shard_scores(scores, batch, run_objects, objects) -> dict:
         },
         "dtypes": {k: str(np.asarray(first[k]).dtype) for k in keys},
     }
+    if reach is not None:
+        out["reachable"] = np.asarray(reach, bool)[idx].tolist()
+    return out
 
 
 def merge(paths) -> dict:
@@ -196,6 +244,7 @@ def merge(paths) -> dict:
         shards[-1].setdefault("covariance", "reported")  # shards made before the option
         shards[-1].setdefault("zoom", False)
         shards[-1].setdefault("matmul_precision", "default")  # before full precision
+        shards[-1].setdefault("world", "free")  # evaluate's default, before --world
     first = shards[0]
     method_opts: dict = {}
     for path, sh in zip(paths, shards, strict=True):
@@ -224,6 +273,8 @@ def merge(paths) -> dict:
     dtypes = first["per_trial"]["dtypes"]  # the run's own: the summary is then the run's
     keys = list(dtypes)
     per_trial = {m: {k: np.zeros(B, dtypes[k]) for k in keys} for m in methods}
+    reach = np.ones(B, bool)
+    with_reach = all("reachable" in sh["per_trial"] for sh in shards)
     for path, sh in zip(paths, shards, strict=True):
         pt = sh["per_trial"]
         idx = np.asarray(pt["trial_index"], int)
@@ -244,16 +295,18 @@ def merge(paths) -> dict:
         for m in pt["scores"]:
             for k in keys:
                 per_trial[m][k][idx] = pt["scores"][m][k]
+        if with_reach:
+            reach[idx] = pt["reachable"]
     # Reachability is a property of the trials, not of the method: once per object.
-    reach: dict = {}
+    reached: dict = {}
     for sh in shards:
         for o in sh["run_objects"]:
-            reach.setdefault(o, {c: sh["reachable"][c] for c in conditions})
+            reached.setdefault(o, {c: sh["reachable"][c] for c in conditions})
     summary = {k: first[k] for k in _SAME if k in first}
     summary.update(
         methods={m: method_opts[m] for m in methods},
         reachable={
-            cond: sum(reach[o][cond] for o in objects) / len(objects) for cond in conditions
+            cond: sum(reached[o][cond] for o in objects) / len(objects) for cond in conditions
         },
         results=evaluation.summarize_scores(per_trial, object_id, adverse, objects, conditions),
         detector="; ".join(dict.fromkeys(sh["detector"] for sh in shards)),
@@ -266,12 +319,24 @@ def merge(paths) -> dict:
         ],
         note=first["note"],
     )
+    if with_reach and summary["world"] != "free":
+        summary["unreachable"] = unreachable(
+            per_trial, reach, object_id, adverse, objects, conditions
+        )
     return summary
+
+
+def _label(detector: str, world: str) -> str:
+    """The figure's legend for our bars: the detector, and the world unless the free camera."""
+    return f"jaxvs ({detector}{'' if world == 'free' else ', ' + world})"
 
 
 def _write(summary, out, name, label) -> None:
     print(format_side_by_side(summary))
     print(evaluation.format_table(summary))
+    for cond, u in summary.get("unreachable", {}).items():
+        won = ", ".join(f"{LABELS[m]} {n}" for m, n in u["success"].items())
+        print(f"{cond}: {u['trials']} trials unreachable by the arm (successes: {won})")
     path = c.write_json(out, name, summary)
     _figure(summary, path.replace(".json", "_sr.png"), label)
     print(f"wrote {path} ({summary['seconds']} s)")
@@ -314,6 +379,11 @@ def main(argv=None) -> int:
         "--desired", choices=servo.DESIRED, default="given",
         help="the trial's desired pose (given, the paper's) or teach-by-showing (taught)",
     )  # fmt: skip
+    p.add_argument(
+        "--world", choices=list(evaluation.WORLDS), default="free",
+        help="the free-flying camera (the default), the Panda arm in pure JAX (arm) or in MJX "
+        "(mjx, for an accelerator); files named ..._arm / ..._mjx",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.merge:
         if (
@@ -321,16 +391,18 @@ def main(argv=None) -> int:
             or args.detector != "synthetic"
             or args.quick
             or args.methods is not None
+            or args.world != "free"
         ):
             p.error(
-                "--merge takes shard files only (no --run-objects, --detector, --quick, --methods)"
+                "--merge takes shard files only (no --run-objects, --detector, --quick, "
+                "--methods, --world: the shards name their world)"
             )
         summary = merge(args.merge)
-        name = "table1_network" + ("_taught" if summary.get("desired") == "taught" else "")
-        name += "_isotropic" if summary.get("covariance") == "isotropic" else ""
-        name += "_edges" if summary.get("refine") == "edges" else ""
-        name += "_zoom" if summary.get("zoom") else ""
-        _write(summary, args.out, f"{name}.json", "jaxvs (network)")
+        name = "table1_network" + variant_suffix(
+            summary.get("desired"), summary.get("covariance"), summary.get("refine"),
+            summary.get("zoom"), summary["world"],
+        )  # fmt: skip
+        _write(summary, args.out, f"{name}.json", _label("network", summary["world"]))
         return 0
     sizes, timer = c.start(args)
     run = None if args.run_objects is None else list(args.run_objects)
@@ -378,6 +450,7 @@ def main(argv=None) -> int:
         methods,
         list(c.CONDITIONS),
         sizes.trials,
+        world=args.world,
         cfg=sizes.cfg,
         chunk=sizes.chunk,
         **kw,
@@ -395,11 +468,23 @@ def main(argv=None) -> int:
         summary["matmul_precision"] = MATMUL_PRECISION
         if args.refine == "edges" or "mbt" in methods:
             summary["refine_config"] = refine_config()
+    reach = None
+    if args.world != "free":  # the trials the arm reaches (the same for every method)
+        reach = evaluation.reachable(batch, args.world, sizes.cfg.dt)
+        ran = (
+            None
+            if run is None
+            else np.isin(np.asarray(batch.object_id), [sizes.objects.index(o) for o in run])
+        )
+        summary["unreachable"] = unreachable(
+            scores, reach, batch.object_id, batch.adverse, list(sizes.objects),
+            list(c.CONDITIONS), ran,
+        )  # fmt: skip
     summary.update(
         experiment=NAME,
         desired=args.desired,
         detector=detector,
-        world="free",
+        world=args.world,
         methods={m: evaluation.METHODS[m][1] for m in methods},  # the options each ran with
         seed=args.seed,
         sizes=sizes.as_dict(),
@@ -408,19 +493,16 @@ def main(argv=None) -> int:
         note="SR with its Wilson 95 % interval; TE (m), RE (rad), LR mean and std over the "
         "successful trials only. The paper's numbers are real-robot runs with PVNet keypoints.",
     )
-    taught = "_taught" if args.desired == "taught" else ""
-    taught += "_isotropic" if args.covariance == "isotropic" else ""
-    taught += "_edges" if args.refine == "edges" else ""
-    taught += "_zoom" if args.zoom else ""
+    suffix = variant_suffix(args.desired, args.covariance, args.refine, args.zoom, args.world)
     name = (
-        f"table1{taught}.json" if args.detector == "synthetic" else f"table1_network{taught}.json"
+        f"table1{suffix}.json" if args.detector == "synthetic" else f"table1_network{suffix}.json"
     )
     if run is not None:
         summary["run_objects"] = run  # also when it is every part (evaluate omits it then)
         summary["weights_sha256"] = {o: c.weights_sha256(o) for o in run}
-        summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects))
-        name = f"table1_network{taught}_{'_'.join(run)}.json"
-    _write(summary, args.out, name, f"jaxvs ({args.detector})")
+        summary["per_trial"] = _shard_scores(scores, batch, run, list(sizes.objects), reach)
+        name = f"table1_network{suffix}_{'_'.join(run)}.json"
+    _write(summary, args.out, name, _label(args.detector, args.world))
     return 0
 
 

@@ -55,6 +55,68 @@ def test_table1_errors_are_millimetres_and_degrees_scale(table1):
     assert (table1[1] / "table1_sr.png").stat().st_size > 1000
 
 
+@pytest.fixture(scope="module")
+def table1_arm(tmp_path_factory):
+    """EKF-PBVS alone at the quick sizes on the kinematic Panda: the fixture above's EKF-PBVS
+    trials, seed and noise, on the arm (one compile of the arm's episode)."""
+    out = tmp_path_factory.mktemp("table1_arm")
+    rc = table1_synthetic.main(["--quick", "--methods", "ekf", "--world", "arm", "--out", str(out)])
+    return rc, out, json.loads((out / "table1_arm.json").read_text())
+
+
+def test_table1_on_the_arm_names_its_world_and_its_own_file(table1_arm):
+    rc, out, s = table1_arm
+    assert rc == 0 and s["world"] == "arm"
+    assert not (out / "table1.json").exists()  # the free camera's table is not overwritten
+    assert (out / "table1_arm_sr.png").exists()
+    assert list(s["methods"]) == ["ekf"] and s["results"]["normal"]["ekf"]["n_trials"] == 5
+    for cond in ("normal", "adverse"):
+        u = s["unreachable"][cond]
+        assert u["trials"] == sum(u["per_object"].values()) == round(5 * (1 - s["reachable"][cond]))
+        assert 0 <= u["success"]["ekf"] <= u["trials"]
+
+
+def test_table1_on_the_arm_runs_other_episodes_than_the_free_camera(table1, table1_arm):
+    """The same trials and noise (seed 0, gear, 5 per condition): the arm's lag, its Jacobian
+    and its limits move every episode, so the scores differ from the free camera's."""
+    free, arm = table1[2], table1_arm[2]
+    assert free["world"] == "free" and "unreachable" not in free
+    assert free["objects"] == arm["objects"] and free["seed"] == arm["seed"]
+    for cond in ("normal", "adverse"):
+        f, a = free["results"][cond]["ekf"], arm["results"][cond]["ekf"]
+        assert f["n_trials"] == a["n_trials"] == 5
+        assert (f["te_mean"], f["re_mean"], f["pearson_unc_mean"]) != (
+            a["te_mean"], a["re_mean"], a["pearson_unc_mean"]
+        )  # fmt: skip
+
+
+def test_variant_suffix_names_every_option_and_the_world_last():
+    assert table1_synthetic.variant_suffix() == ""
+    assert table1_synthetic.variant_suffix(world="arm") == "_arm"
+    assert table1_synthetic.variant_suffix(world="mjx") == "_mjx"
+    assert (
+        table1_synthetic.variant_suffix("taught", "isotropic", "edges", True, "arm")
+        == "_taught_isotropic_edges_zoom_arm"
+    )
+
+
+def test_unreachable_counts_the_trials_the_arm_misses_and_their_successes():
+    reach = np.array([True, False, False, True, False, True])
+    adverse = np.array([False, False, False, True, True, True])
+    object_id = np.array([0, 0, 1, 0, 1, 1])
+    scores = {"ekf": {"success": np.array([1, 1, 0, 1, 1, 0]),
+                      "success_camera": np.array([1, 0, 0, 1, 1, 0])}}  # fmt: skip
+    u = table1_synthetic.unreachable(scores, reach, object_id, adverse, ["a", "b"],
+                                     ["normal", "adverse"])  # fmt: skip
+    assert u["normal"] == {"trials": 2, "per_object": {"a": 1, "b": 1},
+                           "success": {"ekf": 1}, "success_camera": {"ekf": 0}}  # fmt: skip
+    assert u["adverse"]["trials"] == 1 and u["adverse"]["success"] == {"ekf": 1}
+    ran = np.array([True, False, True, True, True, True])  # a shard's trials
+    u = table1_synthetic.unreachable(scores, reach, object_id, adverse, ["a", "b"],
+                                     ["normal"], ran)  # fmt: skip
+    assert u["normal"]["trials"] == 1 and u["normal"]["success"] == {"ekf": 0}
+
+
 def test_a_network_shard_from_main_merges_into_the_table(tmp_path):
     """The rendered loop through main: one part's shard (``--run-objects``), one method (each
     method's rendered episode is its own 20-s compile, and programs with host callbacks are
@@ -181,10 +243,47 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="another table: trials"):
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    other["trials"] = 2  # the shards' own again
+    other["world"] = "arm"  # the same table on the Panda arm
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: world 'free' != 'arm'"):
+        table1_synthetic.merge([str(tmp_path / "other.json"), paths[0]])
+    del other["world"]  # a shard written before --world: the free camera
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="every object"):  # the worlds agree
+        table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    other["trials"] = 3
     whole = tmp_path / "whole.json"
     whole.write_text(json.dumps({k: v for k, v in other.items() if k != "per_trial"}))
     with pytest.raises(ValueError, match="not a shard"):
         table1_synthetic.merge([str(whole)])
+
+
+def test_shards_of_the_arm_merge_into_the_arms_table_with_its_unreachable_trials(tmp_path):
+    """Shards run on an arm world (here relabelled: the trials' reachability is the arm's
+    record, one trial marked unreachable) merge into ``table1_network_arm.json``, which counts
+    the unreachable trials as one run would."""
+    paths, whole = _shard_files(tmp_path, [["pipe"], ["gear"]])
+    for i, path in enumerate(paths):
+        sh = json.loads(pathlib.Path(path).read_text())
+        sh["world"] = "arm"
+        reach = [True] * len(sh["per_trial"]["trial_index"])
+        reach[0] = i == 1  # pipe's first normal trial out of reach
+        sh["per_trial"]["reachable"] = reach
+        pathlib.Path(path).write_text(json.dumps(sh))
+    out = tmp_path / "merged"
+    assert table1_synthetic.main(["--merge", *paths, "--out", str(out)]) == 0
+    assert not (out / "table1_network.json").exists()
+    merged = json.loads((out / "table1_network_arm.json").read_text())
+    assert merged["world"] == "arm"
+    assert merged["results"] == json.loads(json.dumps(whole["results"]))
+    u = merged["unreachable"]
+    assert u["normal"]["trials"] == 1 and u["normal"]["per_object"] == {"gear": 0, "pipe": 1}
+    assert u["adverse"]["trials"] == 0 and set(u["normal"]["success"]) == {"pbvs", "ekf"}
+    pt = json.loads(pathlib.Path(paths[0]).read_text())["per_trial"]
+    assert pt["object_id"][0] == 1 and not pt["adverse"][0]  # pipe's first normal trial
+    for m in ("pbvs", "ekf"):
+        assert u["normal"]["success"][m] == int(pt["scores"][m]["success"][0])
 
 
 def _without_teach_ok(path, out):
@@ -223,6 +322,8 @@ def test_merge_refuses_a_shard_whose_trials_are_not_its_objects(tmp_path):
         (["--merge", "a.json", "--methods", "ekf"], "--merge takes shard files only"),
         (["--quick", "--methods", "ekf", "ekf"], "--methods must be distinct"),
         (["--quick", "--covariance", "isotropic"], "--covariance is for --detector network"),
+        (["--merge", "a.json", "--world", "arm"], "--merge takes shard files only"),
+        (["--quick", "--world", "moon"], "invalid choice: 'moon'"),
     ],
 )
 def test_shard_options_are_checked(tmp_path, capsys, argv, message):

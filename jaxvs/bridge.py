@@ -1827,10 +1827,23 @@ class Client:
     def request(
         self, header: dict | bytes, *payloads: bytes, timeout: float | None = None
     ) -> Reply:
-        """Send a header (a dict, or raw bytes as they are) and payloads; wait for the reply."""
+        """Send a header (a dict, or raw bytes as they are) and payloads; wait for the reply.
+
+        Raises:
+          TimeoutError: the request could not be sent, or no reply came, within ``timeout``
+            (default: the client's) seconds.
+        """
+        import zmq
+
         raw = header if isinstance(header, bytes) else json.dumps(header).encode()
-        self._sock.send_multipart([raw, *payloads])
         wait = self.timeout if timeout is None else timeout
+        # A REQ socket with no connected peer (none yet, or one that refused the CURVE
+        # handshake and is being reconnected) blocks in send: bound that wait too.
+        self._sock.setsockopt(zmq.SNDTIMEO, int(wait * 1000))
+        try:
+            self._sock.send_multipart([raw, *payloads])
+        except zmq.Again:
+            raise TimeoutError(f"could not send to {self.endpoint} within {wait} s") from None
         if not self._sock.poll(int(wait * 1000)):
             raise TimeoutError(f"no reply from {self.endpoint} within {wait} s")
         return Reply.from_json(json.loads(self._sock.recv_multipart()[-1]))

@@ -498,6 +498,19 @@ def test_curve_server_refuses_an_unauthenticated_client(curve_server):
         c.ping()
 
 
+def test_a_request_that_cannot_be_sent_times_out_instead_of_blocking():
+    """A REQ socket with no peer pipe blocks in send (as after a refused CURVE handshake, while
+    it reconnects); a client whose connection is gone has none."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp://127.0.0.1:{port}"
+    with bridge.Client(endpoint, timeout=0.3) as c:
+        c._sock.disconnect(endpoint)
+        with pytest.raises(TimeoutError, match="could not send"):
+            c.ping()
+
+
 def test_curve_server_refuses_a_client_whose_key_is_not_authorised(curve_server):
     endpoint, d = curve_server
     keys = dict(server_key=str(d / "server.key"), client_secret=str(d / "intruder.key_secret"))

@@ -254,12 +254,14 @@ def test_mjx_pure_twist_moves_camera_as_commanded(mjx_runs):
     _check_twist_tracking(mjx_runs, tol_deg=5.0, ratio_range=(0.8, 0.98), leak=0.3)
 
 
+@pytest.mark.slow
 def test_mjx_limits_respected_under_aggressive_command(mjx_runs):
     """From 0.4 rad short of joint 7's limit (20 frames): the other joints take over the spin as
     joint 7 slows into its limit; the coupled joints stay under the datasheet velocities."""
     _check_limits(mjx_runs, vel_tol=0.0, approach=0.2)
 
 
+@pytest.mark.slow
 def test_mjx_and_kinematic_worlds_agree(kinematic_runs, mjx_runs):
     """Same model, same commands: camera poses within 3 mm and 1 deg after 0.5 s of each twist."""
     a, b = kinematic_runs[2][0][[0, 1, 2, 5], -1], mjx_runs[2][0][:, -1]

@@ -120,6 +120,7 @@ def test_episode_converges_from_a_moderate_start(method):
     assert int(ep.steps_run) < CFG.steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", servo.METHODS)
 def test_episodes_converge_on_the_sampled_trials(method):
     # The six sampler trials of seed 0 (rotations up to 75 degrees per axis): all converge for

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -174,19 +175,27 @@ def velocity_errors(eps, T_cdo, gain: float = 1.0):
     return unc, np.linalg.norm(e, axis=-1), d2
 
 
+def chi2_cdf(x, dof: int):
+    """Chi-square CDF for an even ``dof`` of any size, at ``x`` (a float or an array): one minus
+    the closed-form upper tail ``sum_{k < dof/2} Poisson(k; x/2)``, summed in log space so that
+    a large ``dof`` (the mean of hundreds of NEES values) does not overflow."""
+    if dof % 2 or dof <= 0:
+        raise ValueError(f"dof must be even and positive, got {dof}")
+    h = np.maximum(np.asarray(x, float), 1e-300)[..., None] / 2.0
+    k = np.arange(dof // 2)
+    lp = -h + k * np.log(h) - np.array([math.lgamma(i + 1.0) for i in k])
+    m = lp.max(-1, keepdims=True)
+    out = 1.0 - np.exp(m[..., 0]) * np.exp(lp - m).sum(-1)
+    return np.where(np.asarray(x, float) > 0, out, 0.0)
+
+
+@functools.cache
 def chi2_quantile(p: float, dof: int) -> float:
-    """Chi-square quantile for an even ``dof`` (closed-form CDF, bisection)."""
-    if dof % 2:
-        raise ValueError("even dof only")
-
-    def cdf(x):
-        h = x / 2.0
-        return 1.0 - math.exp(-h) * sum(h**k / math.factorial(k) for k in range(dof // 2))
-
-    lo, hi = 0.0, 10.0 * dof + 100.0
+    """Chi-square quantile for an even ``dof`` (:func:`chi2_cdf`, bisection)."""
+    lo, hi = 0.0, dof + 40.0 * math.sqrt(2.0 * dof) + 100.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+        lo, hi = (mid, hi) if float(chi2_cdf(mid, dof)) < p else (lo, mid)
     return 0.5 * (lo + hi)
 
 
@@ -320,6 +329,7 @@ __all__ = [
     "Sizes",
     "episodes",
     "velocity_errors",
+    "chi2_cdf",
     "chi2_quantile",
     "pearson",
     "keypoints_out_of_view",

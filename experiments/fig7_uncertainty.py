@@ -22,8 +22,6 @@ median's) and the pooled scatter.
 
 from __future__ import annotations
 
-import functools
-import math
 import os
 import sys
 
@@ -35,40 +33,16 @@ NAME = "fig7_uncertainty"
 METHOD = "ekf"
 DOF = 6  # the velocity twist
 R_FROM_STEP = 20  # Pearson r is also given over the steps from this index on
+LATE = f"_from_step_{R_FROM_STEP}"  # the suffix of those keys
 NEES_BAND = (0.025, 0.975)  # the band of the mean NEES over the active episodes
 FEW = 10  # the figure fades the steps averaged over fewer episodes than this
 COLOURS = {"normal": "tab:blue", "adverse": "tab:red", "all": "k"}
 ERR_UNITS = "(SI: m/s, rad/s)"
 
 
-@functools.cache
-def chi2_quantile_even(p: float, dof: int) -> float:
-    """Chi-square quantile for an even ``dof`` of any size: the closed-form upper tail
-    ``sum_{k < dof/2} Poisson(k; x/2)`` summed in log space (no overflow at large ``dof``, where
-    :func:`experiments._common.chi2_quantile` overflows), then bisection."""
-    if dof % 2 or dof <= 0:
-        raise ValueError("even positive dof only")
-    k = np.arange(dof // 2)
-    log_k_fact = np.array([math.lgamma(i + 1.0) for i in k])
-
-    def cdf(x):
-        if x <= 0:
-            return 0.0
-        h = x / 2.0
-        lp = -h + k * math.log(h) - log_k_fact
-        m = lp.max()
-        return 1.0 - math.exp(m) * float(np.sum(np.exp(lp - m)))
-
-    lo, hi = 0.0, dof + 40.0 * math.sqrt(2.0 * dof) + 100.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
 def nees_band(n: int) -> tuple[float, float]:
     """The 95 % band of the mean of ``n`` independent chi-square 6-dof variables."""
-    return tuple(chi2_quantile_even(p, DOF * n) / n for p in NEES_BAND)
+    return tuple(c.chi2_quantile(p, DOF * n) / n for p in NEES_BAND)
 
 
 def _over_time(d2, use, q95):
@@ -128,15 +102,17 @@ def _stats(unc, err, d2, use, q95):
         **_r_summary(r),
         pearson_pooled=c.pearson(unc[use], err[use]),
         pearson_pooled_log=c.pearson(np.log(unc[use] + 1e-12), np.log(err[use] + 1e-12)),
-        steps_from_step_20=int(late.sum()),
-        **_r_summary(r_late, "_from_step_20"),
-        pearson_pooled_from_step_20=c.pearson(unc[late], err[late]),
-        pearson_pooled_log_from_step_20=c.pearson(
-            np.log(unc[late] + 1e-12), np.log(err[late] + 1e-12)
-        ),
+        **{f"steps{LATE}": int(late.sum())},
+        **_r_summary(r_late, LATE),
+        **{
+            f"pearson_pooled{LATE}": c.pearson(unc[late], err[late]),
+            f"pearson_pooled_log{LATE}": c.pearson(
+                np.log(unc[late] + 1e-12), np.log(err[late] + 1e-12)
+            ),
+        },
         over_time=_over_time(d2, use, q95),
         per_episode_r=[c.finite(x) for x in r],
-        per_episode_r_from_step_20=[c.finite(x) for x in r_late],
+        **{f"per_episode_r{LATE}": [c.finite(x) for x in r_late]},
     )
 
 
@@ -203,8 +179,7 @@ def _figure(unc, err, d2, use, sel, res, q95, dt, path):
                 label=f"{k}: coverage {100 * res[k]['coverage_95']:.1f} %",
             )
     x = np.logspace(-1, np.log10(top), 400)
-    h = x / 2
-    a.plot(x, 1 - np.exp(-h) * (1 + h + h * h / 2), "k--", lw=1, label="chi-square 6 dof")
+    a.plot(x, c.chi2_cdf(x, DOF), "k--", lw=1, label="chi-square 6 dof")
     a.axvline(q95, color="0.5", lw=0.8, label=f"chi2_6(0.95) = {q95:.2f}")
     a.set_xscale("log")
     a.set_xlabel("d2 = e^T Sigma_v^-1 e (dimensionless)")
@@ -216,7 +191,7 @@ def _figure(unc, err, d2, use, sel, res, q95, dt, path):
     a = ax[3]
     s = res["all"]
     r_all = np.array([np.nan if x is None else x for x in s["per_episode_r"]])
-    r_late = np.array([np.nan if x is None else x for x in s["per_episode_r_from_step_20"]])
+    r_late = np.array([np.nan if x is None else x for x in s[f"per_episode_r{LATE}"]])
     bins = np.linspace(-1, 1, 41)
     a.hist(
         r_all[np.isfinite(r_all)],
@@ -224,7 +199,7 @@ def _figure(unc, err, d2, use, sel, res, q95, dt, path):
         alpha=0.6,
         label=f"all steps (median {s['pearson_per_episode_median']:.2f})",
     )
-    med_late = s["pearson_per_episode_median_from_step_20"]
+    med_late = s[f"pearson_per_episode_median{LATE}"]
     a.hist(
         r_late[np.isfinite(r_late)],
         bins=bins,
@@ -264,7 +239,7 @@ def _figure(unc, err, d2, use, sel, res, q95, dt, path):
     a.set_xlabel(f"predicted sqrt(tr Sigma_v) {ERR_UNITS}")
     a.set_ylabel(f"actual |v - v_true| {ERR_UNITS}")
     pooled = s["pearson_pooled"]
-    pooled_late = s["pearson_pooled_from_step_20"]
+    pooled_late = s[f"pearson_pooled{LATE}"]
     a.set_title(
         f"(f) all active steps: pooled r = {pooled:.2f}"
         + (f", from step {R_FROM_STEP} on {pooled_late:.2f}" if pooled_late is not None else "")
@@ -314,7 +289,7 @@ def main(argv=None) -> int:
         "(nees_mean_*_band_fraction: the fraction of those steps whose mean lies below, in, "
         "above it); "
         "n-weighted averages of the per-step coverage and mean d2 give the overall ones. "
-        "*_from_step_20: Pearson r over the active steps with index >= 20 only",
+        f"*{LATE}: Pearson r over the active steps with index >= {R_FROM_STEP} only",
         sr_check=dict(
             success_rate=float(np.mean(scores["success"])),
             pearson_unc_from_evaluation_median=float(np.nanmedian(scores["pearson_unc"])),
@@ -336,9 +311,9 @@ def main(argv=None) -> int:
         )
         print(
             f"{'':<8} r per episode median: all steps {_fmt(s['pearson_per_episode_median'])}, "
-            f"from step {R_FROM_STEP} {_fmt(s['pearson_per_episode_median_from_step_20'])};  "
+            f"from step {R_FROM_STEP} {_fmt(s['pearson_per_episode_median' + LATE])};  "
             f"pooled: all steps {_fmt(s['pearson_pooled'])}, from step {R_FROM_STEP} "
-            f"{_fmt(s['pearson_pooled_from_step_20'])}"
+            f"{_fmt(s['pearson_pooled' + LATE])}"
         )
     print(f"wrote {path} ({data['seconds']} s)")
     return 0

@@ -338,6 +338,13 @@ def test_shard_options_are_checked(tmp_path, capsys, argv, message):
 def test_chi2_quantile_matches_known_values():
     assert _common.chi2_quantile(0.95, 6) == pytest.approx(12.5916, abs=1e-4)
     assert _common.chi2_quantile(0.5, 2) == pytest.approx(2 * math.log(2), abs=1e-9)
+    # a mean of 300 velocity NEES values is a chi-square of 1800 dof: no overflow there
+    chi2 = pytest.importorskip("scipy.stats").chi2
+    assert _common.chi2_quantile(0.025, 1800) == pytest.approx(chi2.ppf(0.025, 1800), rel=1e-12)
+    x = [0.0, 1.0, 12.59, 1e3]
+    np.testing.assert_allclose(_common.chi2_cdf(x, 6), chi2.cdf(x, 6), rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="dof must be even"):
+        _common.chi2_cdf(1.0, 3)
 
 
 def test_box_clearance_is_zero_inside_and_the_gap_outside():

@@ -10,7 +10,10 @@ converged (a wrong pose reported as good), and the median time of one jitted cal
 
 ``--from-truth`` adds a row refined from the true pose itself: where the refinement's objective
 has its minimum (a case that does not stay within 1 px of the truth fails from any start).
-``--basin N`` adds N cases per part from starts of 6-40 px (the network's PnP range) and prints
+``--tracked`` adds a row started 1-3 px from the truth on the same renders (a tracking filter's
+prior, :func:`benchmarks.edge_cases.restarted`). ``--presets`` times ``RefineConfig()`` and the presets ``TRACKING``, ``WIDE`` and ``SINGLE_PATH``
+side by side on the normal renders, from the cases' starts and from 1-3 px starts, one call of
+each in turn per case, with each one's ratio to the defaults' time. ``--basin N`` adds N cases per part from starts of 6-40 px (the network's PnP range) and prints
 the share converged per bin of start error. Calibration: over the ``ok`` cases, the share of model
 keypoints whose true projection lies inside the 95 % ellipse of ``edges.keypoints(...,
 inflate=1)`` (the marginal of ``info.cov``), and the factor on ``cov`` that would make it 95 %.
@@ -74,6 +77,49 @@ def _run(cases, obj, jitter: int, from_truth: bool = False, settings=()):
         oks.append(bool(info.ok))
         covs.append(np.asarray(info.cov, np.float64))
     return np.stack(poses), np.array(oks), np.stack(covs), np.array(ms)
+
+
+PRESETS = ("defaults", "TRACKING", "WIDE", "SINGLE_PATH")
+"""The settings ``--presets`` times side by side: ``RefineConfig()`` and the presets of
+:mod:`jaxvs.edges`."""
+
+
+def presets_table(cases, obj, starts: dict) -> list[dict]:
+    """Each of :data:`PRESETS` on the same images and starts, one call of each in turn per case
+    (so that a change of the machine's load falls on all alike): per preset and start set
+    (``starts``: name -> (n, 4, 4) start poses), the median ms of one jitted call, its ratio to
+    the defaults', and the share converged (< 1 px)."""
+    import jax
+
+    from jaxvs import edges
+
+    K = np.asarray(cases[0].K, np.float64)
+    X = np.asarray(obj.keypoints, np.float64)
+    em = edges.model(obj)
+    run = _jitted_refine()
+    cfgs = {"defaults": edges.RefineConfig(), "TRACKING": edges.TRACKING, "WIDE": edges.WIDE,
+            "SINGLE_PATH": edges.SINGLE_PATH}  # fmt: skip
+    T_true = np.stack([c.T_true for c in cases])
+    rows = []
+    for sname, T0 in starts.items():
+        for cfg in cfgs.values():  # compile
+            jax.block_until_ready(run(cases[0].rgb, T0[0], em, K, cfg=cfg))
+        ms = {k: [] for k in cfgs}
+        poses = {k: [] for k in cfgs}
+        for c, T in zip(cases, T0, strict=True):
+            for k, cfg in cfgs.items():
+                t0 = time.perf_counter()
+                T_r, _ = jax.block_until_ready(run(c.rgb, T, em, K, cfg=cfg))
+                ms[k].append(1e3 * (time.perf_counter() - t0))
+                poses[k].append(np.asarray(T_r, np.float64))
+        base = float(np.median(ms["defaults"]))
+        for k in cfgs:
+            final = edge_cases.keypoint_rms_px(np.stack(poses[k]), T_true, X, K)
+            med = float(np.median(ms[k]))
+            rows.append({"starts": sname, "preset": k, "n": len(cases), "median_ms": med,
+                         "hz": 1e3 / med, "ratio_to_defaults": med / base,
+                         "converged_pct": float(100 * np.mean(final < 1.0))})  # fmt: skip
+    return rows
 
 
 def _coverage(cases, poses, oks, covs, X, K):
@@ -193,6 +239,16 @@ def main(argv=None) -> None:
         action="store_true",
         help="also refine from the true pose (where the objective's minimum lies)",
     )
+    ap.add_argument(
+        "--tracked",
+        action="store_true",
+        help="also refine from starts 1-3 px off on the same renders (a tracking filter's prior)",
+    )
+    ap.add_argument(
+        "--presets",
+        action="store_true",
+        help="time the defaults and jaxvs.edges' presets side by side (normal renders)",
+    )
     ap.add_argument("--seed", type=int, default=edge_cases.SEED,
                     help="render seed of the cases (the basin's: seed + 1)")  # fmt: skip
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -207,7 +263,7 @@ def main(argv=None) -> None:
     print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'part':<10} {'cond':<8} {'method':<10} {'n':>4} {'start':>6} {'px':>7} {'<1px%':>6} "
           f"{'ok%':>6} {'okbad%':>6} {'ms':>7}")  # fmt: skip
-    rows, calib, basin, by_occ = [], [], [], []
+    rows, calib, basin, by_occ, presets = [], [], [], [], []
     for name in args.parts.split(","):
         obj = visp_mbt.load_part(name)
         X = np.asarray(obj.keypoints, np.float64)
@@ -239,6 +295,23 @@ def main(argv=None) -> None:
                 poses, oks, _, ms = _run(cs, obj, 0, from_truth=True, settings=settings)
                 final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
                 r = _row(name, cond, "from-truth", final, np.zeros(len(cs)), oks, ms)
+                rows.append(r)
+                _print(r)
+            if args.presets and cond == "normal":
+                near = edge_cases.restarted(cs, obj, (1.0, 3.0), seed=args.seed)
+                starts = {"3-8 px": np.stack([c.T_start for c in cs]),
+                          "1-3 px": np.stack([c.T_start for c in near])}  # fmt: skip
+                for r in presets_table(cs, obj, starts):
+                    presets.append({"part": name, **r})
+                    print(f"  presets {name} {r['starts']:<6} {r['preset']:<12} "
+                          f"{r['median_ms']:7.1f} ms {r['hz']:6.1f} Hz x{r['ratio_to_defaults']:.2f}"
+                          f" <1px {r['converged_pct']:.0f} %", flush=True)  # fmt: skip
+            if args.tracked:
+                near = edge_cases.restarted(cs, obj, (1.0, 3.0), seed=args.seed)
+                poses, oks, _, ms = _run(near, obj, 0, settings=settings)
+                final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
+                r = _row(name, cond, "tracked", final, np.array([c.start_px for c in near]), oks,
+                         ms)  # fmt: skip
                 rows.append(r)
                 _print(r)
             if binary is not None:
@@ -293,7 +366,8 @@ def main(argv=None) -> None:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"rows": rows, "calibration": calib, "basin": basin,
-                                   "by_occlusion": by_occ, "args": vars(args)}, indent=1))  # fmt: skip
+                                   "by_occlusion": by_occ, "presets": presets,
+                                   "args": vars(args)}, indent=1))  # fmt: skip
         print(f"wrote {out}")
         if basin:
             basin_figure(basin, out.with_suffix(".basin.png"))

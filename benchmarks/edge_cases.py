@@ -34,10 +34,11 @@ import numpy as np
 
 from jaxvs import objects
 
-__all__ = ["SEED", "Case", "cases", "keypoint_rms_px", "perturb", "project"]
+__all__ = ["SEED", "Case", "cases", "keypoint_rms_px", "perturb", "project", "restarted"]
 
 SEED = 40_000  # render dataset seed of the edge cases (module docstring)
 _START_TAG = 0xED6E  # mixed into the start-pose generator's seed
+_RESTART_TAG = 0x7EAC  # the same, for restarted cases
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -193,4 +194,24 @@ def cases(
             T_start, achieved = _start_pose(rng, s.T_co, obj, K, target)
             out.append(Case(s.rgb, K.copy(), np.asarray(s.T_co, np.float64), T_start, achieved,
                             i, float(s.occlusion)))  # fmt: skip
+    return out
+
+
+def restarted(
+    cs: list[Case], part: objects.ObjectModel | str, start_px: float | tuple[float, float],
+    seed: int = SEED,
+) -> list[Case]:  # fmt: skip
+    """The same renders as ``cs`` with new start poses, drawn as :func:`cases` draws them at
+    keypoint errors uniform in ``start_px`` (e.g. (1, 3): a tracking filter's prior), from
+    ``numpy.random.default_rng([seed, index, tag])`` with a tag of their own."""
+    obj = objects.get(part) if isinstance(part, str) else part
+    lo, hi = (float(start_px),) * 2 if np.isscalar(start_px) else map(float, start_px)
+    if not 0 < lo <= hi:
+        raise ValueError(f"start_px must be 0 < min <= max, got {start_px!r}")
+    out = []
+    for c in cs:
+        rng = np.random.default_rng([int(seed), c.index, _RESTART_TAG])
+        target = rng.uniform(lo, hi) if hi > lo else lo
+        T_start, achieved = _start_pose(rng, c.T_true, obj, c.K, target)
+        out.append(dataclasses.replace(c, T_start=T_start, start_px=achieved))
     return out

@@ -1446,7 +1446,9 @@ class Server:
         the client sends (principal point in the middle half of the image).
       refine_cfg: the refinement's :class:`jaxvs.edges.RefineConfig` (None: its defaults;
         :data:`jaxvs.edges.SINGLE_PATH` is two to three times faster on a CPU from a start a
-        few pixels off and converges less often; ``jaxvs serve --refine-paths one``).
+        few pixels off and converges less often, ``jaxvs serve --refine-paths one``;
+        :data:`jaxvs.edges.TRACKING` about three times faster from a tracking prior,
+        ``--refine-paths tracking``).
 
     Raises:
       ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; a

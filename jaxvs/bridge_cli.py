@@ -57,11 +57,13 @@ def add_commands(sub) -> None:
     )
     s.add_argument(
         "--refine-paths",
-        choices=("three", "one"),
+        choices=("three", "one", "tracking"),
         default="three",
         help="--refine edges: refine each start along three paths (jaxvs.edges.RefineConfig's "
-        "defaults) or one (jaxvs.edges.SINGLE_PATH: from a start a few pixels off two to three "
-        "times faster on a CPU, converges less often)",
+        "defaults), one (jaxvs.edges.SINGLE_PATH: from a start a few pixels off two to three "
+        "times faster on a CPU, converges less often) or three with the finest level's accepted "
+        "where it hardly moves its start (jaxvs.edges.TRACKING: from a tracking prior about "
+        "three times faster on a CPU, converges slightly less often)",
     )
     s.add_argument(
         "--verbose",
@@ -109,12 +111,13 @@ def _read_pose(path: str):
 
 
 def _refine_cfg(paths: str):
-    """``--refine-paths``: None (the defaults, three paths) or :data:`jaxvs.edges.SINGLE_PATH`."""
+    """``--refine-paths``: None (the defaults, three paths), :data:`jaxvs.edges.SINGLE_PATH` or
+    :data:`jaxvs.edges.TRACKING`."""
     if paths == "three":
         return None
     from jaxvs import edges
 
-    return edges.SINGLE_PATH
+    return edges.SINGLE_PATH if paths == "one" else edges.TRACKING
 
 
 def configure_logging(verbose: bool) -> None:

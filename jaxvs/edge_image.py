@@ -13,7 +13,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["prepare", "bilinear"]
+__all__ = ["prepare", "channel_pyramid", "gradient_levels", "bilinear"]
 
 
 def _channels(image, colour: bool):
@@ -45,19 +45,32 @@ def _gradient(x):
     return jnp.concatenate([gx, gy], axis=-1)
 
 
+def channel_pyramid(image, levels: int, colour: bool = False):
+    """The channels of an image at ``levels`` scales: a tuple of ``(H_l, W_l, C)`` float32
+    arrays (the grey level, or R, G and B with ``colour``), level ``l`` at scale ``2^-l`` (2x2
+    averages; odd sizes drop the last row or column)."""
+    g = _channels(jnp.asarray(image), colour)
+    out = [g]
+    for _ in range(1, levels):
+        h, w = (g.shape[0] // 2) * 2, (g.shape[1] // 2) * 2
+        g = g[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean((1, 3))
+        out.append(g)
+    return tuple(out)
+
+
+def gradient_levels(channels, blur: float = 1.0):
+    """``(H_l, W_l, 2C)`` gradients (``d/du`` of the ``C`` channels, then ``d/dv``) of the
+    blurred ``(H_l, W_l, C)`` channel images ``channels`` (:func:`channel_pyramid`), grey
+    levels per pixel of each level."""
+    return tuple(_gradient(_blur(g, blur) if blur > 0 else g) for g in channels)
+
+
 def prepare(image, levels: int, blur: float = 1.0, colour: bool = False):
     """The gradient pyramid of an image: a tuple of ``levels`` arrays ``(H_l, W_l, 2C)``
     (``d/du`` of the ``C`` channels, then ``d/dv``, of the blurred image, grey levels per pixel
     of that level; ``C = 3`` for an RGB image with ``colour``, else 1, the grey level), level
     ``l`` at scale ``2^-l`` (2x2 averages; odd sizes drop the last row or column)."""
-    g = _channels(jnp.asarray(image), colour)
-    out = []
-    for level in range(levels):
-        if level:
-            h, w = (g.shape[0] // 2) * 2, (g.shape[1] // 2) * 2
-            g = g[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean((1, 3))
-        out.append(_gradient(_blur(g, blur) if blur > 0 else g))
-    return tuple(out)
+    return gradient_levels(channel_pyramid(image, levels, colour), blur)
 
 
 def bilinear(img, uv):

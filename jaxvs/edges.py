@@ -39,7 +39,8 @@ several paths: coarse to fine on the contour alone (the wider basin), coarse to 
 edge (the more precise from a near start), and at the finest level alone (a start already in
 its basin keeps it); the pose with the lowest final robust residual wins. The finest-level
 path runs first: where it is trusted and has hardly moved its start (a tracked pose), the
-coarse paths are skipped (:attr:`RefineConfig.early_accept_px`).
+coarse paths are skipped (:attr:`RefineConfig.early_accept_px`), and with them the coarser
+levels' gradients.
 
 ``info.cov`` is ``s^2 (sum_i w_i a_i^T a_i)^-1 n_used / n_ind`` (``a_i = n_i^T H_i``, ``s^2`` the
 weighted residual variance): neighbouring edge points share their errors (blur, the model's
@@ -63,7 +64,7 @@ import numpy as np
 from jaxvs import _linalg as la
 from jaxvs import _precision, ekf, se3, so3
 from jaxvs._checks import as_float, choice, finite_positive, int_at_least
-from jaxvs.edge_image import bilinear, prepare
+from jaxvs.edge_image import bilinear, channel_pyramid, gradient_levels, prepare
 from jaxvs.edge_model import EdgeModel, model
 
 __all__ = [
@@ -71,6 +72,8 @@ __all__ = [
     "RefineConfig",
     "RefineInfo",
     "SINGLE_PATH",
+    "TRACKING",
+    "WIDE",
     "model",
     "refine",
     "keypoints",
@@ -127,6 +130,9 @@ class RefineConfig:
       fine_path: each start is also refined at the finest level alone (a start already in
         that level's basin keeps it where the coarse levels' merged edges would move it out),
         the lowest final score winning among all paths.
+      wide_path: each start is also refined coarse to fine on the contour from one more,
+        coarser level (``levels + 1``, its iterations those of the coarsest level): a wider
+        basin, the lowest final score winning among all paths.
       early_accept_px: with ``fine_path``, the finest level alone is tried first; where it
         ends ``ok`` having moved its best start by at most this (the part's rim, px), the
         coarse paths are skipped: a start already at that level's minimum (a tracked pose)
@@ -171,6 +177,7 @@ class RefineConfig:
     jitter_px: float = 6.0
     max_score: float = 0.55
     fine_path: bool = True
+    wide_path: bool = False
     early_accept_px: float = 0.5
 
     def __post_init__(self):
@@ -208,7 +215,7 @@ class RefineConfig:
         int_at_least(self.mask_px, "mask_px", 0)
         if not (math.isfinite(self.blur) and self.blur >= 0):
             raise ValueError(f"blur must be a finite number >= 0, got {self.blur!r}")
-        for name in ("colour", "fine_path"):
+        for name in ("colour", "fine_path", "wide_path"):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not (math.isfinite(self.margin_px) and self.margin_px >= 0):
@@ -245,6 +252,20 @@ SINGLE_PATH = RefineConfig(coarse="contour", fine_path=False, iterations=(4, 4, 
 """One path per start (coarse to fine on the contour): from a start a few pixels off, two to
 three times faster than the defaults on a CPU, and converges less often (BENCHMARKS.md, "Edge
 refinement"); from a tracked pose the defaults often need their finest-level path alone."""
+
+TRACKING = RefineConfig(early_accept_px=6.0)
+"""The defaults, with the finest-level path accepted where it ends trusted within 6 px (the
+part's rim) of its start: from a tracking filter's prior (1-3 px off) mostly the finest level
+alone runs, about three times faster on a CPU than the defaults, which accept it only within
+0.5 px; the three paths still decide from starts farther off. Measured to converge slightly
+less often than the defaults (BENCHMARKS.md, "Edge refinement")."""
+
+WIDE = RefineConfig(wide_path=True)
+"""The defaults with a fourth path per start, coarse to fine on the contour from one more,
+coarser pyramid level (a reach of 48 px at ``search_px=6``), for starts without a filter's
+prior (PnP on a network's keypoints): from starts 6-20 px off it converges markedly more often
+than the defaults, and about as often from a prior 1-8 px off, for one more path's time
+(BENCHMARKS.md, "Edge refinement")."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -607,7 +628,17 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
         starts = as_float(starts, "starts", ("S", 4, 4)).astype(dtype)
         all_T = jnp.concatenate([all_T, starts])
     size = (image.shape[1], image.shape[0])
-    pyr = prepare(image, cfg.levels, cfg.blur, cfg.colour)
+    # The finest level's gradient first; the coarser ones only where a coarse path runs.
+    fine_pyr = gradient_levels(channel_pyramid(image, 1, cfg.colour), cfg.blur)
+
+    n_levels = cfg.levels + 1 if cfg.wide_path else cfg.levels
+
+    def full_pyr():
+        if n_levels == 1:
+            return fine_pyr
+        coarse = channel_pyramid(image, n_levels, cfg.colour)[1:]
+        return fine_pyr + gradient_levels(coarse, cfg.blur)
+
     # A start that is not a finite pose in front of the camera is not refined.
     C0, t0 = se3.to_rt(all_T)
     usable = jnp.all(jnp.isfinite(all_T), (-1, -2)) & (t0[:, 2] > 0)
@@ -620,17 +651,22 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
     n_coarse = min(em.size, max(cfg.n_active, em.size // _COARSE_SHARE))
     coarse_em = _take(em, jax.lax.top_k(em.priority, n_coarse)[1]) if cfg.levels > 1 else em
 
-    def one(t, C, top=None, contour=False):
-        t, C = _refine_from(pyr, t, C, em, coarse_em, K, cfg, size, top, contour)
+    wide_cfg = dataclasses.replace(
+        cfg, levels=cfg.levels + 1, iterations=cfg.iterations[:1] + cfg.iterations, wide_path=False
+    )
+
+    def one(pyr, t, C, top=None, contour=False, wide=False):
+        c = wide_cfg if wide else cfg
+        t, C = _refine_from(pyr, t, C, em, coarse_em, K, c, size, top, contour)
         C = so3.exp(so3.log(C))  # re-orthonormalise
         return (t, C), _assess(pyr, t, C, em, K, cfg, size)
 
     n_starts = t0.shape[0]
 
-    def each(top=None, contour=False):
+    def each(pyr, top=None, contour=False, wide=False):
         if n_starts == 1:  # one start: no batch axis to carry through the loops
-            return jax.tree.map(lambda x: x[None], one(t0[0], C0[0], top, contour))
-        return jax.vmap(lambda t, C: one(t, C, top, contour))(t0, C0)
+            return jax.tree.map(lambda x: x[None], one(pyr, t0[0], C0[0], top, contour, wide))
+        return jax.vmap(lambda t, C: one(pyr, t, C, top, contour, wide))(t0, C0)
 
     def pick(paths):
         """The lowest final score among ``paths`` (each over every start)."""
@@ -654,14 +690,16 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
         )
 
     def coarse_paths():
-        return [each(contour=mode == "contour") for mode in _coarse_modes(cfg)]
+        pyr = full_pyr()
+        paths = [each(pyr[: cfg.levels], contour=mode == "contour") for mode in _coarse_modes(cfg)]
+        return paths + ([each(pyr, contour=True, wide=True)] if cfg.wide_path else [])
 
     if not (cfg.fine_path and cfg.levels > 1):
         return pick(coarse_paths())
     # Each start also refined at the finest level alone: a start already in the finest
     # level's basin keeps it, where the coarse levels' merged edges could move it out. It
     # runs first; a trusted result that hardly moved its start skips the coarse paths.
-    fine = each(top=0)
+    fine = each(fine_pyr, top=0)
     if cfg.early_accept_px <= 0:
         return pick(coarse_paths() + [fine])
     fast = pick([fine])

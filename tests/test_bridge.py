@@ -752,7 +752,11 @@ def test_the_refinement_settings_reach_the_server(monkeypatch, image_server):
     same = bridge.Server(CFG, image_detector=fake, refine="edges", refine_cfg=edges.RefineConfig())
     assert same.servo.refiner is default.servo.refiner  # the defaults, named or not: shared
     seen = refuse_to_serve(monkeypatch)
-    for paths, expected in (("one", edges.SINGLE_PATH), ("three", None)):
+    for paths, expected in (
+        ("one", edges.SINGLE_PATH),
+        ("tracking", edges.TRACKING),
+        ("three", None),
+    ):
         argv = ["serve", "--refine", "edges", "--refine-paths", paths, "--quiet"]
         assert cli.main(argv) == 2  # the stand-in refuses to start
         assert seen["kw"]["refine_cfg"] == expected

@@ -337,6 +337,42 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
     assert float(info_b.score) == pytest.approx(float(info_c.score), abs=1e-6)
 
 
+def test_the_tracking_settings_take_the_finest_level_from_a_tracking_prior(cases, scene_k):
+    """``TRACKING`` accepts the finest level alone where it ends trusted within a few pixels of
+    its start: from a prior 2 px off (a tracking filter's) its answer is the finest-level
+    refinement's, and within 1 px of the truth."""
+    _, K = scene_k
+    name, img, T = cases[1]
+    obj = objects.get(name)
+    em = edges.model(obj)
+    X = np.asarray(obj.keypoints, np.float64)
+    start = jnp.asarray(_start(T, X, K, 2.0), jnp.float32)
+    run = jax.jit(edges.refine, static_argnames="cfg")
+    T_t, info_t = run(img, start, em, K, cfg=edges.TRACKING)
+    T_f, info_f = run(img, start, em, K, cfg=edges.RefineConfig(levels=1, iterations=8))
+    assert bool(info_t.ok)
+    np.testing.assert_allclose(np.asarray(T_t), np.asarray(T_f), atol=1e-6)
+    assert _kp_rms(np.asarray(T_t, np.float64), T, X, K) < 1.0
+    assert edges.TRACKING.early_accept_px > edges.RefineConfig().early_accept_px
+
+
+def test_the_wide_settings_reach_farther_than_the_defaults(cases, scene_k):
+    """``WIDE``'s fourth path, coarse to fine on the contour from a fourth, coarser level,
+    reaches a start 18 px off (PnP on a network's keypoints) that the defaults' three levels
+    leave, on this gear view."""
+    _, K = scene_k
+    name, img, T = cases[3]
+    obj = objects.get(name)
+    em = edges.model(obj)
+    X = np.asarray(obj.keypoints, np.float64)
+    start = jnp.asarray(_start(T, X, K, 18.0), jnp.float32)
+    run = jax.jit(edges.refine, static_argnames="cfg")
+    T_w, info_w = run(img, start, em, K, cfg=edges.WIDE)
+    T_d, info_d = run(img, start, em, K, cfg=edges.RefineConfig())
+    assert bool(info_w.ok) and _kp_rms(np.asarray(T_w, np.float64), T, X, K) < 1.0
+    assert _kp_rms(np.asarray(T_d, np.float64), T, X, K) > 10.0
+
+
 @pytest.mark.slow
 def test_refine_is_vmappable(cases, scene_k):
     _, K = scene_k
@@ -389,6 +425,7 @@ def test_bad_poses_and_configurations_are_refused(scene_k):
         (dict(min_points=3), "min_points"),
         (dict(colour="yes"), "colour"),
         (dict(fine_path=1), "fine_path"),
+        (dict(wide_path="no"), "wide_path"),
         (dict(early_accept_px=-1.0), "early_accept_px"),
         (dict(early_accept_px=float("nan")), "early_accept_px"),
         (dict(max_rms_px=0.0), "max_rms_px"),

@@ -28,14 +28,21 @@ from pathlib import Path
 _SERVO_RANGE = (0.1, 0.3)
 
 
-def install(src, names=None, directory=None) -> list[str]:
+def install(src, names=None, directory=None, evaluation=None, evaluated_on=None) -> list[str]:
     """Ship second stages a run wrote: copy ``SRC[/PART]/PART_zoom.npz`` and ``PART.ckpt`` into
     ``directory`` (default ``keypoint_net/weights/zoom``, where the rendered loop and the next
     run's ``--resume`` find them) and record each part's training, held-out figures and
-    learning curve in its ``manifest.json``; return one line per part.
+    learning curve in its ``manifest.json`` (the points already shipped kept, one per step
+    count); return one line per part.
+
+    ``evaluation``: the held-out figures of a run trained without them (``--no-eval``), as
+    ``--evaluate`` writes them (``eval_zoom.json``: part -> ``{"steps_total", "normal",
+    "occluded"}``) for the same weights: they become the part's ``metrics``, and its curve's
+    last point (the run's) gets their medians and ``evaluated_on`` (where they were measured).
 
     Raises:
       FileNotFoundError: a named part has no weights, checkpoint or summary entry in ``src``.
+      ValueError: ``evaluation`` holds figures of a part at other steps than its weights'.
     """
     from keypoint_net import closed_loop, weights
 
@@ -62,11 +69,14 @@ def install(src, names=None, directory=None) -> list[str]:
         for f in (f"{name}_zoom.npz", f"{name}.ckpt"):
             shutil.copyfile(where / f, directory / f)
         info = rec["info"]
+        if evaluation is not None and name in evaluation:
+            rec = _with_evaluation(name, rec, evaluation[name], evaluated_on)
         man[name] = {
             "file": f"{name}_zoom.npz", "checkpoint": f"{name}.ckpt",
             **{k: info.get(k) for k in ("steps_total", "train_seconds_total", "n_train",
                                         "batch_size", "lr", "device", "zoom", "data_seed")},
-            "cov_scale": rec["cov_scale"], "metrics": rec["metrics"], "curve": rec["curve"],
+            "cov_scale": rec["cov_scale"], "metrics": rec["metrics"],
+            "curve": _merged_curve(man.get(name, {}).get("curve", []), rec["curve"]),
         }  # fmt: skip
         r = rec["metrics"]
         figs = [f"{c} {src_}: median {r[c][src_]['median_px']:.2f} px"
@@ -76,6 +86,35 @@ def install(src, names=None, directory=None) -> list[str]:
                                                                    "not evaluated"))  # fmt: skip
     man_path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
     return rows
+
+
+def _merged_curve(shipped: list, run: list) -> list:
+    """The learning curve's points, those already shipped and the run's, one per
+    ``steps_total`` (a run's point adds to a shipped one of the same steps), by steps."""
+    points: dict = {}
+    for p in list(shipped) + list(run):
+        points.setdefault(p.get("steps_total"), {}).update(p)
+    return [points[k] for k in sorted(points, key=lambda k: -1 if k is None else k)]
+
+
+def _with_evaluation(name, rec, ev, evaluated_on) -> dict:
+    """``rec`` (a summary entry) with the held-out figures ``ev`` of its weights."""
+    steps = rec["info"].get("steps_total")
+    if ev.get("steps_total") != steps:
+        raise ValueError(
+            f"evaluation of {name} is of weights at {ev.get('steps_total')} steps, the run's "
+            f"are at {steps}"
+        )
+    metrics = {c: ev[c] for c in ("normal", "occluded") if c in ev}
+    point = {f"{c}_{s}_median_px": metrics[c][s]["median_px"]
+             for c in metrics for s in ("first_stage", "prior", "stage1") if s in metrics[c]}  # fmt: skip
+    curve = [dict(p) for p in rec["curve"]]
+    if not curve or curve[-1].get("steps_total") != steps:
+        curve.append({"steps_total": steps})
+    curve[-1].update(point)
+    if evaluated_on:
+        curve[-1]["evaluated_on"] = str(evaluated_on)
+    return {**rec, "metrics": metrics, "curve": curve}
 
 
 def _earlier(prev, names) -> dict:
@@ -124,6 +163,11 @@ def main(argv=None) -> int:
     ap.add_argument("--install", default=None, metavar="DIR",
                     help="instead of training: ship DIR's second stages (weights, checkpoints, "
                     "manifest with the learning curve) into keypoint_net/weights/zoom")  # fmt: skip
+    ap.add_argument("--evaluation", default=None, metavar="FILE",
+                    help="with --install: held-out figures of the run's weights (the "
+                    "eval_zoom.json --evaluate wrote) for a run trained with --no-eval")  # fmt: skip
+    ap.add_argument("--evaluated-on", default=None, metavar="TEXT",
+                    help="with --evaluation: where those figures were measured")  # fmt: skip
     ap.add_argument("--objects", nargs="+", default=None)
     ap.add_argument("--evaluate", nargs="+", default=None, metavar="FILE",
                     help="instead of training: held-out figures of these second-stage weights "
@@ -170,7 +214,9 @@ def main(argv=None) -> int:
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
     if args.install is not None:
-        for row in install(args.install, args.objects):
+        ev = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
+        for row in install(args.install, args.objects, evaluation=ev,
+                           evaluated_on=args.evaluated_on):  # fmt: skip
             print(row)
         return 0
     if args.out is None:

@@ -192,3 +192,28 @@ def test_install_ships_weights_checkpoint_and_the_learning_curve(tiny, trained, 
     assert zoom.is_zoom(weights.load(ship / "gear_zoom.npz")) and (ship / "gear.ckpt").is_file()
     with pytest.raises(FileNotFoundError, match="no summary entry"):
         train_zoom.install(tmp_path / "run", ["pipe"], directory=ship)
+    # A run trained without held-out figures gets them from an evaluation of its weights.
+    summ["gear"]["metrics"] = {}
+    (run / "summary_zoom.json").write_text(json.dumps(summ))
+    ev = {"gear": {"steps_total": 12, "normal": {"prior": {"median_px": 2.0}},
+                   "occluded": {"prior": {"median_px": 4.0}, "first_stage": {"median_px": 9.0}}}}  # fmt: skip
+    rows = train_zoom.install(tmp_path / "run", directory=ship, evaluation=ev, evaluated_on="cpu")
+    assert rows == ["gear: 12 steps, normal prior: median 2.00 px, occluded prior: median 4.00 px"]
+    man = json.loads((ship / "manifest.json").read_text())
+    assert man["gear"]["metrics"]["occluded"]["prior"]["median_px"] == 4.0
+    assert man["gear"]["curve"][0] == {"steps_total": 6}
+    assert man["gear"]["curve"][-1] == {
+        "steps_total": 12, "normal_prior_median_px": 2.0, "occluded_prior_median_px": 4.0,
+        "occluded_first_stage_median_px": 9.0, "evaluated_on": "cpu",
+    }  # fmt: skip
+    # A later run's curve that lacks a point already shipped keeps it.
+    summ["gear"]["curve"] = [{"steps_total": 6}, {"steps_total": 12}, {"steps_total": 20}]
+    summ["gear"]["info"] = {**info, "steps_total": 20}
+    (run / "summary_zoom.json").write_text(json.dumps(summ))
+    train_zoom.install(tmp_path / "run", directory=ship)
+    man = json.loads((ship / "manifest.json").read_text())
+    assert [p["steps_total"] for p in man["gear"]["curve"]] == [6, 12, 20]
+    assert man["gear"]["curve"][1]["evaluated_on"] == "cpu"
+    ev["gear"]["steps_total"] = 11
+    with pytest.raises(ValueError, match="at 11 steps"):
+        train_zoom.install(tmp_path / "run", directory=ship, evaluation=ev)

@@ -36,10 +36,11 @@ times:
 A search range of ``R`` level pixels is ``R 2^l`` full-resolution pixels: three levels and
 ``R = 6`` reach 24 px. Each start (given, or ``jitter`` ones about ``T_co``) is refined along
 several paths: coarse to fine on the contour alone (the wider basin), coarse to fine on every
-edge (the more precise from a near start), and at the finest level alone (a start already in
-its basin keeps it); the pose with the lowest final robust residual wins. The finest-level
-path runs first: where it is trusted and has hardly moved its start (a tracked pose), the
-coarse paths are skipped (:attr:`RefineConfig.early_accept_px`), and with them the coarser
+edge (the more precise from a near start), at the finest level alone (a start already in
+its basin keeps it) and, with ``wide_path`` (:data:`WIDE`), on the contour from one more,
+coarser level (the widest basin); the pose with the lowest final robust residual wins. The
+finest-level path runs first: where it is trusted and has hardly moved its start (a tracked
+pose), the coarse paths are skipped (:attr:`RefineConfig.early_accept_px`), and with them the coarser
 levels' gradients.
 
 ``info.cov`` is ``s^2 (sum_i w_i a_i^T a_i)^-1 n_used / n_ind`` (``a_i = n_i^T H_i``, ``s^2`` the

@@ -337,6 +337,7 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
     assert float(info_b.score) == pytest.approx(float(info_c.score), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_the_tracking_settings_take_the_finest_level_from_a_tracking_prior(cases, scene_k):
     """``TRACKING`` accepts the finest level alone where it ends trusted within a few pixels of
     its start: from a prior 2 px off (a tracking filter's) its answer is the finest-level
@@ -356,6 +357,7 @@ def test_the_tracking_settings_take_the_finest_level_from_a_tracking_prior(cases
     assert edges.TRACKING.early_accept_px > edges.RefineConfig().early_accept_px
 
 
+@pytest.mark.slow
 def test_the_wide_settings_reach_farther_than_the_defaults(cases, scene_k):
     """``WIDE``'s fourth path, coarse to fine on the contour from a fourth, coarser level,
     reaches a start 18 px off (PnP on a network's keypoints) that the defaults' three levels

@@ -195,6 +195,19 @@ def unreachable(per_trial, reach, object_id, adverse, objects, conditions, ran=N
     return out
 
 
+_REFINE_IMPLIED = {"wide_path": False}
+""":class:`jaxvs.edges.RefineConfig` fields a shard's ``refine_config`` may lack, and the value
+every run whose record lacks them had (the field did not exist: the behaviour it adds was off)."""
+
+
+def shard_refine_config(shard: dict) -> dict | None:
+    """A shard's recorded refinement settings with the fields it lacks at the value it ran
+    (:data:`_REFINE_IMPLIED`), comparable with :func:`refine_config`; None where none is
+    recorded."""
+    rec = shard.get("refine_config")
+    return None if rec is None else {**_REFINE_IMPLIED, **rec}
+
+
 def refine_config() -> dict:
     """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`,
     ``keypoint_net.closed_loop``'s), JSON-ready: shards refined with other settings do not
@@ -245,6 +258,8 @@ def merge(paths) -> dict:
         shards[-1].setdefault("zoom", False)
         shards[-1].setdefault("matmul_precision", "default")  # before full precision
         shards[-1].setdefault("world", "free")  # evaluate's default, before --world
+        if shards[-1].get("refine_config") is not None:
+            shards[-1]["refine_config"] = shard_refine_config(shards[-1])
     first = shards[0]
     method_opts: dict = {}
     for path, sh in zip(paths, shards, strict=True):

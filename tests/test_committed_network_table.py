@@ -69,7 +69,9 @@ def test_each_edge_refined_shard_ran_the_refinement_and_weights_that_ship(path):
     or to a part's weights needs the shards re-run (benchmarks/gpu_session.sh table1-parallel)
     before the table may speak for the code."""
     shard = json.loads(path.read_text())
-    assert shard["refine_config"] == table1_synthetic.refine_config(), path.parent.name
+    assert table1_synthetic.shard_refine_config(shard) == table1_synthetic.refine_config(), (
+        path.parent.name
+    )
     assert shard["trials"] == 30
     for part, sha in shard["weights_sha256"].items():
         assert sha == _common.weights_sha256(part), f"{path.parent.name}: {part}'s weights changed"
@@ -86,6 +88,7 @@ def test_the_tracker_baseline_shards_share_the_edge_tables_trials_and_settings(p
     part = shard["run_objects"][0]
     (ekf,) = [p for p in EDGE_SHARDS if p.parent.name == f"{part}_ekf"]
     ekf = json.loads(ekf.read_text())
-    assert shard["refine_config"] == ekf["refine_config"] == table1_synthetic.refine_config()
+    settings = table1_synthetic.shard_refine_config
+    assert settings(shard) == settings(ekf) == table1_synthetic.refine_config()
     assert shard["per_trial"]["trial_index"] == ekf["per_trial"]["trial_index"]
     assert list(shard["per_trial"]["scores"]) == ["mbt"]

@@ -252,6 +252,19 @@ def test_merge_refuses_shards_that_do_not_make_one_table(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="every object"):  # the worlds agree
         table1_synthetic.merge([paths[0], str(tmp_path / "other.json")])
+    # Refinement settings: a record without a field added since ran without what it adds.
+    first = json.loads(pathlib.Path(paths[0]).read_text())
+    first["refine_config"] = table1_synthetic.refine_config()
+    (tmp_path / "first.json").write_text(json.dumps(first))
+    other["refine_config"] = {k: v for k, v in first["refine_config"].items() if k != "wide_path"}
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="every object"):  # the settings agree
+        table1_synthetic.merge([str(tmp_path / "first.json"), str(tmp_path / "other.json")])
+    other["refine_config"]["wide_path"] = True
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another table: refine_config"):
+        table1_synthetic.merge([str(tmp_path / "first.json"), str(tmp_path / "other.json")])
+    del other["refine_config"]
     other["trials"] = 3
     whole = tmp_path / "whole.json"
     whole.write_text(json.dumps({k: v for k, v in other.items() if k != "per_trial"}))

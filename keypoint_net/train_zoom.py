@@ -2,6 +2,7 @@
 
 ``python -m keypoint_net.train_zoom --out DIR --objects gear zigzag [--resume DIR0] [--budget-s 480]``
 ``python -m keypoint_net.train_zoom --install DIR`` ships a run (:func:`install`)
+``python -m keypoint_net.train_zoom --plot-curve PNG`` plots the shipped learning curve (:func:`plot_curve`)
 
 For each part: camera-size renders (640x480 by default: training, calibration, and held-out
 evaluation at the servo's range, normal and occluded), then training on jittered crops around the
@@ -88,6 +89,57 @@ def install(src, names=None, directory=None, evaluation=None, evaluated_on=None)
     return rows
 
 
+def curve_points(manifest: dict, condition: str = "normal", source: str = "prior") -> dict:
+    """The learning curve of each part in a second stages' ``manifest`` (:func:`install`):
+    ``{part: (steps (P,), median_px (P,))}`` over the points evaluated for ``condition``
+    (``"normal"``, ``"occluded"``) and window ``source`` (``"prior"``, ``"stage1"``,
+    ``"first_stage"``: the full-frame network on the same images), by steps."""
+    import numpy as np
+
+    key = f"{condition}_{source}_median_px"
+    out = {}
+    for part, rec in sorted(manifest.items()):
+        pts = sorted((p["steps_total"], p[key]) for p in rec.get("curve", []) if key in p)
+        if pts:
+            steps, med = zip(*pts, strict=True)
+            out[part] = (np.asarray(steps, np.int64), np.asarray(med, np.float64))
+    return out
+
+
+def plot_curve(manifest_path, out) -> None:
+    """The learning curve of the second stages in ``manifest_path`` as a figure ``out``: per
+    part, the held-out median keypoint error from a prior's windows against total training
+    steps (normal renders solid, occluded dashed; log-log), and the full-frame network's on the
+    same images (dotted)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    man = json.loads(Path(manifest_path).read_text())
+    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    for i, (part, (steps, med)) in enumerate(curve_points(man, "normal").items()):
+        colour = f"C{i}"
+        ax.plot(steps, med, "o-", color=colour, label=f"{part}, normal")
+        occ = curve_points(man, "occluded").get(part)
+        if occ is not None:
+            ax.plot(*occ, "s--", color=colour, alpha=0.7, label=f"{part}, occluded")
+        first = curve_points(man, "normal", "first_stage").get(part)
+        if first is not None:
+            ax.axhline(float(first[1][-1]), color=colour, ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("total training steps")
+    ax.set_ylabel("median keypoint error, px (640 x 480)")
+    ax.set_title("Second stage, held-out, from a prior's windows (dotted: full frame, normal)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def _merged_curve(shipped: list, run: list) -> list:
     """The learning curve's points, those already shipped and the run's, one per
     ``steps_total`` (a run's point adds to a shipped one of the same steps), by steps."""
@@ -163,6 +215,9 @@ def main(argv=None) -> int:
     ap.add_argument("--install", default=None, metavar="DIR",
                     help="instead of training: ship DIR's second stages (weights, checkpoints, "
                     "manifest with the learning curve) into keypoint_net/weights/zoom")  # fmt: skip
+    ap.add_argument("--plot-curve", default=None, metavar="PNG",
+                    help="instead of training: plot the learning curve of the second stages in "
+                    "--install's folder (default keypoint_net/weights/zoom) into PNG")  # fmt: skip
     ap.add_argument("--evaluation", default=None, metavar="FILE",
                     help="with --install: held-out figures of the run's weights (the "
                     "eval_zoom.json --evaluate wrote) for a run trained with --no-eval")  # fmt: skip
@@ -213,6 +268,13 @@ def main(argv=None) -> int:
                     help="skip the held-out evaluation (evaluate the weights elsewhere)")  # fmt: skip
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.plot_curve is not None:
+        from keypoint_net import closed_loop
+
+        folder = Path(args.install) if args.install else closed_loop.ZOOM_DIR
+        plot_curve(folder / "manifest.json", args.plot_curve)
+        print(f"wrote {args.plot_curve}")
+        return 0
     if args.install is not None:
         ev = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
         for row in install(args.install, args.objects, evaluation=ev,

@@ -217,3 +217,28 @@ def test_install_ships_weights_checkpoint_and_the_learning_curve(tiny, trained, 
     ev["gear"]["steps_total"] = 11
     with pytest.raises(ValueError, match="at 11 steps"):
         train_zoom.install(tmp_path / "run", directory=ship, evaluation=ev)
+
+
+def test_the_learning_curve_takes_the_evaluated_points_by_steps(tmp_path):
+    import json
+
+    from keypoint_net import train_zoom
+
+    man = {
+        "gear": {"curve": [
+            {"steps_total": 12, "normal_prior_median_px": 5.0, "normal_first_stage_median_px": 9.0},
+            {"steps_total": 3, "normal_prior_median_px": 20.0},
+            {"steps_total": 7},  # trained, not evaluated
+        ]},
+        "pipe": {"curve": [{"steps_total": 4}]},
+    }  # fmt: skip
+    pts = train_zoom.curve_points(man)
+    assert list(pts) == ["gear"]
+    np.testing.assert_array_equal(pts["gear"][0], [3, 12])
+    np.testing.assert_array_equal(pts["gear"][1], [20.0, 5.0])
+    assert train_zoom.curve_points(man, "normal", "first_stage")["gear"][1].tolist() == [9.0]
+    assert train_zoom.curve_points(man, "occluded") == {}
+    path = tmp_path / "manifest.json"
+    path.write_text(json.dumps(man))
+    train_zoom.plot_curve(path, tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

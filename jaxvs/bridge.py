@@ -1448,7 +1448,8 @@ class Server:
         :data:`jaxvs.edges.SINGLE_PATH` is two to three times faster on a CPU from a start a
         few pixels off and converges less often, ``jaxvs serve --refine-paths one``;
         :data:`jaxvs.edges.TRACKING` about three times faster from a tracking prior,
-        ``--refine-paths tracking``).
+        ``--refine-paths tracking``; :data:`jaxvs.edges.WIDE` a wider basin,
+        ``--refine-paths wide``).
 
     Raises:
       ValueError: a non-loopback ``bind`` without ``curve``; an unknown ``refine``; a

@@ -57,13 +57,14 @@ def add_commands(sub) -> None:
     )
     s.add_argument(
         "--refine-paths",
-        choices=("three", "one", "tracking"),
+        choices=("three", "one", "tracking", "wide"),
         default="three",
         help="--refine edges: refine each start along three paths (jaxvs.edges.RefineConfig's "
         "defaults), one (jaxvs.edges.SINGLE_PATH: from a start a few pixels off two to three "
         "times faster on a CPU, converges less often) or three with the finest level's accepted "
         "where it hardly moves its start (jaxvs.edges.TRACKING: from a tracking prior about "
-        "three times faster on a CPU, converges slightly less often)",
+        "three times faster on a CPU, converges slightly less often) or four, the fourth from "
+        "a coarser level (jaxvs.edges.WIDE: a wider basin for 1.3-1.4 times the time)",
     )
     s.add_argument(
         "--verbose",
@@ -111,13 +112,13 @@ def _read_pose(path: str):
 
 
 def _refine_cfg(paths: str):
-    """``--refine-paths``: None (the defaults, three paths), :data:`jaxvs.edges.SINGLE_PATH` or
-    :data:`jaxvs.edges.TRACKING`."""
+    """``--refine-paths``: None (the defaults, three paths), :data:`jaxvs.edges.SINGLE_PATH`,
+    :data:`jaxvs.edges.TRACKING` or :data:`jaxvs.edges.WIDE`."""
     if paths == "three":
         return None
     from jaxvs import edges
 
-    return edges.SINGLE_PATH if paths == "one" else edges.TRACKING
+    return {"one": edges.SINGLE_PATH, "tracking": edges.TRACKING, "wide": edges.WIDE}[paths]
 
 
 def configure_logging(verbose: bool) -> None:

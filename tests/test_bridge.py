@@ -755,6 +755,7 @@ def test_the_refinement_settings_reach_the_server(monkeypatch, image_server):
     for paths, expected in (
         ("one", edges.SINGLE_PATH),
         ("tracking", edges.TRACKING),
+        ("wide", edges.WIDE),
         ("three", None),
     ):
         argv = ["serve", "--refine", "edges", "--refine-paths", paths, "--quiet"]

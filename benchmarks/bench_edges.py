@@ -97,8 +97,7 @@ def presets_table(cases, obj, starts: dict) -> list[dict]:
     X = np.asarray(obj.keypoints, np.float64)
     em = edges.model(obj)
     run = _jitted_refine()
-    cfgs = {"defaults": edges.RefineConfig(), "TRACKING": edges.TRACKING, "WIDE": edges.WIDE,
-            "SINGLE_PATH": edges.SINGLE_PATH}  # fmt: skip
+    cfgs = {k: edges.RefineConfig() if k == "defaults" else getattr(edges, k) for k in PRESETS}
     T_true = np.stack([c.T_true for c in cases])
     rows = []
     for sname, T0 in starts.items():
@@ -297,8 +296,9 @@ def main(argv=None) -> None:
                 r = _row(name, cond, "from-truth", final, np.zeros(len(cs)), oks, ms)
                 rows.append(r)
                 _print(r)
-            if args.presets and cond == "normal":
+            if args.presets or args.tracked:  # the same 1-3 px starts for both rows
                 near = edge_cases.restarted(cs, obj, (1.0, 3.0), seed=args.seed)
+            if args.presets and cond == "normal":
                 starts = {"3-8 px": np.stack([c.T_start for c in cs]),
                           "1-3 px": np.stack([c.T_start for c in near])}  # fmt: skip
                 for r in presets_table(cs, obj, starts):
@@ -307,7 +307,6 @@ def main(argv=None) -> None:
                           f"{r['median_ms']:7.1f} ms {r['hz']:6.1f} Hz x{r['ratio_to_defaults']:.2f}"
                           f" <1px {r['converged_pct']:.0f} %", flush=True)  # fmt: skip
             if args.tracked:
-                near = edge_cases.restarted(cs, obj, (1.0, 3.0), seed=args.seed)
                 poses, oks, _, ms = _run(near, obj, 0, settings=settings)
                 final = edge_cases.keypoint_rms_px(poses, T_true, X, K)
                 r = _row(name, cond, "tracked", final, np.array([c.start_px for c in near]), oks,

@@ -117,6 +117,19 @@ def perturb(T_co: np.ndarray, xi: np.ndarray, centre_o: np.ndarray) -> np.ndarra
     return T_ci @ _exp(np.asarray(xi, np.float64)) @ T_c @ T_co
 
 
+def _start_range(start_px) -> tuple[float, float]:
+    """``start_px`` (a number, or (min, max)) as (min, max), checked."""
+    lo, hi = (float(start_px),) * 2 if np.isscalar(start_px) else map(float, start_px)
+    if not 0 < lo <= hi:
+        raise ValueError(f"start_px must be 0 < min <= max, got {start_px!r}")
+    return lo, hi
+
+
+def _draw(rng: np.random.Generator, lo: float, hi: float) -> float:
+    """A target start error uniform in [lo, hi] (no draw where the range is one value)."""
+    return rng.uniform(lo, hi) if hi > lo else lo
+
+
 def _start_pose(
     rng: np.random.Generator, T_true: np.ndarray, obj: objects.ObjectModel, K: np.ndarray,
     target_px: float,
@@ -177,9 +190,7 @@ def cases(
     from keypoint_net import render
 
     obj = objects.get(part) if isinstance(part, str) else part
-    lo, hi = (float(start_px),) * 2 if np.isscalar(start_px) else map(float, start_px)
-    if not 0 < lo <= hi:
-        raise ValueError(f"start_px must be 0 < min <= max, got {start_px!r}")
+    lo, hi = _start_range(start_px)
     cfg = render.RenderConfig(
         height=height, width=width, distance=tuple(map(float, distance)),
         p_occlude=1.0 if occluded else 0.0,
@@ -190,8 +201,7 @@ def cases(
         for i in range(int(n)):
             s = r.sample(seed, i, occlude=bool(occluded))
             rng = np.random.default_rng([int(seed), i, _START_TAG])
-            target = rng.uniform(lo, hi) if hi > lo else lo
-            T_start, achieved = _start_pose(rng, s.T_co, obj, K, target)
+            T_start, achieved = _start_pose(rng, s.T_co, obj, K, _draw(rng, lo, hi))
             out.append(Case(s.rgb, K.copy(), np.asarray(s.T_co, np.float64), T_start, achieved,
                             i, float(s.occlusion)))  # fmt: skip
     return out
@@ -205,13 +215,10 @@ def restarted(
     keypoint errors uniform in ``start_px`` (e.g. (1, 3): a tracking filter's prior), from
     ``numpy.random.default_rng([seed, index, tag])`` with a tag of their own."""
     obj = objects.get(part) if isinstance(part, str) else part
-    lo, hi = (float(start_px),) * 2 if np.isscalar(start_px) else map(float, start_px)
-    if not 0 < lo <= hi:
-        raise ValueError(f"start_px must be 0 < min <= max, got {start_px!r}")
+    lo, hi = _start_range(start_px)
     out = []
     for c in cs:
         rng = np.random.default_rng([int(seed), c.index, _RESTART_TAG])
-        target = rng.uniform(lo, hi) if hi > lo else lo
-        T_start, achieved = _start_pose(rng, c.T_true, obj, c.K, target)
+        T_start, achieved = _start_pose(rng, c.T_true, obj, c.K, _draw(rng, lo, hi))
         out.append(dataclasses.replace(c, T_start=T_start, start_px=achieved))
     return out

@@ -652,9 +652,12 @@ def refine(image, T_co, edge_model: EdgeModel, K, cfg: RefineConfig = RefineConf
     n_coarse = min(em.size, max(cfg.n_active, em.size // _COARSE_SHARE))
     coarse_em = _take(em, jax.lax.top_k(em.priority, n_coarse)[1]) if cfg.levels > 1 else em
 
-    wide_cfg = dataclasses.replace(
-        cfg, levels=cfg.levels + 1, iterations=cfg.iterations[:1] + cfg.iterations, wide_path=False
-    )
+    wide_cfg = (
+        dataclasses.replace(cfg, levels=n_levels, iterations=cfg.iterations[:1] + cfg.iterations,
+                            wide_path=False)
+        if cfg.wide_path
+        else None
+    )  # fmt: skip
 
     def one(pyr, t, C, top=None, contour=False, wide=False):
         c = wide_cfg if wide else cfg

@@ -118,13 +118,15 @@ def plot_curve(manifest_path, out) -> None:
 
     man = json.loads(Path(manifest_path).read_text())
     fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    occluded = curve_points(man, "occluded")
+    full_frame = curve_points(man, "normal", "first_stage")
     for i, (part, (steps, med)) in enumerate(curve_points(man, "normal").items()):
         colour = f"C{i}"
         ax.plot(steps, med, "o-", color=colour, label=f"{part}, normal")
-        occ = curve_points(man, "occluded").get(part)
+        occ = occluded.get(part)
         if occ is not None:
             ax.plot(*occ, "s--", color=colour, alpha=0.7, label=f"{part}, occluded")
-        first = curve_points(man, "normal", "first_stage").get(part)
+        first = full_frame.get(part)
         if first is not None:
             ax.axhline(float(first[1][-1]), color=colour, ls=":", lw=1)
     ax.set_xscale("log")
@@ -216,8 +218,8 @@ def main(argv=None) -> int:
                     help="instead of training: ship DIR's second stages (weights, checkpoints, "
                     "manifest with the learning curve) into keypoint_net/weights/zoom")  # fmt: skip
     ap.add_argument("--plot-curve", default=None, metavar="PNG",
-                    help="instead of training: plot the learning curve of the second stages in "
-                    "--install's folder (default keypoint_net/weights/zoom) into PNG")  # fmt: skip
+                    help="instead of training: plot the shipped second stages' learning curve "
+                    "(keypoint_net/weights/zoom/manifest.json) into PNG")  # fmt: skip
     ap.add_argument("--evaluation", default=None, metavar="FILE",
                     help="with --install: held-out figures of the run's weights (the "
                     "eval_zoom.json --evaluate wrote) for a run trained with --no-eval")  # fmt: skip
@@ -269,10 +271,11 @@ def main(argv=None) -> int:
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
     if args.plot_curve is not None:
+        if args.install is not None:
+            ap.error("--plot-curve plots the shipped curve; install with --install first")
         from keypoint_net import closed_loop
 
-        folder = Path(args.install) if args.install else closed_loop.ZOOM_DIR
-        plot_curve(folder / "manifest.json", args.plot_curve)
+        plot_curve(closed_loop.ZOOM_DIR / "manifest.json", args.plot_curve)
         print(f"wrote {args.plot_curve}")
         return 0
     if args.install is not None:

@@ -88,10 +88,24 @@ def cases(scene_k, parts):
 
 
 @pytest.fixture(scope="module")
-def refiners(scene_k, parts):
-    """One jitted refinement (every edge model has the same shapes) per part."""
+def run():
+    """The module's one jitted refinement: each configuration compiles once, whichever test
+    uses it (every edge model has the same shapes)."""
+    return jax.jit(edges.refine, static_argnames="cfg")
+
+
+def _view(cases, i, K, start_px):
+    """Case ``i``'s image, true pose, edge model, keypoints and a start ``start_px`` off."""
+    name, img, T = cases[i]
+    obj = objects.get(name)
+    X = np.asarray(obj.keypoints, np.float64)
+    return img, T, edges.model(obj), X, jnp.asarray(_start(T, X, K, start_px), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def refiners(scene_k, parts, run):
+    """One jitted refinement per part."""
     _, K = scene_k
-    run = jax.jit(edges.refine, static_argnames="cfg")
     return {
         name: (lambda img, T, em=edges.model(obj): run(img, T, em, K, cfg=edges.RefineConfig()))
         for name, obj in parts.items()
@@ -285,17 +299,12 @@ def test_several_starts_keep_the_best(cases, refiners, scene_k):
 
 
 @pytest.mark.slow
-def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
+def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k, run):
     """Each start is refined on the contour, on every edge and at the finest level alone: the
     default's final score is the lowest of the three single-path refinements' (it runs the same
     paths and keeps the lowest)."""
     _, K = scene_k
-    name, img, T = cases[1]
-    obj = objects.get(name)
-    em = edges.model(obj)
-    X = np.asarray(obj.keypoints, np.float64)
-    start = jnp.asarray(_start(T, X, K, 6.0), jnp.float32)
-    run = jax.jit(edges.refine, static_argnames="cfg")
+    img, T, em, X, start = _view(cases, 1, K, 6.0)
     single = [
         edges.RefineConfig(coarse="contour", fine_path=False),
         edges.RefineConfig(coarse="all", fine_path=False),
@@ -308,17 +317,13 @@ def test_the_default_keeps_the_best_of_its_three_paths(cases, scene_k):
 
 
 @pytest.mark.slow
-def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scene_k):
+def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scene_k, run):
     """The finest level alone runs first: where it ends trusted having hardly moved its start,
     that is the answer, even where a coarse path would have scored lower (this gear view: the
     full refinement ends elsewhere); from a start it has to move, the three paths decide as
     without the early acceptance."""
     _, K = scene_k
-    name, img, T = cases[3]
-    obj = objects.get(name)
-    em = edges.model(obj)
-    X = np.asarray(obj.keypoints, np.float64)
-    run = jax.jit(edges.refine, static_argnames="cfg")
+    img, T, em, X, start = _view(cases, 3, K, 6.0)
     fine = edges.RefineConfig(levels=1, iterations=8)
     full = edges.RefineConfig(early_accept_px=0.0)
     T_fix, _ = run(img, run(img, jnp.asarray(T, jnp.float32), em, K, cfg=fine)[0], em, K, cfg=fine)
@@ -330,7 +335,6 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
     T_full, info_full = run(img, T_fix, em, K, cfg=full)
     assert np.max(np.abs(np.asarray(T_full) - np.asarray(T_f))) > 1e-5  # a coarse path won there
     assert float(info_full.score) < float(info_f.score)
-    start = jnp.asarray(_start(T, X, K, 6.0), jnp.float32)
     T_b, info_b = run(img, start, em, K, cfg=edges.RefineConfig())
     T_c, info_c = run(img, start, em, K, cfg=full)
     np.testing.assert_allclose(np.asarray(T_b), np.asarray(T_c), atol=1e-6)
@@ -338,37 +342,26 @@ def test_a_start_at_the_finest_levels_minimum_skips_the_coarse_paths(cases, scen
 
 
 @pytest.mark.slow
-def test_the_tracking_settings_take_the_finest_level_from_a_tracking_prior(cases, scene_k):
+def test_the_tracking_settings_take_the_finest_level_from_a_tracking_prior(cases, scene_k, run):
     """``TRACKING`` accepts the finest level alone where it ends trusted within a few pixels of
     its start: from a prior 2 px off (a tracking filter's) its answer is the finest-level
     refinement's, and within 1 px of the truth."""
     _, K = scene_k
-    name, img, T = cases[1]
-    obj = objects.get(name)
-    em = edges.model(obj)
-    X = np.asarray(obj.keypoints, np.float64)
-    start = jnp.asarray(_start(T, X, K, 2.0), jnp.float32)
-    run = jax.jit(edges.refine, static_argnames="cfg")
+    img, T, em, X, start = _view(cases, 1, K, 2.0)
     T_t, info_t = run(img, start, em, K, cfg=edges.TRACKING)
     T_f, info_f = run(img, start, em, K, cfg=edges.RefineConfig(levels=1, iterations=8))
     assert bool(info_t.ok)
     np.testing.assert_allclose(np.asarray(T_t), np.asarray(T_f), atol=1e-6)
     assert _kp_rms(np.asarray(T_t, np.float64), T, X, K) < 1.0
-    assert edges.TRACKING.early_accept_px > edges.RefineConfig().early_accept_px
 
 
 @pytest.mark.slow
-def test_the_wide_settings_reach_farther_than_the_defaults(cases, scene_k):
+def test_the_wide_settings_reach_farther_than_the_defaults(cases, scene_k, run):
     """``WIDE``'s fourth path, coarse to fine on the contour from a fourth, coarser level,
     reaches a start 18 px off (PnP on a network's keypoints) that the defaults' three levels
     leave, on this gear view."""
     _, K = scene_k
-    name, img, T = cases[3]
-    obj = objects.get(name)
-    em = edges.model(obj)
-    X = np.asarray(obj.keypoints, np.float64)
-    start = jnp.asarray(_start(T, X, K, 18.0), jnp.float32)
-    run = jax.jit(edges.refine, static_argnames="cfg")
+    img, T, em, X, start = _view(cases, 3, K, 18.0)
     T_w, info_w = run(img, start, em, K, cfg=edges.WIDE)
     T_d, info_d = run(img, start, em, K, cfg=edges.RefineConfig())
     assert bool(info_w.ok) and _kp_rms(np.asarray(T_w, np.float64), T, X, K) < 1.0

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import T_CO, X_O, K, pose, project, rot
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -134,6 +134,7 @@ def test_recovers_exact_pose_from_noiseless_keypoints(T):
 
 @SETTINGS
 @given(T=poses, seed=st.integers(0, 2**31 - 1))
+@example(T=pose(rot(np.array([0.0, 1.0, 0.0])), [0.0, 0.0, 0.5]), seed=2344)
 def test_agrees_with_opencv_solvepnp_on_noisy_keypoints(T, seed):
     # Both minimise the same sum of squared pixel errors (Q = I). Over 1000 random poses the
     # largest differences were 3e-5 rad and 1.6e-6 m, all due to OpenCV stopping early (its
@@ -144,13 +145,18 @@ def test_agrees_with_opencv_solvepnp_on_noisy_keypoints(T, seed):
     assert ok and bool(info.ok)
     R_cv, _ = cv2.Rodrigues(rvec)
     T_cv = pose(R_cv, tvec.ravel())
-    et, er = _pose_errors(T_est, T_cv)
-    assert er[0] < 2e-4
-    assert et[0] < 1e-5
     cost_ours = np.sum((project(K, np.asarray(T_est), X_O) - z) ** 2)
     cost_cv = np.sum((project(K, T_cv, X_O) - z) ** 2)
     assert cost_ours <= cost_cv * (1 + 1e-9) + 1e-12
     np.testing.assert_allclose(float(info.cost), cost_ours, rtol=1e-8)
+    if T_cv[2, 3] > 0:  # OpenCV's local solver can end in the mirror image behind the camera
+        et, er = _pose_errors(T_est, T_cv)
+        assert er[0] < 2e-4
+        assert et[0] < 1e-5
+    else:  # (a turn of 1 rad about y at 0.5 m, seed 2344): then ours is near the truth
+        assert np.asarray(T_est)[2, 3] > 0
+        et, er = _pose_errors(T_est, T)
+        assert er[0] < 0.05 and et[0] < 0.01
 
 
 def _subset_problems(rng, subsets, n):

@@ -30,7 +30,8 @@
 #                                                (default "ekf pbvs ibvs") one after another,
 #                                                one shard per part and method (EACH=1: a
 #                                                process per part and method, all at once;
-#                                                ZOOM=1: the second stages' keypoints)
+#                                                ZOOM=1: the second stages' keypoints;
+#                                                REFINE_PATHS=wide: a jaxvs.edges.PATHS preset)
 #   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
 #                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
 #                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
@@ -218,7 +219,8 @@ case "$phase" in
           timeout "$left" python3 -m experiments.table1_synthetic --detector network \
             --run-objects "$part" --methods "$m" --render-workers "${WORKERS:-$(( 16 / n ))}" \
             --out "/tmp/shards/${part}_$m" --desired "${DESIRED:-given}" \
-            --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS} ${ZOOM:+--zoom}
+            --refine "${REFINE:-edges}" ${TRIALS:+--trials $TRIALS} ${ZOOM:+--zoom} \
+            ${REFINE_PATHS:+--refine-paths $REFINE_PATHS}
           echo "exit status $? at $(( $(date +%s) - t_call )) s"
         done
       } 2>&1 | clean > "/tmp/shards/log_${job/:/_}.txt" &

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from experiments import _common as c
-from jaxvs import evaluation, servo
+from jaxvs import edges, evaluation, servo
 from jaxvs.detector import COVARIANCES
 
 NAME = "table1_synthetic"
@@ -162,13 +162,15 @@ _SAME = (
 
 
 def variant_suffix(desired="given", covariance="reported", refine=None, zoom=False,
-                   world="free") -> str:  # fmt: skip
-    """The suffix of a table's files for its options: ``_taught``, ``_isotropic``, ``_edges``,
-    ``_zoom`` and ``_arm`` / ``_mjx`` (the free camera and the paper's other defaults add
-    none), in that order."""
+                   world="free", refine_paths="three") -> str:  # fmt: skip
+    """The suffix of a table's files for its options: ``_taught``, ``_isotropic``, ``_edges``
+    (``_edges_wide`` etc. for a preset of :data:`jaxvs.edges.PATHS` other than the defaults'
+    ``"three"``), ``_zoom`` and ``_arm`` / ``_mjx`` (the free camera and the paper's other
+    defaults add none), in that order."""
     suffix = "_taught" if desired == "taught" else ""
     suffix += "_isotropic" if covariance == "isotropic" else ""
     suffix += "_edges" if refine == "edges" else ""
+    suffix += f"_{refine_paths}" if refine == "edges" and refine_paths != "three" else ""
     suffix += "_zoom" if zoom else ""
     return suffix + ("" if world == "free" else f"_{world}")
 
@@ -208,14 +210,16 @@ def shard_refine_config(shard: dict) -> dict | None:
     return None if rec is None else {**_REFINE_IMPLIED, **rec}
 
 
-def refine_config() -> dict:
-    """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`,
-    ``keypoint_net.closed_loop``'s), JSON-ready: shards refined with other settings do not
-    merge. Shards written before the key lack it and merge only with each other."""
+def refine_config(paths: str = "three") -> dict:
+    """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`:
+    ``keypoint_net.closed_loop``'s defaults, or the preset :data:`jaxvs.edges.PATHS` names),
+    JSON-ready: shards refined with other settings do not merge. Shards written before the key
+    lack it and merge only with each other."""
     from keypoint_net import closed_loop
 
+    cfg = closed_loop.REFINE_CFG if paths == "three" else edges.PATHS[paths]
     return {k: list(v) if isinstance(v, tuple) else v
-            for k, v in dataclasses.asdict(closed_loop.REFINE_CFG).items()}  # fmt: skip
+            for k, v in dataclasses.asdict(cfg).items()}  # fmt: skip
 
 
 def _shard_scores(scores, batch, run_objects, objects, reach=None) -> dict:
@@ -386,6 +390,11 @@ def main(argv=None) -> int:
         "from the network's and the filter's prior (edges, the default) or the network's (none)",
     )  # fmt: skip
     p.add_argument(
+        "--refine-paths", choices=list(edges.PATHS), default="three",
+        help="--refine edges: the refinement's settings, the defaults' three paths per start or "
+        "a preset of jaxvs.edges.PATHS (files named ..._edges_NAME)",
+    )  # fmt: skip
+    p.add_argument(
         "--zoom", action="store_true",
         help="--detector network: the keypoints of each part's second stage (crops placed by "
         "the filter's prediction or the full-frame network; keypoint_net/weights/zoom)",
@@ -413,9 +422,11 @@ def main(argv=None) -> int:
                 "--methods, --world: the shards name their world)"
             )
         summary = merge(args.merge)
+        paths = next((k for k in edges.PATHS if summary.get("refine_config") ==
+                      refine_config(k)), "three")  # fmt: skip
         name = "table1_network" + variant_suffix(
             summary.get("desired"), summary.get("covariance"), summary.get("refine"),
-            summary.get("zoom"), summary["world"],
+            summary.get("zoom"), summary["world"], paths,
         )  # fmt: skip
         _write(summary, args.out, f"{name}.json", _label("network", summary["world"]))
         return 0
@@ -431,6 +442,8 @@ def main(argv=None) -> int:
         p.error("--zoom is for --detector network")
     if args.detector == "network":
         args.refine = args.refine or "edges"
+    if args.refine_paths != "three" and args.refine != "edges":
+        p.error("--refine-paths is for --refine edges")
     if run is not None and (any(o not in sizes.objects for o in run) or len(set(run)) < len(run)):
         p.error(f"--run-objects must be distinct parts among {list(sizes.objects)}, got {run}")
     if args.trials is not None:
@@ -453,7 +466,7 @@ def main(argv=None) -> int:
         dets, K = closed_loop.detectors(
             names, workers=args.render_workers, covariance=args.covariance,
             refine=args.refine, with_edges=args.refine == "edges" or "mbt" in methods,
-            zoom=args.zoom,
+            zoom=args.zoom, refine_cfg=edges.PATHS[args.refine_paths],
         )  # fmt: skip
         kw = dict(K=K, detectors=dets, run_objects=run)
         detector = "network (keypoint_net.closed_loop: MuJoCo renders, shipped weights: " + (
@@ -482,7 +495,7 @@ def main(argv=None) -> int:
             }
         summary["matmul_precision"] = MATMUL_PRECISION
         if args.refine == "edges" or "mbt" in methods:
-            summary["refine_config"] = refine_config()
+            summary["refine_config"] = refine_config(args.refine_paths)
     reach = None
     if args.world != "free":  # the trials the arm reaches (the same for every method)
         reach = evaluation.reachable(batch, args.world, sizes.cfg.dt)
@@ -508,7 +521,8 @@ def main(argv=None) -> int:
         note="SR with its Wilson 95 % interval; TE (m), RE (rad), LR mean and std over the "
         "successful trials only. The paper's numbers are real-robot runs with PVNet keypoints.",
     )
-    suffix = variant_suffix(args.desired, args.covariance, args.refine, args.zoom, args.world)
+    suffix = variant_suffix(args.desired, args.covariance, args.refine, args.zoom, args.world,
+                            args.refine_paths)  # fmt: skip
     name = (
         f"table1{suffix}.json" if args.detector == "synthetic" else f"table1_network{suffix}.json"
     )

@@ -112,13 +112,13 @@ def _read_pose(path: str):
 
 
 def _refine_cfg(paths: str):
-    """``--refine-paths``: None (the defaults, three paths), :data:`jaxvs.edges.SINGLE_PATH`,
-    :data:`jaxvs.edges.TRACKING` or :data:`jaxvs.edges.WIDE`."""
+    """``--refine-paths``: None (the defaults, three paths) or the preset
+    :data:`jaxvs.edges.PATHS` names."""
     if paths == "three":
         return None
     from jaxvs import edges
 
-    return {"one": edges.SINGLE_PATH, "tracking": edges.TRACKING, "wide": edges.WIDE}[paths]
+    return edges.PATHS[paths]
 
 
 def configure_logging(verbose: bool) -> None:

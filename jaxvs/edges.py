@@ -75,6 +75,7 @@ __all__ = [
     "SINGLE_PATH",
     "TRACKING",
     "WIDE",
+    "PATHS",
     "model",
     "refine",
     "keypoints",
@@ -267,6 +268,10 @@ coarser pyramid level (a reach of 48 px at ``search_px=6``), for starts without 
 prior (PnP on a network's keypoints): from starts 6-20 px off it converges markedly more often
 than the defaults, and about as often from a prior 1-8 px off, for one more path's time
 (BENCHMARKS.md, "Edge refinement")."""
+
+PATHS = {"three": RefineConfig(), "one": SINGLE_PATH, "tracking": TRACKING, "wide": WIDE}
+"""The settings by the name a command line gives them (``--refine-paths``): the defaults' three
+paths per start, :data:`SINGLE_PATH`, :data:`TRACKING` and :data:`WIDE`."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -695,6 +695,7 @@ def detectors(
     with_edges: bool | None = None,
     zoom: bool = False,
     zoom_weights: dict | None = None,
+    refine_cfg: edges.RefineConfig = REFINE_CFG,
 ) -> tuple[dict, np.ndarray]:
     """Per-part ``(factory, args)`` for :func:`jaxvs.evaluation.evaluate`'s ``detectors``, keyed
     by the parts' names, and the controller intrinsics ``K`` (3, 3) they report in.
@@ -719,6 +720,9 @@ def detectors(
     must be trained for the controller camera (``K`` and image size). ``args`` then ends with
     the second stage's parameters and covariance scale.
 
+    ``refine_cfg``: the edge refinement's :class:`jaxvs.edges.RefineConfig` (default
+    :data:`REFINE_CFG`; :data:`jaxvs.edges.PATHS` names the presets).
+
     Raises:
       keypoint_net.weights.WeightsNotFoundError: a part has no weights (the message names the
         file looked for and the ``jaxvs train-keypoints`` command that makes it).
@@ -728,6 +732,8 @@ def detectors(
       FileNotFoundError, IsADirectoryError: a path that is no file.
     """
     _check_options(covariance, refine)
+    if not isinstance(refine_cfg, edges.RefineConfig):
+        raise ValueError(f"refine_cfg must be a jaxvs.edges.RefineConfig, got {refine_cfg!r}")
     with_edges = refine == "edges" if with_edges is None else bool(with_edges)
     weights = weights or {}
     sources = _sources(object_names)
@@ -755,7 +761,7 @@ def detectors(
             )
         factory = NetworkDetector(name, w.model_cfg, w.vote_cfg, cfg, int(workers),
                                   SCALE * size[1], SCALE * size[0], covariance, refine,
-                                  part=part)  # fmt: skip
+                                  refine_cfg=refine_cfg, part=part)  # fmt: skip
         em = edges.model(_part_model(name, part)) if with_edges else None
         args = (w.params, jnp.float32(w.cov_scale), em)
         if zoom:

@@ -14,7 +14,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from jaxvs import cli, detector, evaluation, objects, scenarios, servo  # noqa: E402
+from jaxvs import cli, detector, edges, evaluation, objects, scenarios, servo  # noqa: E402
 from keypoint_net import closed_loop, render, scene, weights  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -261,6 +261,15 @@ def test_isotropic_network_detector_reports_the_same_keypoints_with_one_covarian
 def test_an_unknown_covariance_is_refused_naming_it():
     with pytest.raises(ValueError, match="covariance must be one of"):
         closed_loop.detectors(["gear"], covariance="diagonal")
+
+
+def test_detectors_pass_the_refinement_settings_to_every_part_and_refuse_others():
+    dets, _ = closed_loop.detectors(["gear", "pipe"], refine="edges", refine_cfg=edges.WIDE)
+    assert all(factory.refine_cfg == edges.WIDE for factory, _ in dets.values())
+    default, _ = closed_loop.detectors(["gear"], refine="edges")
+    assert default["gear"][0].refine_cfg == closed_loop.REFINE_CFG
+    with pytest.raises(ValueError, match="refine_cfg must be a jaxvs.edges.RefineConfig"):
+        closed_loop.detectors(["gear"], refine="edges", refine_cfg={"wide_path": True})
 
 
 # --------------------------------------------------------------------------------------------

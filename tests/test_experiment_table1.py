@@ -98,6 +98,15 @@ def test_variant_suffix_names_every_option_and_the_world_last():
         table1_synthetic.variant_suffix("taught", "isotropic", "edges", True, "arm")
         == "_taught_isotropic_edges_zoom_arm"
     )
+    assert table1_synthetic.variant_suffix(refine="edges", refine_paths="wide") == "_edges_wide"
+    assert table1_synthetic.variant_suffix(refine="none", refine_paths="wide") == ""
+
+
+def test_a_preset_run_records_its_settings_and_merges_under_its_name():
+    wide = table1_synthetic.refine_config("wide")
+    assert wide["wide_path"] is True
+    assert table1_synthetic.refine_config() != wide
+    assert table1_synthetic.refine_config("three") == table1_synthetic.refine_config()
 
 
 def test_unreachable_counts_the_trials_the_arm_misses_and_their_successes():

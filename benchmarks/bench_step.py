@@ -359,7 +359,7 @@ def machine():
 def kernel_counts(fn, args):
     """Kernels in the compiled program: fusions, dots, custom calls, other ops (entry
     computation), and reductions anywhere in it (each costs a one-problem call more than an
-    elementwise kernel: ``jaxvs._linalg.by_batching``)."""
+    elementwise kernel: ``jaxvs._backend.by_batching``)."""
     text = fn.lower(*args).compile().as_text()
     entry = text[text.index("\nENTRY") :]
     ops = re.findall(r"=\s*\S+\s+([a-z][\w-]*)\(", entry)

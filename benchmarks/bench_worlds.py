@@ -65,9 +65,9 @@ if ARGS.no_fusion_emitters:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from jaxvs.cli import demo_keypoints  # noqa: E402
 
 from jaxvs import camera, detector, panda, servo, trials, worlds  # noqa: E402
-from jaxvs.cli import demo_keypoints  # noqa: E402
 
 DT = 1.0 / 30.0
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)

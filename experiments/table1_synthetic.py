@@ -40,10 +40,10 @@ import sys
 
 import jax
 import numpy as np
+from jaxvs.detector import COVARIANCES
 
 from experiments import _common as c
 from jaxvs import edges, evaluation, servo
-from jaxvs.detector import COVARIANCES
 
 NAME = "table1_synthetic"
 METHODS = ("ibvs", "pbvs", "ekf", "ekf-reinit", "mbt")

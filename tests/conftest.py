@@ -21,7 +21,6 @@ os.environ.setdefault(
 )
 
 import jax  # noqa: E402
-
 from jaxvs.cli import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

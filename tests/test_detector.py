@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import HEIGHT, T_CO, WIDTH, X_O, K, pose, project, rot
+from jaxvs.detector import Measurement, SyntheticNoise
 
 from jaxvs import detector
-from jaxvs.detector import Measurement, SyntheticNoise
 
 N = X_O.shape[0]
 KEYS = jax.random.split(jax.random.PRNGKey(0), 4000)

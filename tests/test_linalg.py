@@ -1,4 +1,4 @@
-"""Specification of jaxvs._linalg: the unrolled small-matrix routines agree with NumPy."""
+"""Specification of jaxvs._backend: the unrolled small-matrix routines agree with NumPy."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ from helpers import random_spd
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxvs import _linalg as la
+from jaxvs import _backend as la
 from jaxvs import xla_options
 
 SETTINGS = settings(max_examples=40, deadline=None)

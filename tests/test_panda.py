@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from jaxvs.cli import demo_keypoints
 
 from jaxvs import camera, detector, panda, se3, servo, so3, trials
-from jaxvs.cli import demo_keypoints
 
 CFG = panda.PandaConfig()
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)

@@ -1063,7 +1063,7 @@ def test_velocity_error_statistics_are_against_the_pose_the_episode_servoed_to()
     T_taught = jnp.asarray(pose(rot([0.0, 0.0, 0.3]), [0.01, 0.0, 0.0]), F32) @ ep.T_cdo
     v = jax.vmap(lambda T: control.pbvs_velocity(T, T_taught, 1.0))(ep.T_co) * ep.scale[:, None]
     ep = dataclasses.replace(ep, T_cdo=T_taught, v=v)
-    stats = evaluation._uncertainty_stats(ep, 1.0)
+    stats = evaluation.monte_carlo._uncertainty_stats(ep, 1.0)
     assert float(stats["mean_err"]) < 1e-5
 
 

@@ -1,0 +1,59 @@
+"""The public module names: ``jaxvs.so3`` is :mod:`jaxvs.lie.so3`, the same module object.
+
+:mod:`jaxvs` lists the names (:data:`jaxvs.MODULES`); this module makes ``import jaxvs.so3``,
+``from jaxvs.so3 import exp`` and ``from jaxvs import so3`` resolve to the module in its layer,
+loaded on first use. A name that is only an alias of a renamed module warns
+(``DeprecationWarning``) and names the new one.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.abc
+import importlib.machinery
+import sys
+import warnings
+
+
+class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Finds ``jaxvs.<name>`` for a name in ``modules`` and loads it as the module it names."""
+
+    def __init__(self, modules: dict[str, str], deprecated: dict[str, str]):
+        self.modules = dict(modules)
+        self.deprecated = dict(deprecated)
+
+    def find_spec(self, fullname, path=None, target=None):
+        pkg, _, name = fullname.rpartition(".")
+        if pkg != "jaxvs" or self.modules.get(name, fullname) == fullname:
+            if name not in self.deprecated:
+                return None
+        return importlib.machinery.ModuleSpec(fullname, self)
+
+    def create_module(self, spec):
+        name = spec.name.rpartition(".")[2]
+        if name in self.deprecated:
+            new = self.deprecated[name]
+            warnings.warn(
+                f"jaxvs.{name} is now {new}; import that (the old name will be removed)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            return importlib.import_module(new)
+        return importlib.import_module(self.modules[name])
+
+    def exec_module(self, module):  # the module is loaded already
+        pass
+
+
+def install(modules: dict[str, str], deprecated: dict[str, str] | None = None) -> None:
+    """Resolve ``jaxvs.<name>`` to ``modules[name]`` (and, warning, ``deprecated[name]``)."""
+    if not any(isinstance(f, _Alias) for f in sys.meta_path):
+        # First: an alias is no file, and no other finder may answer for its name.
+        sys.meta_path.insert(0, _Alias(modules, deprecated or {}))
+
+
+def attribute(name: str, modules: dict[str, str]):
+    """``jaxvs.<name>`` as an attribute (``import jaxvs; jaxvs.servo``): the module, imported."""
+    if name in modules:
+        return importlib.import_module(f"jaxvs.{name}")
+    raise AttributeError(f"module 'jaxvs' has no attribute {name!r}")

@@ -1,0 +1,1 @@
+"""Layer 7, interfaces: the command line and the robot bridge."""

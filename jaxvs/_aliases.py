@@ -27,7 +27,11 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         if pkg != "jaxvs" or self.modules.get(name, fullname) == fullname:
             if name not in self.deprecated:
                 return None
-        return importlib.machinery.ModuleSpec(fullname, self)
+        import importlib.util
+
+        target = self.deprecated.get(name) or self.modules[name]
+        origin = importlib.util.find_spec(target).origin  # python -m jaxvs.cli: sys.argv[0]
+        return importlib.machinery.ModuleSpec(fullname, self, origin=origin)
 
     def create_module(self, spec):
         name = spec.name.rpartition(".")[2]
@@ -43,6 +47,14 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def exec_module(self, module):  # the module is loaded already
         pass
+
+    def get_code(self, fullname):
+        """The code of the module the alias names (``python -m jaxvs.cli`` runs it)."""
+        import importlib.util
+
+        name = fullname.rpartition(".")[2]
+        target = self.deprecated.get(name) or self.modules[name]
+        return importlib.util.find_spec(target).loader.get_code(target)
 
 
 def install(modules: dict[str, str], deprecated: dict[str, str] | None = None) -> None:

@@ -18,7 +18,7 @@ of payload each way's worth of copying and the network.
 Run from the repository root: ``python -m benchmarks.bench_bridge [--frames 3000] [--image]
 [--server-cpu CORE] [--server-dispatch sync|async]`` (``--server-cpu`` pins the server:
 ``jaxvs serve --cpu CORE``; ``--server-dispatch`` is passed as ``jaxvs serve --dispatch``).
-Targets (issue 7): median <= 1 ms, p99 <= 5 ms (keypoint frames).
+Targets: median <= 1 ms, p99 <= 5 ms (keypoint frames).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from benchmarks.bench_step import machine
 from jaxvs import evaluation, servo
 from keypoint_net import closed_loop, scene, voting
 
-TARGET_HZ = 30.0  # one trial on one H100 (issue 6)
+TARGET_HZ = 30.0  # the target: one trial on one H100
 OBJECT = "gear"
 
 

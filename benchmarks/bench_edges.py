@@ -19,9 +19,9 @@ keypoints whose true projection lies inside the 95 % ellipse of ``edges.keypoint
 inflate=1)`` (the marginal of ``info.cov``), and the factor on ``cov`` that would make it 95 %.
 
 Run: ``python -m benchmarks.bench_edges --n 200 --basin 100 --visp --out
-experiments/results/edges/refine.json`` (a few minutes per part on a 2-core CPU: rendering is
-most of it). ``l_bracket`` (:func:`benchmarks.visp_mbt.l_bracket`) is a user's STL, not a
-built-in part; ``--seed`` gives cases other than those the defaults were chosen on.
+experiments/results/edges/refine.json`` (rendering the cases is most of its time).
+``l_bracket`` (:func:`benchmarks.visp_mbt.l_bracket`) is a user's STL, not a built-in part;
+``--seed`` gives cases other than those the defaults were chosen on.
 """
 
 from __future__ import annotations

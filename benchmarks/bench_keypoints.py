@@ -10,7 +10,7 @@ Printed:
     two segmentation passes, one RGB pass and the randomisation and post-processing), and of a
     bare RGB pass.
 
-Targets (issue 5): >= 10 fps at 240x320 on the 2-core CPU, >= 100 fps at 480x640 on one H100.
+Targets: >= 10 fps at 240x320 on a 2-core CPU, >= 100 fps at 480x640 on one H100.
 Run from the repository root: ``python -m benchmarks.bench_keypoints [--frames 20]``.
 """
 

@@ -20,7 +20,8 @@ Run from the repository root, e.g.::
     python -m benchmarks.bench_worlds --gpu                     # on a GPU: large batches
 
 ``--no-fusion-emitters`` sets ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` before JAX starts
-(it must come before the first computation); see BENCHMARKS.md "## Worlds" for why.
+(it must come before the first computation); :data:`jaxvs.xla_options.CPU_OPTIONS` says why
+jaxvs's own programs compile without them.
 """
 
 from __future__ import annotations
@@ -65,13 +66,13 @@ if ARGS.no_fusion_emitters:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jaxvs.cli import demo_keypoints  # noqa: E402
+from jaxvs.demo_part import demo_keypoints  # noqa: E402
 
 from jaxvs import camera, detector, panda, servo, trials, worlds  # noqa: E402
 
 DT = 1.0 / 30.0
 K = camera.intrinsics(615.0, 615.0, 320.0, 240.0)
-X_O = demo_keypoints().astype(np.float32)  # the demo part of jaxvs.cli, 9 keypoints
+X_O = demo_keypoints().astype(np.float32)  # the demo part (jaxvs.demo_part), 9 keypoints
 
 
 def _ints(s, default):

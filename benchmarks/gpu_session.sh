@@ -1,53 +1,91 @@
 #!/usr/bin/env bash
-# The GPU recipe behind the shipped weights and the GPU rows of BENCHMARKS.md, one phase per
-# device call (a call has at most 10 minutes; everything is written under $OUT as it finishes,
-# so a call cut short still returns what is done).
+# Named jobs for a GPU machine: training the keypoint networks, the GPU benchmarks, and the
+# rendered-loop tables in shards. Run from the repository root:
 #
-#   bash benchmarks/gpu_session.sh train-bench   # gear weights, then the GPU benchmarks with them
-#                                                (BUDGET=seconds from the call's start, default 300)
-#   bash benchmarks/gpu_session.sh train-rest    # the other four parts
-#   bash benchmarks/gpu_session.sh train-parallel gear zigzag   # one process per part, sharing
-#                                                the GPU (BUDGET seconds, all in, default 450;
-#                                                INIT=shipped trains the shipped files further,
-#                                                LR, BATCH: peak learning rate, batch size)
-#   bash benchmarks/gpu_session.sh train-zoom gear zigzag  # second-stage crop networks, one
-#                                                process per part (BUDGET, TOTAL: the schedule's
-#                                                seconds over all runs, RESUME=DIR, RUN, COUNT)
-#   bash benchmarks/gpu_session.sh bridge        # the image-frame bridge benchmark alone
-#   bash benchmarks/gpu_session.sh table1-network  # the image-frame bridge, then Table I in the
-#                                                rendered closed loop with the shipped weights
-#                                                (TRIALS per part and condition, default 10)
-#   bash benchmarks/gpu_session.sh table1-shard gear zigzag  # the full network Table I (30
-#                                                trials), one shard per part, one process each,
-#                                                while BUDGET (default 540) lasts; merge the
-#                                                shards with table1_synthetic --merge;
-#                                                DESIRED=taught: the teach-by-showing table
-#   REFINE=edges METHODS="ibvs pbvs ekf mbt" bash benchmarks/gpu_session.sh table1-shard gear
-#                                                the same with the edge refinement in the loop
-#                                                (REFINE, default none) and these methods
-#   REFINE=edges TRIALS=30 bash benchmarks/gpu_session.sh table1-parallel gear zigzag cat pipe connector
-#                                                the same shards, every part at once, METHODS
-#                                                (default "ekf pbvs ibvs") one after another,
-#                                                one shard per part and method (EACH=1: a
-#                                                process per part and method, all at once;
-#                                                ZOOM=1: the second stages' keypoints;
-#                                                REFINE_PATHS=wide: a jaxvs.edges.PATHS preset)
-#   bash benchmarks/gpu_session.sh closed-loop   # the rendered closed loop alone, batches 1, 64
-#                                                and 1024 (CL_TIMEOUT, CL1024_TIMEOUT seconds;
-#                                                CL_SMALL=0: batch 1024 alone, CL1024_STEPS)
-#   bash benchmarks/gpu_session.sh precision zigzag  # eval-keypoints on the shipped weights twice,
-#                                                XLA's default matmul precision (TF32 on the
-#                                                GPU) and JAX_DEFAULT_MATMUL_PRECISION=highest,
-#                                                to compare with the CPU's figures
+#   OUT=DIR [VAR=VALUE ...] bash benchmarks/gpu_session.sh JOB [PART...]
 #
-# Needs the MuJoCo/MJX wheels, PyOpenGL and pyzmq (for bench_bridge; the device has none) in
-# .whl/ (WHL=DIR: another folder of wheels, e.g. those training needs alone) and the
-# GL runtime debs in .gl/ (see the device notes in BENCHMARKS.md); renders with EGL on the
-# device's GPU. On 2026-12-15 a 150 s gear training (BUDGET=150) was far too short (ADD-0.1d 0 %,
-# keypoint error 28 px against the shipped 15 px): give the training 300 s or more.
+# Every job writes under $OUT as it goes, so a job stopped by a time limit still leaves what it
+# finished. BUDGET, where a job takes one, is in seconds counted from the script's start, so the
+# setup below is on its clock. PART is a built-in part: gear, zigzag, cat, pipe, connector.
+#
+# Setup, before every job: the GL runtime packages in .gl/*.deb are unpacked into / (for
+# MuJoCo's EGL rendering on the GPU); the wheels in .whl/ (WHL=DIR: another folder; MuJoCo/MJX,
+# PyOpenGL, pyzmq for bench_bridge, or whatever the job needs that the machine lacks) are
+# installed into /tmp/site without their dependencies; PYTHONPATH=/tmp/site:$PWD,
+# MUJOCO_GL=egl, JAXVS_CACHE_DIR=/tmp/jaxvs-cache, XLA_PYTHON_CLIENT_MEM_FRACTION=0.6 (jobs
+# with several processes split 0.85 of the GPU's memory between them instead) and
+# PYTHONUNBUFFERED=1; $OUT/gpu.txt gets the GPU's name and memory (nvidia-smi), which most jobs
+# fold into their log and remove.
+#
+# Jobs (defaults in brackets):
+#
+#   train-bench       Train the gear network (python -m keypoint_net.train_all, 4000 renders,
+#                     batch 32, 192 x 256 crops, bfloat16) for what is left of BUDGET [300],
+#                     then, with those weights: bench_keypoints (--frames 50 --renders 20),
+#                     bench_closed_loop (batches 1, 64, 1024; 20 steps; 16 render workers) and
+#                     the image-frame bridge benchmark. Writes gear.npz, summary.json,
+#                     log_gear.txt, bench.txt.
+#   train-rest        The same training for zigzag, cat, pipe and connector, on a budget of
+#                     540 s from the start. Writes PART.npz, summary.json, log_rest.txt.
+#   train-parallel PART...
+#                     One train_all process per part, all at once on the GPU (widths 16 32 48
+#                     96 128, context blocks 2 4, bfloat16, 16 / n render workers each). Each
+#                     trains on the clock (TrainConfig.seconds) for what is left of BUDGET
+#                     [450, whole seconds; at least 200 must be left after the setup].
+#                     COUNT [6000] renders, BATCH [32], LR [2e-3] peak learning rate, CROP
+#                     ["128 160"], INIT=shipped|DIR: train the files there further (their
+#                     widths must be the ones above). Writes PART.npz, summary_PART.json and
+#                     logs.txt (every part's log, progress bars thinned).
+#   train-zoom PART...
+#                     Second-stage (zoom-in crop) networks, python -m keypoint_net.train_zoom,
+#                     one process per part at once, into /tmp/zoom/RUN/PART (RUN [run1]): each
+#                     renders COUNT [3000] camera-size images and trains for what is left of
+#                     BUDGET [560] on a schedule of TOTAL [1200] seconds summed over runs.
+#                     RESUME=DIR resumes each part from DIR's checkpoint and weights (DIR/PART or
+#                     DIR: an earlier run's /tmp/zoom/RUN on the same machine, or
+#                     keypoint_net/weights/zoom); EVAL=0 skips the held-out evaluation;
+#                     RESERVE [90] seconds per part for calibration and saving. Writes
+#                     zoom_PART.tar.gz (the part's folder: weights, checkpoint, summary,
+#                     log.txt); exits 1 when a part wrote no weights.
+#   bridge            The image-frame bridge benchmark alone (python -m benchmarks.bench_bridge
+#                     --image --frames 300 --warmup 30, the shipped weights). Writes
+#                     bridge_image.json, logs.txt.
+#   table1-network    The image-frame bridge benchmark, then Table I in the rendered closed loop
+#                     (python -m experiments.table1_synthetic --detector network) with TRIALS
+#                     [10] per part and condition, within T1_TIMEOUT [480] seconds. Writes the
+#                     table's files and logs.txt.
+#   table1-shard PART...
+#                     The network Table I in shards: one table1_synthetic process per part, one
+#                     after another, each with the time left of BUDGET [540], while at least
+#                     MIN_LEFT [200] seconds are left. WORKERS [16] render processes, DESIRED
+#                     [given] (taught: teach-by-showing), REFINE [none] (edges: the edge
+#                     refinement), METHODS [the table's] and TRIALS [the table's 30]. Writes
+#                     table1_network*_PART.json per part and logs.txt; merge the shards with
+#                     python -m experiments.table1_synthetic --merge.
+#   table1-parallel PART...
+#                     The same shards, one process per part at once, each running METHODS
+#                     ["ekf pbvs ibvs"] one after another, one shard per part and method, while
+#                     at least MIN_LEFT [120] seconds of BUDGET [540] are left. EACH=1: one
+#                     process per part and method, all at once (for few jobs: fifteen processes
+#                     run out of memory on an 80-GB GPU). WORKERS [16 / processes], DESIRED
+#                     [given], REFINE [edges], TRIALS, ZOOM=1 (the second stages' keypoints),
+#                     REFINE_PATHS (a jaxvs.edges.PATHS preset, e.g. wide). Writes
+#                     shards.tar.gz (every shard's JSON) and logs.txt.
+#   closed-loop       The rendered closed loop alone with the shipped weights: batches 1 and 64
+#                     with 20 steps within CL_TIMEOUT [120] seconds (CL_SMALL=0 skips them),
+#                     then batch 1024 with CL1024_STEPS [10] steps within CL1024_TIMEOUT [200],
+#                     each in its own process. Writes closed_loop_1_64.json,
+#                     closed_loop_1024.json, logs.txt.
+#   precision PART... jaxvs eval-keypoints on the shipped weights (COUNT [150] renders, within
+#                     PREC_TIMEOUT [120] seconds each) twice: at XLA's default matmul precision
+#                     (TF32 on the GPU) and with JAX_DEFAULT_MATMUL_PRECISION=highest. Writes
+#                     precision.txt.
+#
+# Give a training run 300 s or more: a 150-s gear run of the default network is far too short to
+# ship.
 set -u
-t_call=$(date +%s)  # budgets count from here: the call's setup (debs, wheels) is on its clock
-phase=${1:?phase: train-bench | train-rest | train-parallel PART... | train-zoom PART... | bridge | table1-network | table1-shard PART... | table1-parallel PART... | closed-loop | precision PART...}
+t_call=$(date +%s)  # budgets count from here: the setup (debs, wheels) is on their clock
+phase=${1:?usage: OUT=DIR bash benchmarks/gpu_session.sh JOB [PART...], JOB one of train-bench, train-rest, train-parallel PART..., train-zoom PART..., bridge, table1-network, table1-shard PART..., table1-parallel PART..., closed-loop, precision PART... (the header of this script says what each runs)}
 OUT=${OUT:?OUT must be set}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
@@ -59,7 +97,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 T="--count 4000 --calib-count 150 --eval-count 150 --batch 32 --crop 192 256 --lr 1e-3"
 T="$T --dtype bfloat16 --reserve-s 30"
 clean() { grep --line-buffered -v "render:\|cuda_timer\|Exception ig"; }
-bridge_image() {  # the image-frame bridge benchmark (issue 7), network on the GPU
+bridge_image() {  # the image-frame bridge benchmark, network on the GPU: bridge_image TIMEOUT [ARGS...]
   timeout "$1" python3 -m benchmarks.bench_bridge --image --frames 300 --warmup 30 "${@:2}"
 }
 case "$phase" in
@@ -83,8 +121,7 @@ case "$phase" in
   train-parallel)
     # Each process trains on the clock (TrainConfig.seconds), so sharing the GPU does not
     # break the budget; one process's rendering, compiling and evaluation overlap another's
-    # training. The 1.24 M-parameter network's step on one H100 (160 x 192 crops, batch 32,
-    # timed by train_all's former probe) was 9.6 ms.
+    # training.
     shift
     n=$#
     (( n )) || { echo "train-parallel: name at least one part"; exit 2; }
@@ -94,9 +131,9 @@ case "$phase" in
     P="$P --widths 16 32 48 96 128 --context 2 4 --workers $((16 / n)) --progress"
     # INIT=shipped: train the shipped files further (the widths above must be theirs)
     [[ -n ${INIT:-} ]] && P="$P --init-from $INIT"
-    # What is left of BUDGET (default 450: a 600-s call, its setup, and slack for the
-    # evaluation) after this call's setup. On 2026-12-15 BUDGET=540 counted from after the
-    # setup, with 10 s allowed for compiling, ran past the 600-s limit and returned no weights.
+    # What is left of BUDGET after the setup. The default 450 leaves room, within 600 s, for
+    # the setup and the evaluation after training; each process gets 60 s past it before its
+    # timeout.
     budget=$(( ${BUDGET:-450} - ($(date +%s) - t_call) ))
     (( budget >= 200 )) || { echo "train-parallel: only $budget s of BUDGET left after setup"; exit 2; }
     export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.85 / $n, 2))")
@@ -106,7 +143,7 @@ case "$phase" in
         > "$OUT/log_$part.txt" 2>&1 &
     done
     wait
-    {  # one log file: at most 8 files come back from the device
+    {  # one log file for all the parts, so that $OUT holds few files
       cat "$OUT/gpu.txt"
       for part in "$@"; do  # tqdm's carriage returns: every 20th bar update and the last one
         echo "== $part"
@@ -133,7 +170,7 @@ case "$phase" in
     tail -40 "$OUT/logs.txt"
     ;;
   table1-shard)
-    # One process per part, so a call cut short keeps the parts it finished; each part is
+    # One process per part, so a job cut short keeps the parts it finished; each part is
     # 3 methods x 60 trials x 300 rendered frames (54 000 frames).
     shift
     (( $# )) || { echo "table1-shard: name at least one part"; exit 2; }
@@ -148,23 +185,18 @@ case "$phase" in
           --desired "${DESIRED:-given}" --refine "${REFINE:-none}" \
           ${METHODS:+--methods $METHODS} ${TRIALS:+--trials $TRIALS}
         echo "exit status $? at $(( $(date +%s) - t_call )) s"
-        rm -f "$OUT"/table1_network*_"${part}"_sr.png  # at most 8 files come back
+        rm -f "$OUT"/table1_network*_"${part}"_sr.png  # keep $OUT to few files
       done
     } 2>&1 | clean > "$OUT/logs.txt"
     rm -f "$OUT/gpu.txt"
     tail -40 "$OUT/logs.txt"
     ;;
   train-zoom)
-    # Second-stage (zoom-in crop) networks, one process per part sharing the GPU, each
-    # rendering its own camera-size data and training for BUDGET seconds in all (default 560)
-    # on a schedule of TOTAL seconds summed over runs (default 1200); RESUME=DIR resumes each
-    # part from DIR's checkpoint and weights (DIR/PART or DIR: an earlier run's output, on a
-    # warm machine /tmp/zoom/RUN, else the committed keypoint_net/weights/zoom; EVAL=0: no held-out
-    # evaluation, all the budget to rendering and training; RESERVE: seconds per part kept
-    # for calibration and saving, 90 by default: five processes compile at once). Rendering
-    # takes a large share of a call (BENCHMARKS.md, "Second stage"); a warm machine reuses the
-    # renders. Each part comes back as
-    # zoom_PART.tar.gz (weights, checkpoint, summary, log), under /tmp/zoom/RUN too.
+    # Second-stage (zoom-in crop) networks, one process per part sharing the GPU (the header
+    # lists the variables). RESERVE defaults to 90 s because five processes compile at once.
+    # Rendering takes a large share of the budget (BENCHMARKS.md, "Second stage"); a later job
+    # on the same machine reuses the renders (JAXVS_CACHE_DIR) and can resume from
+    # /tmp/zoom/RUN. Each part's folder is archived as $OUT/zoom_PART.tar.gz.
     shift
     n=$#
     (( n )) || { echo "train-zoom: name at least one part"; exit 2; }
@@ -191,13 +223,12 @@ case "$phase" in
     ;;
   table1-parallel)
     # The same shards, one process per part at once (the GPU and the 16 cores are shared; one
-    # process keeps a GPU busy only part of each step), each running METHODS (default
-    # "ekf pbvs ibvs") one after another while BUDGET (default 540) lasts, each method its own
-    # shard; the shards come back in one archive, shards.tar.gz (merge them with
-    # table1_synthetic --merge: shards may split the parts and the methods).
-    # EACH=1: one process per part and method, all at once (few jobs only: fifteen at once ran
-    # out of GPU memory on one H100, cuSolver failing to create its handles, and none finished in
-    # 9 minutes; five processes of three methods each fit and finish 10 trials in 8 minutes).
+    # process keeps a GPU busy only part of each step), each running METHODS one after another,
+    # each method its own shard; the shards go into one archive, $OUT/shards.tar.gz (merge them
+    # with table1_synthetic --merge: shards may split the parts and the methods).
+    # EACH=1: one process per part and method, all at once. For few jobs only: fifteen
+    # processes on an 80-GB GPU run out of memory (cuSolver cannot create its handles); five
+    # processes of three methods each fit.
     shift
     (( $# )) || { echo "table1-parallel: name at least one part"; exit 2; }
     ms=(${METHODS:-ekf pbvs ibvs})
@@ -254,9 +285,9 @@ case "$phase" in
     cat "$OUT/precision.txt"
     ;;
   closed-loop)
-    # The rendered closed loop (issue 6's performance rows) with the shipped weights: batches 1
-    # and 64 with 20 steps, then batch 1024 with 10, each in its own process and timeout so a
-    # slow batch 1024 does not lose the others.
+    # The rendered closed loop with the shipped weights: batches 1 and 64 with 20 steps, then
+    # batch 1024 with CL1024_STEPS, each in its own process and timeout so that a slow batch
+    # 1024 does not lose the others.
     {
       cat "$OUT/gpu.txt"
       if [[ ${CL_SMALL:-1} == 1 ]]; then
@@ -271,5 +302,5 @@ case "$phase" in
     rm -f "$OUT/gpu.txt"
     cat "$OUT/logs.txt"
     ;;
-  *) echo "unknown phase $phase"; exit 2 ;;
+  *) echo "unknown job $phase (the script's header lists the jobs)"; exit 2 ;;
 esac

@@ -45,7 +45,7 @@ PAPER_PEARSON = 0.81  # paper Fig. 7 caption: one episode
 
 def enable_compilation_cache() -> None:
     """The persistent XLA cache ``jaxvs evaluate`` uses (:func:`jaxvs.cache.enable`)."""
-    from jaxvs.cli import enable_compilation_cache as enable
+    from jaxvs.cache import enable_compilation_cache as enable
 
     enable()
 

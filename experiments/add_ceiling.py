@@ -1,5 +1,5 @@
 """ADD-0.1d ceiling: the pose accuracy that keypoints of a given pixel accuracy allow on the
-renders' camera and workspace, per part, before any network (issue 5's targets in context).
+renders' camera and workspace, per part, before any network (the network's targets in context).
 
 For each part, poses drawn as the training renders' (0.1-0.45 m, the upper hemisphere), exact
 keypoint projections plus isotropic Gaussian noise of ``sigma`` px, PnP and ADD(-S)-0.1d as

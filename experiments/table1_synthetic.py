@@ -6,7 +6,7 @@ only) for IBVS, PBVS and EKF-PBVS, normal and adverse, side by side with the pap
 from the shipped network) and writes ``table1_network.json``; ``--trials`` and ``--steps``
 shrink it (each frame of each trial is a render and a network pass).
 
-The network table is too long for one 10-minute device call, so it runs in shards:
+The network table can also run in shards, for machines that limit a job's time:
 ``--run-objects gear zigzag`` runs those objects' trials only (the very trials of the whole
 table: every object's trials are made, the others are not run) and writes
 ``table1_network_gear_zigzag.json`` with the per-trial scores; ``--merge SHARD...`` checks that
@@ -199,7 +199,7 @@ def unreachable(per_trial, reach, object_id, adverse, objects, conditions, ran=N
 
 _REFINE_IMPLIED = {"wide_path": False}
 """:class:`jaxvs.edges.RefineConfig` fields a shard's ``refine_config`` may lack, and the value
-every run whose record lacks them had (the field did not exist: the behaviour it adds was off)."""
+every run whose record lacks them had (a record without the field ran with what it adds off)."""
 
 
 def shard_refine_config(shard: dict) -> dict | None:
@@ -213,8 +213,8 @@ def shard_refine_config(shard: dict) -> dict | None:
 def refine_config(paths: str = "three") -> dict:
     """The edge refinement's settings a network run used (:class:`jaxvs.edges.RefineConfig`:
     ``keypoint_net.closed_loop``'s defaults, or the preset :data:`jaxvs.edges.PATHS` names),
-    JSON-ready: shards refined with other settings do not merge. Shards written before the key
-    lack it and merge only with each other."""
+    JSON-ready: shards refined with other settings do not merge. Shards without the key merge
+    only with each other."""
     from keypoint_net import closed_loop
 
     cfg = closed_loop.REFINE_CFG if paths == "three" else edges.PATHS[paths]
@@ -258,10 +258,10 @@ def merge(paths) -> dict:
     for path in paths:
         with open(path) as f:
             shards.append(json.load(f))
-        shards[-1].setdefault("covariance", "reported")  # shards made before the option
+        shards[-1].setdefault("covariance", "reported")  # without the key: the voting's
         shards[-1].setdefault("zoom", False)
-        shards[-1].setdefault("matmul_precision", "default")  # before full precision
-        shards[-1].setdefault("world", "free")  # evaluate's default, before --world
+        shards[-1].setdefault("matmul_precision", "default")  # without the key: JAX's default
+        shards[-1].setdefault("world", "free")  # without the key: evaluate's default world
         if shards[-1].get("refine_config") is not None:
             shards[-1]["refine_config"] = shard_refine_config(shards[-1])
     first = shards[0]

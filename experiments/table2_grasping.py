@@ -17,7 +17,7 @@ detector rates) is used. Per object the paper's trial counts, which it gives onl
 table's percentages pin them down (the smallest n that gives all three rates; see
 ``PAPER_TABLE2``): zigzag 24 (one more than the text's range), pipe 23, gear 23, cat 21, connector
 19. Detector: the synthetic scene detector (``jaxvs.detector.scene_detector``), as in the Table I
-synthetic experiment; the network-fed version awaits trained keypoint weights (issue 5).
+synthetic experiment; a network-fed version needs keypoints accurate enough to servo on.
 
 Gripper (assumed, not measured): the Franka Hand, parallel jaws with 80 mm maximum opening (2 x 40
 mm stroke, Franka's datasheet), finger pads taken as 20 mm wide x 18 mm deep (approximate). Gripper

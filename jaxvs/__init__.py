@@ -9,13 +9,15 @@ only from its own layer and those below (ARCHITECTURE.md draws it; a test checks
   0  ``jaxvs/*.py``          ``xla_options``, ``cache``, ``flat``, ``plugins``
   1  ``lie``                 ``so3``, ``se3``: rotation and rigid-motion groups, exp/log, Jacobians
   2  ``sensing``             ``camera``, ``raycast``, ``objects``, ``detector``, ``edge_model``,
-                             ``edge_image``: the pinhole camera, CAD parts, measurements, images
+                             ``edge_image``, ``demo_part``: the pinhole camera, CAD parts,
+                             measurements and detectors, images
   3  ``estimation``          ``ekf``, ``pnp``, ``edges``, ``alpha_beta``: poses from measurements
   4  ``control``             ``control`` (probabilistic PBVS), ``ibvs``
   5  ``episodes``            ``trials``, ``scenarios``, ``worlds``, ``panda``, ``servo``,
                              ``metrics``: one closed-loop episode and how it is scored
   6  ``evaluation``          ``evaluation``, ``report``, ``plots``: batched Monte-Carlo tables
-  7  ``interfaces``          ``cli``, ``bridge``, ``bridge_cli``: the command line, the robot bridge
+  7  ``interfaces``          ``cli``, ``parts``, ``bridge``, ``bridge_cli``: the command line, the
+                             robot bridge
   ========================  ====================================================================
 
 ``from jaxvs import so3`` and ``import jaxvs.so3`` give the module in its layer
@@ -38,6 +40,7 @@ MODULES = {
     "detector": "jaxvs.sensing.detector",
     "edge_model": "jaxvs.sensing.edge_model",
     "edge_image": "jaxvs.sensing.edge_image",
+    "demo_part": "jaxvs.sensing.demo_part",
     "ekf": "jaxvs.estimation.ekf",
     "pnp": "jaxvs.estimation.pnp",
     "edges": "jaxvs.estimation.edges",
@@ -54,6 +57,7 @@ MODULES = {
     "report": "jaxvs.evaluation.report",
     "plots": "jaxvs.evaluation.plots",
     "cli": "jaxvs.interfaces.cli",
+    "parts": "jaxvs.interfaces.parts",
     "bridge": "jaxvs.interfaces.bridge",
     "bridge_cli": "jaxvs.interfaces.bridge_cli",
 }

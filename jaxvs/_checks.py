@@ -5,12 +5,15 @@ a wrong shape or a non-floating dtype raises ``ValueError`` naming the argument 
 expected. Values of arrays (NaN, inf, points behind the camera) are never checked here: inside jit
 they are handled by masks and reported in status fields. Options given as Python or NumPy numbers
 (a count, a period, a scale) are checked when they are concrete (:func:`int_at_least`,
-:func:`finite_positive`); traced ones pass through.
+:func:`finite_positive`); traced ones pass through. Fields of a frozen configuration dataclass
+are checked once, when it is made (:func:`integer`, :func:`real`), not deep inside a compiled
+program.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import jax
@@ -130,3 +133,35 @@ def choice(value: str, name: str, options: Sequence[str]) -> str:
     if value not in options:
         raise ValueError(f"{name} must be one of {list(options)}, got {value!r}")
     return value
+
+
+def integer(value, name: str, lo: int = 0) -> None:
+    """A configuration field ``value`` is an int (a NumPy integer too, not a bool) and ``>= lo``,
+    or a ValueError naming the field."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+
+
+def real(
+    value,
+    name: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
+    """A configuration field ``value`` is a finite real number (not a bool) within ``[lo, hi]``
+    (an end open where asked; ``None``: unbounded), or a ValueError naming the field and the
+    interval."""
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real)
+    ok = ok and math.isfinite(value)
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value < hi if hi_open else value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        span = f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
+        raise ValueError(f"{name} must be a finite number in {span}, got {value!r}")

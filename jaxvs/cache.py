@@ -21,7 +21,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["ENV", "KINDS", "clear", "enable", "path", "root", "usage"]
+__all__ = ["ENV", "KINDS", "clear", "enable", "enable_compilation_cache", "path", "root", "usage"]
 
 ENV = "JAXVS_CACHE_DIR"
 """The environment variable naming the cache's folder."""
@@ -73,6 +73,12 @@ def enable(min_compile_seconds: float = 1.0) -> Path | None:
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     return folder
+
+
+def enable_compilation_cache() -> None:
+    """:func:`enable` at its defaults, returning nothing: the persistent XLA cache that the
+    ``jaxvs`` commands, the experiments and the test suite turn on before their first compile."""
+    enable()
 
 
 def usage() -> dict[str, int]:

@@ -1,18 +1,24 @@
-"""keypoint_net: PVNet-style keypoints with covariances for jaxvs, in JAX (issue 5).
+"""keypoint_net: PVNet-style keypoints with covariances for jaxvs, in JAX.
 
 Modules (one concept each; see docs/keypoint-network.md):
-  render     domain-randomised MuJoCo renders: RGB, mask, keypoints, pose
-  data       sharded, resumable, parallel datasets
-  model      the Flax network, ``apply(params, image) -> Outputs(seg, vectors)``
-  voting     fixed-shape RANSAC voting: keypoints, 2x2 covariances, detection flags
-  calibrate  covariance scale for 95 % ellipse coverage
-  train      losses, optax training, checkpoints and loss log
-  evaluate   2D error, 2D projection, ADD-0.1d of ``jaxvs.pnp`` poses, coverage
-  weights    shipped weights and their manifest
-  pipeline   render, train, calibrate, save, evaluate one part
-  cli        ``jaxvs render-keypoints | train-keypoints | eval-keypoints``
+  render       domain-randomised MuJoCo renders: RGB, mask, keypoints, pose
+  data         sharded, resumable, parallel datasets
+  model        the Flax network, ``apply(params, image) -> Outputs(seg, vectors)``
+  voting       fixed-shape RANSAC voting: keypoints, 2x2 covariances, detection flags
+  calibrate    covariance scale for 95 % ellipse coverage
+  train        losses, optax training, checkpoints and loss log (a package)
+  evaluate     2D error, 2D projection, ADD-0.1d of ``jaxvs.pnp`` poses, coverage
+  weights      shipped weights and their manifest
+  crop, zoom   the second stage: crops around the part and their network
+  scene        a trial's servo scene, rendered frame by frame
+  closed_loop  the rendered closed loop: a ``jaxvs.detector.Detector`` of images (a package)
+  pipeline     render, train, calibrate, save, evaluate one part
+  cli          ``jaxvs render-keypoints | train-keypoints | eval-keypoints``
+  plugin       the :mod:`jaxvs.plugins` entry point: commands and detectors
+  train_all, train_zoom, zoom_manifest  the recipes behind the shipped weights
 
-Uses jaxvs only through its public modules (objects, pnp, metrics).
+Uses jaxvs through its public modules (objects, pnp, metrics, ...) and its validation vocabulary
+(``jaxvs._checks``).
 """
 
 

@@ -1,6 +1,7 @@
 """``jaxvs render-keypoints``, ``jaxvs train-keypoints`` and ``jaxvs eval-keypoints``.
 
-Registered by ``jaxvs.cli`` through :func:`add_commands`.
+Registered on ``jaxvs``'s command line by :func:`add_commands`, through the plugin
+(:mod:`keypoint_net.plugin`).
 """
 
 from __future__ import annotations
@@ -131,14 +132,14 @@ def _check_part(args, parser_name: str) -> None:
     _object_path(args)
     builtin = args.object in _objects()
     mesh = getattr(args, "mesh", None)
-    from jaxvs.cli import check_user_part_name
+    from jaxvs.parts import check_user_part_name
 
     try:
         check_user_part_name(args.object, mesh)
     except ValueError as err:
         _fail(str(err))
     if hasattr(args, "units"):
-        from jaxvs.cli import part_from_args
+        from jaxvs.parts import part_from_args
 
         try:
             args.part = part_from_args(args)
@@ -250,14 +251,21 @@ def cmd_eval(args) -> int:
 
 def add_commands(sub) -> None:
     """Register the keypoint commands on an argparse subparsers object."""
-    from jaxvs.cli import add_part_arguments
-
     names = _objects()
     part = (
         f"a built-in part ({', '.join(names)}), the path of your part's CAD file (STL, OBJ or "
         "PLY: the part is named by its stem), or with --mesh your part's name"
     )
     mesh = "your part's CAD file (STL, OBJ or PLY; see jaxvs.objects.load)"
+    _add_render(sub, part, mesh)
+    _add_train(sub, part, mesh)
+    _add_eval(sub, part, mesh)
+
+
+def _add_render(sub, part: str, mesh: str) -> None:
+    """``jaxvs render-keypoints`` (``part``, ``mesh``: the help of --object and --mesh)."""
+    from jaxvs.parts import add_part_arguments
+
     p = sub.add_parser("render-keypoints", help="render a synthetic keypoint dataset")
     p.add_argument("--object", required=True, help=part)
     p.add_argument("--mesh", default=None, help=mesh)
@@ -271,6 +279,11 @@ def add_commands(sub) -> None:
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--occlude", choices=("mix", "on", "off"), default="mix")
     p.set_defaults(func=cmd_render)
+
+
+def _add_train(sub, part: str, mesh: str) -> None:
+    """``jaxvs train-keypoints`` (``part``, ``mesh``: the help of --object and --mesh)."""
+    from jaxvs.parts import add_part_arguments
 
     p = sub.add_parser("train-keypoints", help="train the keypoint network for one part")
     p.add_argument("--object", required=True, help=part)
@@ -324,6 +337,9 @@ def add_commands(sub) -> None:
     )
     p.set_defaults(func=cmd_train)
 
+
+def _add_eval(sub, part: str, mesh: str) -> None:
+    """``jaxvs eval-keypoints`` (``part``, ``mesh``: the help of --object and --mesh)."""
     p = sub.add_parser(
         "eval-keypoints",
         help="evaluate keypoint weights on held-out renders (a user's part: the mesh file and "

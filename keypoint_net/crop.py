@@ -36,7 +36,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from keypoint_net import _checks
+from jaxvs import _checks
 from keypoint_net.model import STRIDE
 
 __all__ = ["CropConfig", "Crop", "window", "from_pose", "from_keypoints", "jitter", "sample"]

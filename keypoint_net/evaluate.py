@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import detector, metrics, pnp, xla_options
-from keypoint_net import _checks, calibrate, voting
+from jaxvs import _checks, detector, metrics, pnp, xla_options
+from keypoint_net import calibrate, voting
 
 __all__ = ["predict", "pose_metrics", "isotropic_covariances", "add_ceiling", "evaluate"]
 

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from keypoint_net import _checks
+from jaxvs import _checks
 
 __all__ = ["ModelConfig", "Outputs", "KeypointNet", "init", "apply", "check_image"]
 

@@ -107,7 +107,7 @@ def train_object(
     (:func:`keypoint_net.weights.object_model` rebuilds the part from them). With ``data_dir``,
     the part is the dataset's (``mesh``, if given, must be the same). The network's keypoint
     count is the dataset's (``model_cfg.n_keypoints`` is set to it). ``model_cfg.dtype`` is the
-    training compute dtype (``"bfloat16"`` halves a GPU step); calibration and the saved
+    training compute dtype (``"bfloat16"`` for a GPU); calibration and the saved
     weights use float32 compute, as inference does.
 
     ``init_from``: a weights file (or a built-in part's name: its shipped file) to train further
@@ -168,15 +168,7 @@ def train_object(
                   progress=progress, mesh=part)  # fmt: skip
     model_cfg = dataclasses.replace(model_cfg, dtype="float32")
     raw = weights.Weights(params, model_cfg, vote_cfg, 1.0, ds.K, ds.rgb.shape[1:3], {})
-    kps = evaluate.predict(raw, cal.rgb, cov_scale=1.0)
-    eye = np.eye(2) * vote_cfg.min_var
-    try:
-        scale = calibrate.fit_scale(
-            kps.uv, kps.cov - eye, cal.keypoints, kps.ok, vote_cfg.min_var
-        )  # fmt: skip
-        calibrated = True
-    except ValueError:  # nothing detected (an untrained network): leave the raw spread
-        scale, calibrated = 1.0, False
+    scale, calibrated = _calibrate(raw, cal)
     info = {
         "object": name,
         "mesh": None if part is None else part.path,
@@ -201,6 +193,23 @@ def train_object(
     path = weights.WEIGHTS_DIR / f"{name}.npz" if weights_path is None else Path(weights_path)
     weights.save(path, params, model_cfg, vote_cfg, scale, ds.K, ds.rgb.shape[1:3], info)
     return path
+
+
+def _calibrate(raw: weights.Weights, cal: data.Dataset) -> tuple[float, bool]:
+    """The covariance scale of the uncalibrated weights ``raw`` on the held-out renders ``cal``
+    (:func:`keypoint_net.calibrate.fit_scale`) and whether it was fitted: 1.0 and False where
+    nothing was detected (an untrained network: the raw spread is left)."""
+    vote_cfg = raw.vote_cfg
+    kps = evaluate.predict(raw, cal.rgb, cov_scale=1.0)
+    eye = np.eye(2) * vote_cfg.min_var
+    try:
+        scale = calibrate.fit_scale(
+            kps.uv, kps.cov - eye, cal.keypoints, kps.ok, vote_cfg.min_var
+        )  # fmt: skip
+        calibrated = True
+    except ValueError:  # nothing detected (an untrained network): leave the raw spread
+        scale, calibrated = 1.0, False
+    return scale, calibrated
 
 
 def _steps_total(info: dict) -> int:

@@ -31,8 +31,7 @@ import os
 
 import numpy as np
 
-from jaxvs import objects
-from keypoint_net import _checks
+from jaxvs import _checks, objects
 
 __all__ = ["RenderConfig", "Sample", "MocapCamera", "Renderer", "camera_matrix", "distractor_parts",
            "sample_pose"]  # fmt: skip

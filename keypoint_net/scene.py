@@ -267,8 +267,8 @@ class ServoScene(render.MocapCamera):
         """The (H, W, 3) uint8 image at camera pose ``T_co`` (4, 4) in frame ``frame``."""
         img = self._draw(T_co, frame, params, False)
         rng = np.random.default_rng([int(params.seed), int(frame), 0x401])
-        # Sensor noise drawn in float32 and applied in place: 2.4 ms a 320x240 frame here
-        # against 4.3 ms for float64 draws (the render processes' own time, beside the GL pass).
+        # Sensor noise drawn in float32 and applied in place: cheaper than float64 draws, in the
+        # render processes' own time beside the GL pass, and precise enough for 8-bit pixels.
         x = rng.standard_normal(img.shape, dtype=np.float32)
         x *= 3.0 if params.adverse else 1.5
         x += img

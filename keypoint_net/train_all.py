@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="output folder (required unless --install)")
     ap.add_argument(
@@ -71,6 +71,11 @@ def main(argv=None) -> int:
         choices=("float32", "bfloat16"),
         help="training compute dtype (weights are float32 either way)",
     )
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     if args.install is not None:
         for row in install(args.install, args.objects):
@@ -83,24 +88,57 @@ def main(argv=None) -> int:
     import jax
 
     from jaxvs import objects
-    from keypoint_net import data, evaluate, pipeline, render, train, weights
+    from keypoint_net import pipeline, render
 
     names = args.objects or list(objects.names())
-    init_dir = None
-    if args.init_from is not None:
-        init_dir = weights.WEIGHTS_DIR if args.init_from == "shipped" else Path(args.init_from)
-        missing = [n for n in names if not (init_dir / f"{n}.npz").is_file()]
-        if missing:  # before any rendering
-            ap.error(
-                f"--init-from {args.init_from}: no {', '.join(m + '.npz' for m in missing)} in {init_dir}"
-            )
+    init_dir = _init_dir(ap, args, names)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = render.RenderConfig()
     summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
 
     def dump():
         (out / args.summary).write_text(json.dumps(summary, indent=1, default=str))
+
+    _render(args, names, render.RenderConfig(), summary)
+    crop = tuple(args.crop) if args.crop else None
+    arch = {k: tuple(v) for k, v in (("widths", args.widths), ("context", args.context)) if v}
+    mcfg = pipeline.ModelConfig(dtype=args.dtype, **arch)
+    summary["steps"] = args.steps
+    dump()
+    for i, name in enumerate(names):
+        seconds = _share(args, name, len(names) - i, time.perf_counter() - t_start)
+        init = None if init_dir is None else init_dir / f"{name}.npz"
+        summary[name] = _train_part(args, name, seconds, crop, mcfg, init, out)
+        dump()
+        for cond in ("normal", "occluded"):
+            r = summary[name]["metrics"][cond]
+            print(f"{name} {cond}: ADD-0.1d {r['add_01d']:.3f} proj5 {r['proj2d_5px']:.3f} "
+                  f"kp {r['kp_err_px']:.2f}px cov95 {r['coverage95']:.3f}", flush=True)  # fmt: skip
+    summary["total_seconds"] = time.perf_counter() - t_start
+    dump()
+    return 0
+
+
+def _init_dir(ap, args, names) -> Path | None:
+    """The folder of ``--init-from`` (exits with a usage error, before any rendering, where a
+    part's file is missing), or None."""
+    from keypoint_net import weights
+
+    if args.init_from is None:
+        return None
+    init_dir = weights.WEIGHTS_DIR if args.init_from == "shipped" else Path(args.init_from)
+    missing = [n for n in names if not (init_dir / f"{n}.npz").is_file()]
+    if missing:  # before any rendering
+        ap.error(
+            f"--init-from {args.init_from}: no {', '.join(m + '.npz' for m in missing)} in {init_dir}"
+        )
+    return init_dir
+
+
+def _render(args, names, cfg, summary: dict) -> None:
+    """Render every part's training, calibration and evaluation sets (all CPU cores) and record
+    the time it took in ``summary``."""
+    from keypoint_net import data, pipeline
 
     t = time.perf_counter()
     specs = []
@@ -115,53 +153,49 @@ def main(argv=None) -> int:
     summary["render_seconds"] = time.perf_counter() - t
     summary["render_fps"] = n_rendered / summary["render_seconds"]
 
-    crop = tuple(args.crop) if args.crop else None
-    arch = {k: tuple(v) for k, v in (("widths", args.widths), ("context", args.context)) if v}
-    mcfg = pipeline.ModelConfig(dtype=args.dtype, **arch)
-    summary["steps"] = args.steps
-    dump()
 
-    for i, name in enumerate(names):
-        t = time.perf_counter()
-        seconds = None
-        if args.steps is None:  # the budget left, shared by the parts still to train
-            left = args.budget_s - (t - t_start)
-            seconds = left / (len(names) - i) - args.reserve_s - args.compile_s
-            if seconds < 5.0:
-                print(f"{name}: WARNING: only {seconds:.0f} s of the budget left for training; "
-                      "training 5 s", flush=True)  # fmt: skip
-                seconds = 5.0
-        print(f"{name}: training for {seconds} s" if seconds else f"{name}: training", flush=True)
-        tc = train.TrainConfig(steps=args.steps or 10**7, batch_size=args.batch, lr=args.lr,
-                               seed=args.seed, crop=crop, log_every=50, ckpt_every=10**9,
-                               seconds=seconds)  # fmt: skip
-        run_dir = pipeline.cache_dir() / "runs" / name
-        shutil.rmtree(run_dir, ignore_errors=True)
-        path = pipeline.train_object(
-            name, count=args.count, seed=args.seed, train_cfg=tc, out=run_dir,
-            weights_path=out / f"{name}.npz", calib_count=args.calib_count,
-            workers=args.workers, progress=args.progress, model_cfg=mcfg,
-            init_from=None if init_dir is None else init_dir / f"{name}.npz",
-        )  # fmt: skip
-        loss_log = (run_dir / "loss_log.csv").read_text()
-        rows = loss_log.strip().splitlines()
-        last = rows[-1] if len(rows) > 1 else "none (fewer steps than one log interval)"
-        print(f"{name}: trained and calibrated after {time.perf_counter() - t:.0f} s "
-              f"(last loss-log row: {last})", flush=True)  # fmt: skip
-        res = pipeline.eval_object(name, path, args.eval_count, workers=args.workers,
-                                   progress=False)  # fmt: skip
-        w = weights.load(path)
-        summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": w.info,
-                         "seconds": time.perf_counter() - t, "loss_log": loss_log}  # fmt: skip
-        dump()
-        for cond in ("normal", "occluded"):
-            r = res[cond]
-            print(f"{name} {cond}: ADD-0.1d {r['add_01d']:.3f} proj5 {r['proj2d_5px']:.3f} "
-                  f"kp {r['kp_err_px']:.2f}px cov95 {r['coverage95']:.3f}", flush=True)  # fmt: skip
-    summary["total_seconds"] = time.perf_counter() - t_start
-    dump()
-    del evaluate
-    return 0
+def _share(args, name: str, parts_left: int, elapsed: float) -> float | None:
+    """Training seconds of the next part: the budget left, shared by the ``parts_left`` parts
+    still to train, less the per-part reserves (at least 5 s); None with ``--steps``."""
+    if args.steps is not None:
+        return None
+    left = args.budget_s - elapsed
+    seconds = left / parts_left - args.reserve_s - args.compile_s
+    if seconds < 5.0:
+        print(f"{name}: WARNING: only {seconds:.0f} s of the budget left for training; "
+              "training 5 s", flush=True)  # fmt: skip
+        seconds = 5.0
+    return seconds
+
+
+def _train_part(args, name: str, seconds, crop, mcfg, init_from, out: Path) -> dict:
+    """Train and calibrate part ``name`` into ``out/NAME.npz`` and evaluate it on held-out
+    renders; return its summary entry (metrics, covariance scale, the weights' record, seconds,
+    loss log)."""
+    from keypoint_net import pipeline, train, weights
+
+    t = time.perf_counter()
+    print(f"{name}: training for {seconds} s" if seconds else f"{name}: training", flush=True)
+    tc = train.TrainConfig(steps=args.steps or 10**7, batch_size=args.batch, lr=args.lr,
+                           seed=args.seed, crop=crop, log_every=50, ckpt_every=10**9,
+                           seconds=seconds)  # fmt: skip
+    run_dir = pipeline.cache_dir() / "runs" / name
+    shutil.rmtree(run_dir, ignore_errors=True)
+    path = pipeline.train_object(
+        name, count=args.count, seed=args.seed, train_cfg=tc, out=run_dir,
+        weights_path=out / f"{name}.npz", calib_count=args.calib_count,
+        workers=args.workers, progress=args.progress, model_cfg=mcfg, init_from=init_from,
+    )  # fmt: skip
+    loss_log = (run_dir / "loss_log.csv").read_text()
+    rows = loss_log.strip().splitlines()
+    last = rows[-1] if len(rows) > 1 else "none (fewer steps than one log interval)"
+    print(f"{name}: trained and calibrated after {time.perf_counter() - t:.0f} s "
+          f"(last loss-log row: {last})", flush=True)  # fmt: skip
+    res = pipeline.eval_object(name, path, args.eval_count, workers=args.workers,
+                               progress=False)  # fmt: skip
+    w = weights.load(path)
+    return {"metrics": res, "cov_scale": w.cov_scale, "info": w.info,
+            "seconds": time.perf_counter() - t, "loss_log": loss_log}  # fmt: skip
 
 
 def install(src, names=None, directory=None) -> list[str]:

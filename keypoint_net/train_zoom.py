@@ -26,149 +26,11 @@ import shutil
 import time
 from pathlib import Path
 
+from keypoint_net.zoom_manifest import curve_points, install, plot_curve
+
+__all__ = ["main", "install", "curve_points", "plot_curve", "evaluate_weights"]
+
 _SERVO_RANGE = (0.1, 0.3)
-
-
-def install(src, names=None, directory=None, evaluation=None, evaluated_on=None) -> list[str]:
-    """Ship second stages a run wrote: copy ``SRC[/PART]/PART_zoom.npz`` and ``PART.ckpt`` into
-    ``directory`` (default ``keypoint_net/weights/zoom``, where the rendered loop and the next
-    run's ``--resume`` find them) and record each part's training, held-out figures and
-    learning curve in its ``manifest.json`` (the points already shipped kept, one per step
-    count); return one line per part.
-
-    ``evaluation``: the held-out figures of a run trained without them (``--no-eval``), as
-    ``--evaluate`` writes them (``eval_zoom.json``: part -> ``{"steps_total", "normal",
-    "occluded"}``) for the same weights: they become the part's ``metrics``, and its curve's
-    last point (the run's) gets their medians and ``evaluated_on`` (where they were measured).
-
-    Raises:
-      FileNotFoundError: a named part has no weights, checkpoint or summary entry in ``src``.
-      ValueError: ``evaluation`` holds figures of a part at other steps than its weights'.
-    """
-    from keypoint_net import closed_loop, weights
-
-    src = Path(src)
-    directory = closed_loop.ZOOM_DIR if directory is None else Path(directory)
-    found = {}
-    for f in sorted(src.glob("**/summary_zoom.json")):
-        for k, v in json.loads(f.read_text()).items():
-            if isinstance(v, dict) and "metrics" in v:
-                found[k] = (v, f.parent)
-    names = list(found) if names is None else list(names)
-    directory.mkdir(parents=True, exist_ok=True)
-    man_path = directory / "manifest.json"
-    man = json.loads(man_path.read_text()) if man_path.is_file() else {}
-    rows = []
-    for name in names:
-        if name not in found:
-            raise FileNotFoundError(f"{src} has no summary entry for {name!r}")
-        rec, where = found[name]
-        for f in (f"{name}_zoom.npz", f"{name}.ckpt"):
-            if not (where / f).is_file():
-                raise FileNotFoundError(f"{where} has no {f}")
-        weights.load(where / f"{name}_zoom.npz")  # checks the file
-        for f in (f"{name}_zoom.npz", f"{name}.ckpt"):
-            shutil.copyfile(where / f, directory / f)
-        info = rec["info"]
-        if evaluation is not None and name in evaluation:
-            rec = _with_evaluation(name, rec, evaluation[name], evaluated_on)
-        man[name] = {
-            "file": f"{name}_zoom.npz", "checkpoint": f"{name}.ckpt",
-            **{k: info.get(k) for k in ("steps_total", "train_seconds_total", "n_train",
-                                        "batch_size", "lr", "device", "zoom", "data_seed")},
-            "cov_scale": rec["cov_scale"], "metrics": rec["metrics"],
-            "curve": _merged_curve(man.get(name, {}).get("curve", []), rec["curve"]),
-        }  # fmt: skip
-        r = rec["metrics"]
-        figs = [f"{c} {src_}: median {r[c][src_]['median_px']:.2f} px"
-                for c in ("normal", "occluded") if c in r
-                for src_ in ("prior", "stage1") if src_ in r[c]]  # fmt: skip
-        rows.append(f"{name}: {info.get('steps_total')} steps, " + (", ".join(figs) or
-                                                                   "not evaluated"))  # fmt: skip
-    man_path.write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
-    return rows
-
-
-def curve_points(manifest: dict, condition: str = "normal", source: str = "prior") -> dict:
-    """The learning curve of each part in a second stages' ``manifest`` (:func:`install`):
-    ``{part: (steps (P,), median_px (P,))}`` over the points evaluated for ``condition``
-    (``"normal"``, ``"occluded"``) and window ``source`` (``"prior"``, ``"stage1"``,
-    ``"first_stage"``: the full-frame network on the same images), by steps."""
-    import numpy as np
-
-    key = f"{condition}_{source}_median_px"
-    out = {}
-    for part, rec in sorted(manifest.items()):
-        pts = sorted((p["steps_total"], p[key]) for p in rec.get("curve", []) if key in p)
-        if pts:
-            steps, med = zip(*pts, strict=True)
-            out[part] = (np.asarray(steps, np.int64), np.asarray(med, np.float64))
-    return out
-
-
-def plot_curve(manifest_path, out) -> None:
-    """The learning curve of the second stages in ``manifest_path`` as a figure ``out``: per
-    part, the held-out median keypoint error from a prior's windows against total training
-    steps (normal renders solid, occluded dashed; log-log), and the full-frame network's on the
-    same images (dotted)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    man = json.loads(Path(manifest_path).read_text())
-    fig, ax = plt.subplots(figsize=(7.0, 4.5))
-    occluded = curve_points(man, "occluded")
-    full_frame = curve_points(man, "normal", "first_stage")
-    for i, (part, (steps, med)) in enumerate(curve_points(man, "normal").items()):
-        colour = f"C{i}"
-        ax.plot(steps, med, "o-", color=colour, label=f"{part}, normal")
-        occ = occluded.get(part)
-        if occ is not None:
-            ax.plot(*occ, "s--", color=colour, alpha=0.7, label=f"{part}, occluded")
-        first = full_frame.get(part)
-        if first is not None:
-            ax.axhline(float(first[1][-1]), color=colour, ls=":", lw=1)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("total training steps")
-    ax.set_ylabel("median keypoint error, px (640 x 480)")
-    ax.set_title("Second stage, held-out, from a prior's windows (dotted: full frame, normal)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-
-
-def _merged_curve(shipped: list, run: list) -> list:
-    """The learning curve's points, those already shipped and the run's, one per
-    ``steps_total`` (a run's point adds to a shipped one of the same steps), by steps."""
-    points: dict = {}
-    for p in list(shipped) + list(run):
-        points.setdefault(p.get("steps_total"), {}).update(p)
-    return [points[k] for k in sorted(points, key=lambda k: -1 if k is None else k)]
-
-
-def _with_evaluation(name, rec, ev, evaluated_on) -> dict:
-    """``rec`` (a summary entry) with the held-out figures ``ev`` of its weights."""
-    steps = rec["info"].get("steps_total")
-    if ev.get("steps_total") != steps:
-        raise ValueError(
-            f"evaluation of {name} is of weights at {ev.get('steps_total')} steps, the run's "
-            f"are at {steps}"
-        )
-    metrics = {c: ev[c] for c in ("normal", "occluded") if c in ev}
-    point = {f"{c}_{s}_median_px": metrics[c][s]["median_px"]
-             for c in metrics for s in ("first_stage", "prior", "stage1") if s in metrics[c]}  # fmt: skip
-    curve = [dict(p) for p in rec["curve"]]
-    if not curve or curve[-1].get("steps_total") != steps:
-        curve.append({"steps_total": steps})
-    curve[-1].update(point)
-    if evaluated_on:
-        curve[-1]["evaluated_on"] = str(evaluated_on)
-    return {**rec, "metrics": metrics, "curve": curve}
 
 
 def _earlier(prev, names) -> dict:
@@ -211,7 +73,8 @@ def evaluate_weights(paths: dict, count: int = 150, seed: int = 0, workers=None,
     return out
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line: what to do (train, install, plot, evaluate) and the run's settings."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="output folder (required unless --install)")
     ap.add_argument("--install", default=None, metavar="DIR",
@@ -233,6 +96,12 @@ def main(argv=None) -> int:
                     help="an earlier run's --out (or a folder --install wrote, e.g. "
                     "keypoint_net/weights/zoom): resume from its checkpoints and curve; a part's "
                     "files are looked for in DIR0/PART/, else DIR0")  # fmt: skip
+    _add_settings(ap)
+    return ap
+
+
+def _add_settings(ap) -> None:
+    """The run's data, crop, network, schedule and budget options."""
     ap.add_argument("--count", type=int, default=4000)
     ap.add_argument("--calib-count", type=int, default=150)
     ap.add_argument("--eval-count", type=int, default=150)
@@ -269,6 +138,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-eval", action="store_true",
                     help="skip the held-out evaluation (evaluate the weights elsewhere)")  # fmt: skip
     ap.add_argument("--progress", action="store_true")
+
+
+def main(argv=None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     if args.plot_curve is not None:
         if args.install is not None:
@@ -287,25 +160,53 @@ def main(argv=None) -> int:
     if args.out is None:
         ap.error("--out is required (or --install DIR)")
     if args.evaluate is not None:
-        paths = {Path(f).name.removesuffix("_zoom.npz"): f for f in args.evaluate}
-        res = evaluate_weights(paths, args.eval_count, args.seed, args.workers,
-                               progress=args.progress)  # fmt: skip
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "eval_zoom.json").write_text(json.dumps(res, indent=1))
-        for name, r in res.items():
-            for cond in ("normal", "occluded"):
-                line = ", ".join(f"{k} {r[cond][k]['median_px']:.2f}/{r[cond][k]['p90_px']:.2f}"
-                                 for k in ("first_stage", "stage1", "prior", "true"))  # fmt: skip
-                print(f"{name} {cond} ({r['steps_total']} steps) median/p90 px: {line}")
+        _evaluate_files(args)
         return 0
+    _train(args)
+    return 0
+
+
+def _evaluate_files(args) -> None:
+    """``--evaluate FILE ...``: their held-out figures into ``--out/eval_zoom.json``, printed."""
+    paths = {Path(f).name.removesuffix("_zoom.npz"): f for f in args.evaluate}
+    res = evaluate_weights(paths, args.eval_count, args.seed, args.workers,
+                           progress=args.progress)  # fmt: skip
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "eval_zoom.json").write_text(json.dumps(res, indent=1))
+    for name, r in res.items():
+        for cond in ("normal", "occluded"):
+            line = ", ".join(f"{k} {r[cond][k]['median_px']:.2f}/{r[cond][k]['p90_px']:.2f}"
+                             for k in ("first_stage", "stage1", "prior", "true"))  # fmt: skip
+            print(f"{name} {cond} ({r['steps_total']} steps) median/p90 px: {line}")
+
+
+@dataclasses.dataclass
+class _Run:
+    """What every part of one training run shares (:func:`_train`)."""
+
+    args: argparse.Namespace
+    out: Path
+    prev: Path | None
+    old: dict
+    cfg: object
+    ccfg: object
+    zcfg: object
+    mcfg: object
+    summary: dict
+
+    def dump(self) -> None:
+        (self.out / "summary_zoom.json").write_text(json.dumps(self.summary, indent=1, default=str))
+
+
+def _train(args) -> None:
+    """Render every part's sets, then train, calibrate and evaluate each part in turn, its share
+    of ``--budget-s`` (the summary written after each)."""
     t_start = time.perf_counter()
 
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
     from jaxvs import objects
-    from keypoint_net import calibrate, crop, data, pipeline, render, train, voting, weights, zoom
+    from keypoint_net import crop, data, pipeline, render, train
 
     names = args.objects or list(objects.names())
     out = Path(args.out)
@@ -316,12 +217,9 @@ def main(argv=None) -> int:
     eval_cfg = render.RenderConfig(height=H, width=W, distance=_SERVO_RANGE)
     ccfg = crop.CropConfig(size=args.size, fill=args.fill)
     zcfg = train.Zoom(crop=ccfg)
-    summary_path = out / "summary_zoom.json"
     old = _earlier(prev, names)
     summary: dict = {"device": str(jax.devices()[0].device_kind), "args": vars(args)}
-
-    def dump():
-        summary_path.write_text(json.dumps(summary, indent=1, default=str))
+    run = _Run(args, out, prev, old, cfg, ccfg, zcfg, None, summary)
 
     t = time.perf_counter()
     s = args.seed
@@ -335,93 +233,139 @@ def main(argv=None) -> int:
     todo = [sp for i, sp in enumerate(specs) if not (args.no_eval and i % 4 >= 2)]
     data.generate_many(todo, args.workers, progress=args.progress)
     summary["render_seconds"] = round(time.perf_counter() - t, 1)
-    mcfg = pipeline.ModelConfig(dtype=args.dtype, widths=tuple(args.widths),
-                                context=tuple(args.context))  # fmt: skip
-    dump()
+    run.mcfg = pipeline.ModelConfig(dtype=args.dtype, widths=tuple(args.widths),
+                                    context=tuple(args.context))  # fmt: skip
+    run.dump()
 
     for i, name in enumerate(names):
         t = time.perf_counter()
-        obj = data.part(name)
         left = args.budget_s - (t - t_start)
         seconds_now = left / (len(names) - i) - args.reserve_s - args.compile_s
-        ds = data.load(specs[4 * i].out)
-        tc = train.TrainConfig(steps=10**8, batch_size=args.batch, lr=args.lr, seed=s,
-                               log_every=50, ckpt_every=10**9, seconds=args.total_s,
-                               zoom=zcfg)  # fmt: skip
-        run_dir = pipeline.cache_dir() / "runs" / f"{name}_zoom"
-        shutil.rmtree(run_dir, ignore_errors=True)
-        where = None if prev is None else (prev / name if (prev / name).is_dir() else prev)
-        ckpt = None if where is None else where / f"{name}.ckpt"
-        resume = ckpt if ckpt is not None and ckpt.is_file() else None
-        # The checkpoint holds the optimiser and clock; the parameters are the weights file's.
-        init = weights.load(where / f"{name}_zoom.npz").params if resume else None
-        wins = zoom.true_windows(ds.T_co, obj, ds.K)
-        mcfg_n = dataclasses.replace(mcfg, n_keypoints=int(ds.keypoints.shape[1]))
-        # This run's share: stop when it is spent (the schedule spans --total-s over all runs).
-        params, history = train.train(
-            ds, run_dir, tc, mcfg_n, progress=args.progress, max_seconds=max(seconds_now, 5.0),
-            windows=wins, resume_from=resume, init_params=init,
-        )  # fmt: skip
-        like = train.init_state(params, train.make_optimizer(tc))
-        state, _ = train.load_checkpoint(run_dir / "checkpoint.msgpack", like)
-        steps_total = int(state.step)
-        # Calibration: crops from a tracking filter's predictions of held-out renders.
-        cal = data.load(specs[4 * i + 1].out)
-        mfloat = dataclasses.replace(mcfg_n, dtype="float32")
-        info = {"object": name, "keypoints": np.asarray(obj.keypoints).tolist(),
-                "data_seed": s, "n_train": len(ds), "steps": steps_total,
-                "steps_total": steps_total, "train_seconds_total": float(state.seconds),
-                "batch_size": args.batch, "lr": args.lr, "calib_seed": s + pipeline.CALIB_OFFSET,
-                "calib_count": args.calib_count, "device": summary["device"],
-                "zoom": {"crop": dataclasses.asdict(ccfg),
-                         "sigma_centre": zcfg.sigma_centre, "sigma_scale": zcfg.sigma_scale,
-                         "total_s": args.total_s},
-                "render": {**dataclasses.asdict(cfg), "distance": list(cfg.distance)}}  # fmt: skip
-        raw = weights.Weights(params, mfloat, voting.DEFAULT, 1.0, ds.K, (H, W), info)
-        path = out / f"{name}_zoom.npz"
-        # The parameters reach the disk first (uncalibrated), then the checkpoint that needs
-        # them: a run cut short between the two still leaves a pair the next run resumes.
-        weights.save(path, params, mfloat, raw.vote_cfg, 1.0, ds.K, (H, W),
-                     {**info, "calibrated": False})  # fmt: skip
-        train.save_checkpoint(out / f"{name}.ckpt", state, train.run_record(tc, s), jnp.bfloat16,
-                              with_params=False)  # fmt: skip
-        key = jax.random.PRNGKey(s + 1)
-        wins_c = zoom.windows_from_poses(zoom.perturbed_poses(key, cal.T_co), obj, cal.K, ccfg)
-        kps = zoom.predict(raw, cal.rgb, wins_c, cov_scale=1.0)
-        eye = np.eye(2) * raw.vote_cfg.min_var
-        try:
-            scale = calibrate.fit_scale(kps.uv, kps.cov - eye, cal.keypoints, kps.ok,
-                                        raw.vote_cfg.min_var)  # fmt: skip
-            info["calibrated"] = True
-        except ValueError:
-            scale, info["calibrated"] = 1.0, False
-        weights.save(path, params, mfloat, raw.vote_cfg, scale, ds.K, (H, W), info)
-        w = weights.load(path)
-        stage1 = weights.load(name) if args.stage1 else None
-        if stage1 is not None and (H % stage1.image_size[0] or W % stage1.image_size[1]):
-            stage1 = None  # the first stage sees an integer fraction of the camera image
-        res = {}
-        for cond, spec in (("normal", specs[4 * i + 2]), ("occluded", specs[4 * i + 3])):
-            if not args.no_eval:
-                res[cond] = zoom.evaluate(w, data.load(spec.out), obj, stage1=stage1)
-        curve = list(old.get(name, {}).get("curve", []))
-        curve.append({"steps_total": steps_total, "train_seconds_total": float(state.seconds),
-                      **{f"{c}_{src}_median_px": res[c][src]["median_px"]
-                         for c in res for src in ("prior", "stage1") if src in res[c]}})  # fmt: skip
-        summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": info, "curve": curve,
+        _train_part(run, name, specs[4 * i : 4 * i + 4], seconds_now)
+    summary["total_seconds"] = round(time.perf_counter() - t_start, 1)
+    run.dump()
+
+
+def _train_part(run: _Run, name: str, specs, seconds_now: float) -> None:
+    """Train part ``name`` on its renders ``specs`` (training, calibration, normal and occluded
+    evaluation) for ``seconds_now`` (resuming ``--resume``'s checkpoint), write its weights and
+    checkpoint, calibrate and evaluate them, and record them in the run's summary."""
+    import jax.numpy as jnp
+
+    from keypoint_net import data, pipeline, train, voting, weights, zoom
+
+    args, out, prev, old, s = run.args, run.out, run.prev, run.old, run.args.seed
+    t = time.perf_counter()
+    obj = data.part(name)
+    ds = data.load(specs[0].out)
+    tc = train.TrainConfig(steps=10**8, batch_size=args.batch, lr=args.lr, seed=s,
+                           log_every=50, ckpt_every=10**9, seconds=args.total_s,
+                           zoom=run.zcfg)  # fmt: skip
+    run_dir = pipeline.cache_dir() / "runs" / f"{name}_zoom"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    where = None if prev is None else (prev / name if (prev / name).is_dir() else prev)
+    ckpt = None if where is None else where / f"{name}.ckpt"
+    resume = ckpt if ckpt is not None and ckpt.is_file() else None
+    # The checkpoint holds the optimiser and clock; the parameters are the weights file's.
+    init = weights.load(where / f"{name}_zoom.npz").params if resume else None
+    wins = zoom.true_windows(ds.T_co, obj, ds.K)
+    mcfg_n = dataclasses.replace(run.mcfg, n_keypoints=int(ds.keypoints.shape[1]))
+    # This run's share: stop when it is spent (the schedule spans --total-s over all runs).
+    params, history = train.train(
+        ds, run_dir, tc, mcfg_n, progress=args.progress, max_seconds=max(seconds_now, 5.0),
+        windows=wins, resume_from=resume, init_params=init,
+    )  # fmt: skip
+    like = train.init_state(params, train.make_optimizer(tc))
+    state, _ = train.load_checkpoint(run_dir / "checkpoint.msgpack", like)
+    steps_total = int(state.step)
+    cal = data.load(specs[1].out)  # calibration: crops from a tracking filter's predictions
+    info = _record(run, name, obj, ds, state, steps_total)
+    mfloat = dataclasses.replace(mcfg_n, dtype="float32")
+    H, W = args.image
+    raw = weights.Weights(params, mfloat, voting.DEFAULT, 1.0, ds.K, (H, W), info)
+    path = out / f"{name}_zoom.npz"
+    # The parameters reach the disk first (uncalibrated), then the checkpoint that needs
+    # them: a run cut short between the two still leaves a pair the next run resumes.
+    weights.save(path, params, mfloat, raw.vote_cfg, 1.0, ds.K, (H, W),
+                 {**info, "calibrated": False})  # fmt: skip
+    train.save_checkpoint(out / f"{name}.ckpt", state, train.run_record(tc, s), jnp.bfloat16,
+                          with_params=False)  # fmt: skip
+    scale = _calibrate(raw, cal, obj, run.ccfg, s, info)
+    weights.save(path, params, mfloat, raw.vote_cfg, scale, ds.K, (H, W), info)
+    w = weights.load(path)
+    res = _evaluate_part(run, name, w, obj, specs[2:])
+    curve = list(old.get(name, {}).get("curve", []))
+    curve.append({"steps_total": steps_total, "train_seconds_total": float(state.seconds),
+                  **{f"{c}_{src}_median_px": res[c][src]["median_px"]
+                     for c in res for src in ("prior", "stage1") if src in res[c]}})  # fmt: skip
+    run.summary[name] = {"metrics": res, "cov_scale": w.cov_scale, "info": info, "curve": curve,
                          "seconds": round(time.perf_counter() - t, 1),
                          "resumed_from_steps": None if resume is None else int(
                              old.get(name, {}).get("info", old.get(name, {}))
                              .get("steps_total") or 0)}  # fmt: skip
-        dump()
-        for cond in res:
-            r = res[cond]["prior"]
-            print(f"{name} {cond} (prior windows): median {r['median_px']:.2f} px, p90 "
-                  f"{r['p90_px']:.2f}, gross {100 * r['gross_rate']:.1f} %, cov95 "
-                  f"{100 * r['coverage95']:.1f} %, steps {steps_total}", flush=True)  # fmt: skip
-    summary["total_seconds"] = round(time.perf_counter() - t_start, 1)
-    dump()
-    return 0
+    run.dump()
+    for cond in res:
+        r = res[cond]["prior"]
+        print(f"{name} {cond} (prior windows): median {r['median_px']:.2f} px, p90 "
+              f"{r['p90_px']:.2f}, gross {100 * r['gross_rate']:.1f} %, cov95 "
+              f"{100 * r['coverage95']:.1f} %, steps {steps_total}", flush=True)  # fmt: skip
+
+
+def _record(run: _Run, name: str, obj, ds, state, steps_total: int) -> dict:
+    """The weights' ``info`` of part ``name`` after training: the part's keypoints, the data,
+    the schedule and clock, the device, the crop and the renders."""
+    import numpy as np
+
+    from keypoint_net import pipeline
+
+    args, s, ccfg, zcfg, cfg = run.args, run.args.seed, run.ccfg, run.zcfg, run.cfg
+    return {"object": name, "keypoints": np.asarray(obj.keypoints).tolist(),
+            "data_seed": s, "n_train": len(ds), "steps": steps_total,
+            "steps_total": steps_total, "train_seconds_total": float(state.seconds),
+            "batch_size": args.batch, "lr": args.lr, "calib_seed": s + pipeline.CALIB_OFFSET,
+            "calib_count": args.calib_count, "device": run.summary["device"],
+            "zoom": {"crop": dataclasses.asdict(ccfg),
+                     "sigma_centre": zcfg.sigma_centre, "sigma_scale": zcfg.sigma_scale,
+                     "total_s": args.total_s},
+            "render": {**dataclasses.asdict(cfg), "distance": list(cfg.distance)}}  # fmt: skip
+
+
+def _calibrate(raw, cal, obj, ccfg, seed: int, info: dict) -> float:
+    """The covariance scale of the uncalibrated weights ``raw`` on crops from a tracking
+    filter's predictions of the held-out renders ``cal`` (1.0, and ``info["calibrated"]``
+    False, where nothing was detected)."""
+    import jax
+    import numpy as np
+
+    from keypoint_net import calibrate, zoom
+
+    key = jax.random.PRNGKey(seed + 1)
+    wins_c = zoom.windows_from_poses(zoom.perturbed_poses(key, cal.T_co), obj, cal.K, ccfg)
+    kps = zoom.predict(raw, cal.rgb, wins_c, cov_scale=1.0)
+    eye = np.eye(2) * raw.vote_cfg.min_var
+    try:
+        scale = calibrate.fit_scale(kps.uv, kps.cov - eye, cal.keypoints, kps.ok,
+                                    raw.vote_cfg.min_var)  # fmt: skip
+        info["calibrated"] = True
+    except ValueError:
+        scale, info["calibrated"] = 1.0, False
+    return scale
+
+
+def _evaluate_part(run: _Run, name: str, w, obj, specs) -> dict:
+    """Held-out figures of the calibrated weights ``w`` on the normal and occluded renders
+    ``specs`` (beside the shipped first stage with ``--stage1``); ``{}`` with ``--no-eval``."""
+    from keypoint_net import data, weights, zoom
+
+    H, W = run.args.image
+    stage1 = weights.load(name) if run.args.stage1 else None
+    if stage1 is not None and (H % stage1.image_size[0] or W % stage1.image_size[1]):
+        stage1 = None  # the first stage sees an integer fraction of the camera image
+    res = {}
+    for cond, spec in (("normal", specs[0]), ("occluded", specs[1])):
+        if not run.args.no_eval:
+            res[cond] = zoom.evaluate(w, data.load(spec.out), obj, stage1=stage1)
+    return res
 
 
 if __name__ == "__main__":

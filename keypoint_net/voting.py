@@ -33,8 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvs import xla_options
-from keypoint_net import _checks
+from jaxvs import _checks, xla_options
 from keypoint_net import model as _model
 
 __all__ = ["VotingConfig", "Keypoints", "vote", "vote_batch", "detect"]

@@ -4,7 +4,7 @@ A weights file holds the parameters (float16, flattened with ``/``-joined keys) 
 ``config`` entry: model and voting settings, the covariance scale from calibration, the camera
 ``K`` and image size of the training renders, and the training record (data seed, steps) in
 ``info``: for a user's part also ``mesh`` (its file) and ``mesh_options`` (the
-:func:`jaxvs.objects.load` options), and for every part trained since they were recorded the
+:func:`jaxvs.objects.load` options), and (where recorded) the
 model ``keypoints`` ``(N + 1, 3)`` the network was trained on, so that :func:`object_model`
 rebuilds the same part and :func:`check_keypoints` refuses a part whose keypoints differ.
 ``manifest.json`` maps each object to its file, training record and the metrics measured by
@@ -121,8 +121,8 @@ def load(object_or_path: str | Path) -> Weights:
     except (KeyError, OSError, ValueError) as err:
         raise ValueError(f"{path} is not a keypoint_net weights file: {err}") from err
     m = config["model"]
-    # Files written before ``context`` existed hold the first network: widths as stored, one
-    # dilation-2 block at stride 16.
+    # A file without ``context`` holds a network of one dilation-2 block at stride 16 (its widths
+    # as stored).
     model_cfg = ModelConfig(
         **{**m, "widths": tuple(m["widths"]), "context": tuple(m.get("context", (2,)))}
     )

@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from keypoint_net import _checks, calibrate, voting
+from jaxvs import _checks
+from keypoint_net import calibrate, voting
 from keypoint_net import crop as _crop
 
 __all__ = [

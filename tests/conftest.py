@@ -9,10 +9,10 @@ import os
 import tempfile
 
 os.environ.setdefault("JAXVS_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jaxvs-test-cache"))
-# Every program, however fast it compiles: on a 2-core machine the suite's thousands of small
-# programs (0.1-1 s each) are most of its compile time, and a second run then compiles none of
-# them (programs with host callbacks, the rendered loop's, are never cached). Read by jax at
-# import, left as set by jaxvs.cli.enable_compilation_cache (experiments call it in-process).
+# Every program, however fast it compiles: the suite's thousands of small programs are most of
+# its compile time, and a second run then compiles none of them (programs with host callbacks,
+# the rendered loop's, are never cached). Read by jax at import, left as set by
+# jaxvs.cache.enable_compilation_cache (experiments call it in-process).
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The same cache for every subprocess a test starts (episodes on several devices, benchmarks,
 # notebook kernels, servers): they inherit this environment.
@@ -21,7 +21,8 @@ os.environ.setdefault(
 )
 
 import jax  # noqa: E402
-from jaxvs.cli import enable_compilation_cache  # noqa: E402
+
+from jaxvs.cache import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 enable_compilation_cache()

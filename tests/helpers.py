@@ -1,6 +1,9 @@
-"""Shared fixtures for the filter and control tests: a RealSense-like camera, a small object, a pose.
+"""Shared fixtures and checks of the tests: a RealSense-like camera, a small object, a pose;
+NumPy references; the strategies and the per-function table of the Lie-group and camera
+specifications; experiment, ViSP and server helpers.
 
-Everything here is plain NumPy (float64) so that tests choose the dtype they feed to ``jaxvs``.
+The fixtures and references are plain NumPy (float64) so that tests choose the dtype they feed
+to ``jaxvs``.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ def rotvec(C) -> np.ndarray:
 
 
 def hat(w) -> np.ndarray:
+    """The cross-product matrix ``w^`` (3, 3) of ``w`` (3,)."""
     w = np.asarray(w, dtype=float)
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
@@ -114,6 +118,181 @@ def block_diag(blocks) -> np.ndarray:
     for i in range(n):
         out[i * m : (i + 1) * m, i * m : (i + 1) * m] = blocks[i]
     return out
+
+
+def half_turn(u) -> np.ndarray:
+    """The rotation by pi about the axis ``u`` (3,), built without ``exp``: ``2 u u^T - I``."""
+    u = np.asarray(u, np.float64) / np.linalg.norm(u)
+    return 2.0 * np.outer(u, u) - np.eye(3)
+
+
+def rodrigues_ref(phi) -> np.ndarray:
+    """``exp(phi^)`` (3, 3) of ``phi`` (3,) in NumPy float64 with cancellation-free
+    coefficients (exact to a few ulps)."""
+    phi = np.asarray(phi, np.float64)
+    t = np.linalg.norm(phi)
+    if t == 0.0:
+        return np.eye(3)
+    W = hat(phi)
+    return np.eye(3) + np.sin(t) / t * W + 2.0 * (np.sin(t / 2) / t) ** 2 * W @ W
+
+
+def assert_close(actual, expected, atol=0.0, *, rtol=0.0) -> None:
+    """``|actual - expected| <= atol + rtol |expected|`` elementwise (exact equality by default);
+    the shapes must agree."""
+    actual, expected = np.asarray(actual), np.asarray(expected)
+    assert actual.shape == expected.shape, (actual.shape, expected.shape)
+    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=atol)
+
+
+# Rotation angles where jaxvs.so3 changes branch or is numerically delicate: 0 and tiny, both
+# sides of the Taylor-series switch (0.3 rad in float64, 1 rad in float32), near and at pi, a
+# full turn.
+SPECIAL_ANGLES = [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.1, 0.2999, 0.3, 0.3001, 0.999, 1.0, 1.001, 2.0]
+SPECIAL_ANGLES += [np.pi - 1e-3, np.pi - 1e-6, np.pi, 2 * np.pi]
+
+
+def unit_axes():
+    """Hypothesis strategy: unit vectors (3,) float64."""
+    from hypothesis import strategies as st
+    from hypothesis.extra import numpy as hnp
+
+    return (
+        hnp.arrays(np.float64, 3, elements=st.floats(-1.0, 1.0, allow_subnormal=False))
+        .filter(lambda a: np.linalg.norm(a) > 0.1)
+        .map(lambda a: a / np.linalg.norm(a))
+    )
+
+
+def angles(max_angle: float = 3.0):
+    """Hypothesis strategy: angles in ``[0, max_angle]`` (rad), rich in :data:`SPECIAL_ANGLES`."""
+    from hypothesis import strategies as st
+
+    specials = [a for a in SPECIAL_ANGLES if a <= max_angle] + [max_angle]
+    return st.one_of(st.sampled_from(specials), st.floats(0.0, max_angle))
+
+
+class FunctionTable:
+    """Each public function of a module under test with a factory of its ``i``-th argument
+    tuple, jitted once per function (one compile per argument shape and dtype), and the checks
+    every such function meets: jit equals eager, vmap equals a loop over items, leading batch
+    dimensions, output dtypes.
+
+    ``cases``: ``{name: (fn, make)}`` or ``{name: (fn, make, batched)}``, ``make(i)`` the
+    ``i``-th argument tuple and ``batched`` which arguments take leading batch dimensions
+    (default: all; those that do not are item 0's for every item). Outputs may be pytrees: the
+    checks compare them leaf by leaf, shapes included."""
+
+    def __init__(self, cases: dict):
+        import jax
+
+        self.cases = cases
+        self.jitted = {name: jax.jit(case[0]) for name, case in cases.items()}
+
+    def items(self, name: str, n: int) -> list[tuple]:
+        """The argument tuples of items ``0 .. n - 1``."""
+        return [self.cases[name][1](i) for i in range(n)]
+
+    def batched(self, name: str) -> tuple[bool, ...]:
+        """Per argument of ``name``, whether it takes leading batch dimensions."""
+        case = self.cases[name]
+        return tuple(case[2]) if len(case) > 2 else (True,) * len(case[1](0))
+
+    def loop(self, name: str, items) -> list[np.ndarray]:
+        """The jitted function on each item, its output leaves stacked over the items."""
+        per_item = [_leaves(self.jitted[name](*args)) for args in items]
+        return [np.stack(leaf) for leaf in zip(*per_item, strict=True)]
+
+    def assert_jit_matches_eager(self, name: str, n: int, **tol) -> None:
+        for args in self.items(name, n):
+            _assert_leaves_close(self.jitted[name](*args), self.cases[name][0](*args), **tol)
+
+    def assert_vmap_matches_loop(self, name: str, n: int, **tol) -> None:
+        import jax
+
+        items = self.items(name, n)
+        stacked = [np.stack(a) for a in zip(*items, strict=True)]
+        out = jax.jit(jax.vmap(self.cases[name][0]))(*stacked)
+        _assert_leaves_close(out, self.loop(name, items), **tol)
+
+    def assert_leading_batch_dims(self, name: str, shape=(2, 3), **tol) -> None:
+        """Items ``0 .. prod(shape) - 1`` stacked into arguments of leading dimensions
+        ``shape`` (the arguments that take them) give each item's output at its index."""
+        make, batched = self.cases[name][1], self.batched(name)
+        first = make(0)
+        items = [
+            tuple(a if b else a0 for a, a0, b in zip(make(i), first, batched, strict=True))
+            for i in range(int(np.prod(shape)))
+        ]
+        args = [
+            np.stack(a).reshape(tuple(shape) + np.shape(a[0])) if b else a[0]
+            for a, b in zip(zip(*items, strict=True), batched, strict=True)
+        ]
+        out = _leaves(self.jitted[name](*args))
+        expected = self.loop(name, items)
+        assert [o.shape for o in out] == [tuple(shape) + e.shape[1:] for e in expected]
+        _assert_leaves_close([o.reshape(e.shape) for o, e in zip(out, expected, strict=True)],
+                             expected, **tol)  # fmt: skip
+
+    def output_dtypes(self, name: str, dtype) -> list:
+        """The dtypes of the output leaves for item 3's arguments cast to ``dtype`` (traced,
+        not compiled: output dtypes are fixed at trace time)."""
+        import jax
+
+        fn, make = self.cases[name][:2]
+        out = jax.eval_shape(fn, *(np.asarray(a, dtype) for a in make(3)))
+        return [leaf.dtype for leaf in jax.tree.leaves(out)]
+
+
+def _leaves(out) -> list[np.ndarray]:
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(out)]
+
+
+def _assert_leaves_close(actual, expected, **tol) -> None:
+    actual, expected = _leaves(actual), _leaves(expected)
+    assert len(actual) == len(expected)
+    for a, e in zip(actual, expected, strict=True):
+        assert_close(a, e, **tol)
+
+
+def assert_wilson_interval(ci, successes: int, trials: int, confidence: float = 0.95) -> None:
+    """``ci = [low, high]`` is the Wilson score interval of ``successes`` of ``trials`` at
+    ``confidence``, checked by its definition rather than its closed form: each bound ``b``
+    strictly inside (0, 1) solves ``n (k/n - b)^2 = z^2 b (1 - b)``, with ``low = 0`` exactly
+    at ``k = 0`` and ``high = 1`` exactly at ``k = n``."""
+    from statistics import NormalDist
+
+    import pytest
+
+    assert trials > 0 and 0 <= successes <= trials
+    z = NormalDist().inv_cdf(0.5 + 0.5 * confidence)
+    k, n = successes, trials
+    low, high = ci
+    assert 0.0 <= low < k / n < high <= 1.0 or (k in (0, n) and low < high)
+    assert (low == 0.0) == (k == 0) and (high == 1.0) == (k == n), (ci, k, n)
+    for b in (low, high):
+        if 0.0 < b < 1.0:
+            assert n * (k / n - b) ** 2 == pytest.approx(z * z * b * (1 - b), rel=1e-9), (ci, k, n)
+
+
+def assert_rate(entry: dict, trials: int) -> None:
+    """A :func:`jaxvs.metrics.summarize` entry of ``trials`` trials: its SR is its successes
+    over its trials, with the 95 % Wilson interval of those counts."""
+    assert entry["n_trials"] == trials
+    assert entry["sr"] == entry["n_success"] / trials
+    assert_wilson_interval(entry["sr_ci"], entry["n_success"], trials)
+
+
+def assert_picture(path, min_size=(100, 100)) -> None:
+    """``path`` is an image (PNG) of at least ``min_size`` (height, width) pixels with something
+    drawn on it (not one flat colour)."""
+    import matplotlib.image
+
+    img = matplotlib.image.imread(path)
+    assert img.ndim == 3 and img.shape[0] >= min_size[0] and img.shape[1] >= min_size[1], img.shape
+    assert img[..., :3].std() > 0.05  # a picture, not a blank canvas
 
 
 def run_experiment(module, tmp_path_factory, name: str, result: str):

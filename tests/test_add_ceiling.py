@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, run_experiment  # noqa: E402
 
 from experiments import add_ceiling as experiment  # noqa: E402
 from jaxvs import objects  # noqa: E402
@@ -83,7 +83,9 @@ def test_the_quick_experiment_writes_curves_and_a_figure(tmp_path_factory):
     gear = d["parts"]["gear"]
     assert set(gear["ceiling"]) == set(experiment.RESOLUTIONS)
     for cur in gear["ceiling"].values():
-        assert len(cur["add_01d"]) == len(d["sigma_px"])
-        assert all(0.0 <= x <= 1.0 for x in cur["add_01d"])
+        assert len(cur["add_01d"]) == len(d["sigma_px"]) and cur["count"] == d["count"]
+        for x in cur["add_01d"]:  # a fraction of the poses
+            assert x * cur["count"] == pytest.approx(round(x * cur["count"]))
+        assert cur["add_01d"][0] >= cur["add_01d"][-1]  # more noise, no better a ceiling
     assert gear["shipped"]["kp_err_median_px"] > 0  # the manifest's measured row
-    assert (out / "add_ceiling.png").stat().st_size > 1000
+    assert_picture(out / "add_ceiling.png")

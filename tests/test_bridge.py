@@ -119,6 +119,28 @@ def test_desired_pose_must_be_rigid():
 
 
 @pytest.mark.parametrize(
+    "changes, name",
+    [
+        ({"method": "lqr"}, "method"),
+        ({"covariance": "diagonal"}, "covariance"),
+        ({"gate": 1.0}, "gate"),
+        ({"width": 0}, "width"),
+        ({"min_keypoints": 2}, "min_keypoints"),
+        ({"teach_frames": 1.5}, "teach_frames"),
+        ({"gain": -1.0}, "gain"),
+        ({"max_age": float("nan")}, "max_age"),
+        ({"slow_factor": 2.0}, "slow_factor"),
+        ({"K": ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0))}, "K"),
+        ({"v_max": (0.1,) * 5 + (0.0,)}, "v_max"),
+    ],
+)
+def test_a_servo_config_made_in_python_is_checked_naming_the_field(changes, name):
+    with pytest.raises(ValueError, match=f"^{name} must"):
+        bridge.ServoConfig(**changes)
+    assert bridge.ServoConfig(max_age=None, gate=None, entropy_lost=-30.0).gate is None
+
+
+@pytest.mark.parametrize(
     "endpoint,local",
     [
         ("tcp://127.0.0.1:5555", True),
@@ -181,7 +203,7 @@ def test_non_finite_command_is_limited_to_zero():
 
 
 # --------------------------------------------------------------------------------------------
-# The image path, with a stand-in for keypoint_net
+# The image path: a stand-in detector, and the image detector plugin (jaxvs.plugins)
 
 
 class FakeDetector:
@@ -259,14 +281,55 @@ def test_image_frame_with_a_short_payload_is_an_error(image_server):
     assert r["velocity"] == [0.0] * 6
 
 
-def test_without_keypoint_net_the_detector_is_unavailable_with_a_reason():
-    try:
-        import keypoint_net  # noqa: F401
-    except ImportError:
-        with pytest.raises(bridge.ImageDetectorUnavailable, match="keypoint_net"):
-            bridge.load_image_detector("gear")
-    else:
-        pytest.skip("keypoint_net is installed")
+def fake_plugin(monkeypatch, factory=None, name="fake"):
+    """The plugins :func:`jaxvs.plugins.provider` finds: one, ``name``, whose ``image_detector``
+    is ``factory`` (its calls recorded in the list returned), or none with ``factory=None`` (as
+    where keypoint_net is not installed)."""
+    from jaxvs import plugins
+
+    calls = []
+
+    def recording(*a, **kw):
+        calls.append((a, kw))
+        return factory(*a, **kw)
+
+    found = () if factory is None else (plugins.Plugin(name=name, image_detector=recording),)
+    monkeypatch.setattr(plugins, "available", lambda environ=None: found)
+    return calls
+
+
+def test_without_a_detector_plugin_image_frames_are_unavailable_with_a_reason(monkeypatch):
+    fake_plugin(monkeypatch)
+    with pytest.raises(bridge.ImageDetectorUnavailable, match="install keypoint_net"):
+        bridge.load_image_detector("gear")
+    server = bridge.Server(CFG)  # serves keypoint frames, and says why not images
+    assert "install keypoint_net" in server.servo.image_detector
+    r = handle(server, _image_frame(0), bytes(480 * 640 * 3))
+    assert r["status"] == "error" and r["error"].startswith("image: image frames are unavailable")
+
+
+def test_the_image_detector_is_the_plugins(monkeypatch, image_server, user_part):
+    _, fake = image_server
+    calls = fake_plugin(monkeypatch, lambda name, weights=None, mesh=None: fake)
+    server = bridge.Server(CFG, keypoint_weights="w.npz")
+    assert server.servo.image_detector is fake
+    assert calls == [(("gear",), {"weights": "w.npz"})]  # no mesh for a built-in part
+    from jaxvs import objects
+
+    assert bridge.load_image_detector("block", None, user_part) is fake
+    assert calls[-1] == (("block",), {"weights": None, "mesh": objects.UserPart(user_part)})
+
+
+def test_a_plugin_that_cannot_make_a_detector_leaves_image_frames_unavailable(monkeypatch):
+    def no_weights(name, weights=None, mesh=None):
+        raise FileNotFoundError(f"no weights for {name!r}")
+
+    fake_plugin(monkeypatch, no_weights, name="nets")
+    with pytest.raises(bridge.ImageDetectorUnavailable) as e:
+        bridge.load_image_detector("gear")
+    assert str(e.value) == "nets could not load a detector for 'gear': no weights for 'gear'"
+    with pytest.raises(bridge.ImageDetectorUnavailable, match="no weights"):  # named weights
+        bridge.Server(CFG, keypoint_weights="w.npz")
 
 
 @pytest.mark.slow
@@ -440,9 +503,9 @@ def test_edge_refinement_options_are_validated(monkeypatch, capsys, image_server
     # Edge refinement without image frames (no keypoint_net weights): an error line, status 2.
 
     def unavailable(*a, **kw):
-        raise bridge.ImageDetectorUnavailable("no weights for 'gear' in this test")
+        raise FileNotFoundError("no weights for 'gear' in this test")
 
-    monkeypatch.setattr(bridge, "load_image_detector", unavailable)
+    fake_plugin(monkeypatch, unavailable)
     monkeypatch.setattr(bridge.Server, "serve_forever", lambda self: None)  # never block
     with pytest.raises(bridge.ImageDetectorUnavailable, match="needs image frames"):
         bridge.Server(CFG, refine="edges")
@@ -606,9 +669,9 @@ def test_coincident_keypoints_do_not_start_the_servo(keypoint_server):
 
 
 def test_a_reply_is_strict_json_or_an_error_saying_why():
-    ok = bridge._reply("frame", "ok", seq=3, velocity=np.ones(6), entropy=-30.0)
-    assert json.loads(bridge._encode_reply(ok))["status"] == "ok"
-    bad = json.loads(bridge._encode_reply(dict(ok, entropy=float("inf"))))
+    ok = bridge.protocol.reply("frame", "ok", seq=3, velocity=np.ones(6), entropy=-30.0)
+    assert json.loads(bridge.protocol.encode_reply(ok))["status"] == "ok"
+    bad = json.loads(bridge.protocol.encode_reply(dict(ok, entropy=float("inf"))))
     assert bad["status"] == "error" and "non-finite" in bad["error"] and bad["seq"] == 3
 
 
@@ -621,7 +684,7 @@ def test_a_vanishing_gain_stops_the_robot_rather_than_reply_an_infinite_entropy(
         h = kp_frame(keypoints=det.z.tolist(), stamp=time.time())
         r = handle(server, h)
         assert r["status"] == "lost" and "degenerate" in r["error"], r
-        bridge._encode_reply(r)  # strict JSON as it is
+        bridge.protocol.encode_reply(r)  # strict JSON as it is
     finally:
         handle(server, {"type": "configure", "gain": 1.0})
 
@@ -706,8 +769,8 @@ def test_the_frame_that_starts_the_filter_is_not_fused_a_second_time(keypoint_se
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["pbvs", "ibvs"])
 def test_a_pnp_that_keeps_failing_loses_the_per_frame_servos_after_lost_frames(method):
-    # Nine keypoints on one pixel: enough keypoints, no pose. The reply used to stay ok (zero
-    # velocity, the previous pose) for ever, with no re-initialisation.
+    # Nine keypoints on one pixel: enough keypoints, no pose. A per-frame servo does not stay
+    # ok (zero velocity, the previous pose) for ever: it is lost, then re-initialised.
     cfg = bridge.ServoConfig(method=method, max_age=None, lost_frames=3)
     server = bridge.Server(cfg)
     good = FakeDetector(cfg).z.tolist()
@@ -743,8 +806,8 @@ def test_the_refinement_settings_reach_the_server(monkeypatch, image_server):
         def warm_up(self, cfg):
             pass
 
-    monkeypatch.setattr(bridge, "_EdgeRefiner", Recording)
-    monkeypatch.setattr(bridge, "_REFINERS", {})
+    monkeypatch.setattr(bridge.detection, "EdgeRefiner", Recording)
+    monkeypatch.setattr(bridge.detection, "_REFINERS", {})
     server = bridge.Server(CFG, image_detector=fake, refine="edges", refine_cfg=edges.SINGLE_PATH)
     assert server.servo.refiner.cfg is edges.SINGLE_PATH
     default = bridge.Server(CFG, image_detector=fake, refine="edges")

@@ -1,8 +1,8 @@
 """Integration: the C++ ViSP client (examples/visp_client) servoes against ``jaxvs serve``.
 
 Runs when Debian's ViSP, libzmq and nlohmann-json development packages are installed, or when
-``JAXVS_VISP=1`` (then it ``apt-get install``s them first: about a minute and 380 packages, so it
-is opt-in). Otherwise it skips and says why. The build uses ``nice -n 10``.
+``JAXVS_VISP=1`` (then it ``apt-get install``s them first, a few hundred packages, so it is
+opt-in). Otherwise it skips and says why. The build uses ``nice -n 10``.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FunctionTable, assert_close
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -50,10 +51,6 @@ pixels = st.builds(
 normalized = st.builds(lambda x, y: np.array([x, y]), _floats(-2.0, 2.0), _floats(-2.0, 2.0))
 
 
-def assert_close(actual, expected, rtol, atol=0.0):
-    np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), rtol=rtol, atol=atol)
-
-
 # ---------------------------------------------------------------------------------------------
 # Functions under test, jitted once (one compile per dtype)
 # ---------------------------------------------------------------------------------------------
@@ -90,12 +87,12 @@ def test_intrinsics_honours_the_dtype_argument(dtype):
 
 def test_project_of_known_point_by_hand():
     # u = 500 * 0.1/2 + 320 = 345, v = 400 * (-0.2)/2 + 240 = 200.
-    assert_close(project(K_HAND, P_HAND), [345.0, 200.0], 1e-15)
+    assert_close(project(K_HAND, P_HAND), [345.0, 200.0], rtol=1e-15)
 
 
 def test_project_with_skew_of_known_point_by_hand():
     # u gains s * Y/Z = 2 * (-0.1).
-    assert_close(project(K_HAND_SKEW, P_HAND), [344.8, 200.0], 1e-15)
+    assert_close(project(K_HAND_SKEW, P_HAND), [344.8, 200.0], rtol=1e-15)
 
 
 @SETTINGS
@@ -109,13 +106,13 @@ def test_project_of_point_on_optical_axis_is_principal_point(K, z):
 def test_project_follows_the_pinhole_formula(K, p):
     x, y = p[0] / p[2], p[1] / p[2]
     expected = [K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]]
-    assert_close(project(K, p), expected, 1e-14, atol=1e-10)
+    assert_close(project(K, p), expected, atol=1e-10, rtol=1e-14)
 
 
 @SETTINGS
 @given(K=intrinsic_matrices, p=points_in_front, scale=_floats(0.1, 10.0))
 def test_project_is_invariant_to_scaling_along_the_ray(K, p, scale):
-    assert_close(project(K, scale * p), project(K, p), 1e-13, atol=1e-9)
+    assert_close(project(K, scale * p), project(K, p), atol=1e-9, rtol=1e-13)
 
 
 def test_project_increases_u_with_x_and_v_with_y():
@@ -133,7 +130,7 @@ def test_project_increases_u_with_x_and_v_with_y():
 def test_project_jacobian_of_known_point_by_hand():
     # [[fx/Z, s/Z, -(fx X + s Y)/Z^2], [0, fy/Z, -fy Y/Z^2]] with fx=500, s=2, fy=400, p=(.1,-.2,2).
     expected = [[250.0, 1.0, -12.4], [0.0, 200.0, 20.0]]
-    assert_close(project_jacobian(K_HAND_SKEW, P_HAND), expected, 1e-15)
+    assert_close(project_jacobian(K_HAND_SKEW, P_HAND), expected, rtol=1e-15)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -142,7 +139,7 @@ def test_project_jacobian_of_known_point_by_hand():
 def test_project_jacobian_is_the_derivative_of_project(dtype, K, p):
     K, p = K.astype(dtype), p.astype(dtype)
     J = np.asarray(jacfwd_project(K, p))
-    assert_close(project_jacobian(K, p), J, RTOL[dtype], atol=RTOL[dtype] * np.abs(J).max())
+    assert_close(project_jacobian(K, p), J, atol=RTOL[dtype] * np.abs(J).max(), rtol=RTOL[dtype])
 
 
 @SETTINGS
@@ -150,7 +147,7 @@ def test_project_jacobian_is_the_derivative_of_project(dtype, K, p):
 def test_project_jacobian_annihilates_the_viewing_ray(K, p):
     # Moving along the ray through p leaves the pixel unchanged: J p = 0.
     J = np.asarray(project_jacobian(K, p))
-    assert_close(J @ p, np.zeros(2), 0.0, atol=1e-12 * np.abs(J).max() * np.abs(p).max())
+    assert_close(J @ p, np.zeros(2), atol=1e-12 * np.abs(J).max() * np.abs(p).max())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,25 +158,25 @@ def test_project_jacobian_annihilates_the_viewing_ray(K, p):
 @SETTINGS
 @given(K=intrinsic_matrices, uv=pixels)
 def test_denormalize_inverts_normalize(K, uv):
-    assert_close(denormalize(K, normalize(K, uv)), uv, 1e-13, atol=1e-10)
+    assert_close(denormalize(K, normalize(K, uv)), uv, atol=1e-10, rtol=1e-13)
 
 
 @SETTINGS
 @given(K=intrinsic_matrices, xy=normalized)
 def test_normalize_inverts_denormalize(K, xy):
-    assert_close(normalize(K, denormalize(K, xy)), xy, 1e-13, atol=1e-13)
+    assert_close(normalize(K, denormalize(K, xy)), xy, atol=1e-13, rtol=1e-13)
 
 
 @SETTINGS
 @given(K=intrinsic_matrices, p=points_in_front)
 def test_normalize_of_projection_is_x_over_z_y_over_z(K, p):
-    assert_close(normalize(K, project(K, p)), p[:2] / p[2], 1e-12, atol=1e-13)
+    assert_close(normalize(K, project(K, p)), p[:2] / p[2], atol=1e-13, rtol=1e-12)
 
 
 @SETTINGS
 @given(K=intrinsic_matrices, p=points_in_front)
 def test_denormalize_of_x_over_z_is_projection(K, p):
-    assert_close(denormalize(K, p[:2] / p[2]), project(K, p), 1e-14, atol=1e-10)
+    assert_close(denormalize(K, p[:2] / p[2]), project(K, p), atol=1e-10, rtol=1e-14)
 
 
 def test_normalize_of_principal_point_is_zero():
@@ -250,63 +247,34 @@ CASES = {
         (True, False, False),
     ),
 }
-JITTED = {name: jax.jit(fn) for name, (fn, _, _) in CASES.items()}
-BATCHABLE = [name for name, (_, _, batch) in CASES.items() if any(batch)]
+TABLE = FunctionTable(CASES)
+BATCHABLE = [name for name in CASES if any(TABLE.batched(name))]
 
 
 def test_every_public_function_is_covered():
     assert set(CASES) == set(camera.__all__)
 
 
-def _items(name, n):
-    return [CASES[name][1](i) for i in range(n)]
-
-
-def _stack(items):
-    return [np.stack(a) for a in zip(*items, strict=True)]
-
-
-def _loop(name, items):
-    return np.stack([np.asarray(JITTED[name](*args)) for args in items])
-
-
 @pytest.mark.parametrize("name", CASES)
 def test_jit_matches_eager(name):
-    for args in _items(name, 3):
-        assert_close(JITTED[name](*args), CASES[name][0](*args), 1e-15)
+    TABLE.assert_jit_matches_eager(name, 3, rtol=1e-15)
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_vmap_matches_per_item_loop(name):
-    items = _items(name, 7)
-    out = jax.jit(jax.vmap(CASES[name][0]))(*_stack(items))
-    assert_close(out, _loop(name, items), 1e-15)
+    TABLE.assert_vmap_matches_loop(name, 7, rtol=1e-15)
 
 
 @pytest.mark.parametrize("name", BATCHABLE)
 def test_accepts_leading_batch_dimensions(name):
-    fn, make, batch = CASES[name]
     # Unbatched arguments (K, width, height) are shared by all items: those of item 0.
-    items = [
-        tuple(a if b else a0 for a, a0, b in zip(make(i), make(0), batch, strict=True))
-        for i in range(6)
-    ]
-    args = [
-        np.stack(a).reshape((2, 3) + a[0].shape) if b else a[0]
-        for a, b in zip(zip(*items, strict=True), batch, strict=True)
-    ]
-    out = np.asarray(JITTED[name](*args))
-    expected = _loop(name, items)
-    assert out.shape == (2, 3) + expected.shape[1:]
-    assert_close(out.reshape(expected.shape), expected, 1e-15)
+    TABLE.assert_leading_batch_dims(name, (2, 3), rtol=1e-15)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("name", CASES)
 def test_output_dtype_follows_input_dtype(name, dtype):
-    # Traced, not compiled: output dtypes are fixed at trace time.
-    out = jax.eval_shape(CASES[name][0], *(np.asarray(a, dtype) for a in CASES[name][1](3)))
-    assert out.dtype == (np.bool_ if name == "in_image" else dtype)
+    assert TABLE.output_dtypes(name, dtype) == [np.bool_ if name == "in_image" else dtype]
 
 
 # ---------------------------------------------------------------------------------------------

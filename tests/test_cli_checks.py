@@ -26,7 +26,7 @@ def test_demo_refuses_a_gain_that_is_not_a_finite_positive_number(gain, capsys):
 @pytest.mark.parametrize("steps", ["0", "-1"])
 def test_demo_refuses_steps_below_one(steps, capsys):
     assert cli.main(["demo", "--steps", steps]) == 2
-    assert capsys.readouterr().err.startswith(f"error: --steps must be >= 1, got {steps}")
+    assert capsys.readouterr().err.startswith(f"error: --steps must be an int >= 1, got {steps}")
 
 
 @pytest.mark.parametrize("gain", ["0", "-1", "nan", "inf"])
@@ -68,10 +68,10 @@ def test_demo_refuses_bad_keypoint_noise_naming_the_flag(flag, value, capsys):
         ("--te-max", "0", "--te-max must be a finite number > 0 (m)"),
         ("--te-max", "nan", "--te-max must be a finite number > 0 (m)"),
         ("--te-max", "inf", "--te-max must be a finite number > 0 (m)"),
-        ("--re-max", "0", "--re-max must be in (0, 180] degrees"),
-        ("--re-max", "-5", "--re-max must be in (0, 180] degrees"),
-        ("--re-max", "181", "--re-max must be in (0, 180] degrees"),
-        ("--re-max", "nan", "--re-max must be in (0, 180] degrees"),
+        ("--re-max", "0", "--re-max must be in (0, 180] (degrees)"),
+        ("--re-max", "-5", "--re-max must be in (0, 180] (degrees)"),
+        ("--re-max", "181", "--re-max must be in (0, 180] (degrees)"),
+        ("--re-max", "nan", "--re-max must be in (0, 180] (degrees)"),
     ],
 )
 def test_evaluate_refuses_bad_camera_thresholds_naming_the_flag(

@@ -225,7 +225,7 @@ def test_stopped_trials_are_not_rendered():
             stack(lambda i: o[i].C), stack(lambda i: o[i].valid),
             stack(lambda i: sc[i].distractor), np.array([s.adverse for s in sc]))  # fmt: skip
     try:
-        img = closed_loop._host_render("gear", CFG, 1, *args, np.array([True, False, True]))
+        img = closed_loop.pools.host_render("gear", CFG, 1, *args, np.array([True, False, True]))
         want = closed_loop.render_batch(
             "gear", CFG, T[[0, 2]], frames[[0, 2]],
             [_params(sc[i], seed=int(seeds[i])) for i in (0, 2)],

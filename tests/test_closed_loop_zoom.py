@@ -109,7 +109,7 @@ def test_cli_refuses_zoom_without_the_network_or_without_a_second_stage(tmp_path
             "--no-plots", "--out", str(tmp_path)]  # fmt: skip
     assert cli.main(base + ["--zoom"]) == 2
     assert "error: --zoom applies to --detector network only" in capsys.readouterr().err
-    monkeypatch.setattr(closed_loop, "ZOOM_DIR", tmp_path / "none")
+    monkeypatch.setattr(closed_loop.parts, "ZOOM_DIR", tmp_path / "none")
     assert cli.main(base + ["--detector", "network", "--zoom"]) == 2
     err = capsys.readouterr().err
     assert "no second-stage weights for part 'gear'" in err and "train_zoom" in err

@@ -437,8 +437,8 @@ def test_saturate_refuses_a_limit_that_is_not_positive(bad):
     ],
 )
 def test_saturate_gradient_is_finite_and_equals_forward_mode_with_zero_entries(v):
-    # A zero entry's untaken branch used to divide by a tiny number: -inf times a zero
-    # cotangent gave NaN in reverse mode.
+    # A zero entry's untaken branch must not divide by a tiny number: -inf times a zero
+    # cotangent would give NaN in reverse mode.
     f = lambda x: control.saturate(x, V_BOX)  # noqa: E731
     J_rev = np.asarray(jax.jacrev(f)(jnp.asarray(v, jnp.float32)))
     J_fwd = np.asarray(jax.jacfwd(f)(jnp.asarray(v, jnp.float32)))
@@ -460,7 +460,7 @@ def test_pbvs_gain_must_be_a_scalar():
 @pytest.mark.slow
 @pytest.mark.parametrize("jacobian", control.VELOCITY_JACOBIANS)
 def test_a_float64_gain_keeps_a_float32_filter_in_float32(jacobian):
-    # The docstrings promise the state's dtype; a NumPy float64 gain (from a config) used to
+    # The docstrings promise the state's dtype: a NumPy float64 gain (from a config) must not
     # promote the twist and Sigma_v to float64 with x64 enabled.
     state = ekf.init(jnp.asarray(T_CO, jnp.float32), jnp.asarray(prior_covariance(), jnp.float32))
     gain = np.float64(0.7)

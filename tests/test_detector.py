@@ -397,7 +397,7 @@ def test_prior_is_a_pytree_that_vmaps():
 @pytest.mark.parametrize(
     "kw, name",
     [
-        ({"sigma_px": 0.0}, "sigma_px"),  # every keypoint's noise factor was NaN: empty frames
+        ({"sigma_px": 0.0}, "sigma_px"),  # would make every noise factor NaN: empty frames
         ({"p_dropout": 2.0}, "p_dropout"),
         ({"burst_outlier": -0.1}, "burst_outlier"),
         ({"burst_frames": 0.5}, "burst_frames"),
@@ -419,7 +419,8 @@ def test_conditions_rebuild_from_placeholder_leaves_for_vmap():
 
 
 def test_isotropic_leaves_a_keypoint_without_a_usable_covariance_out_of_the_mean():
-    # One NaN covariance used to make every keypoint's covariance NaN: the frame lost them all.
+    # One NaN covariance stays out of the frame's mean: otherwise every keypoint's covariance
+    # would be NaN, and the frame would lose them all.
     m = _frame([[1.0, 3.0], [5.0, 7.0], [1.0, 1.0]], [True, True, True])
     Q = m.Q.at[2].set(jnp.nan)
     iso = detector.isotropic(dataclasses.replace(m, Q=Q))
@@ -433,3 +434,13 @@ def test_synthetic_takes_model_points_as_a_list():
     as_array = detector.synthetic(key, T_CO, jnp.asarray(X_O), K, NOISELESS)
     np.testing.assert_array_equal(as_list.z, as_array.z)
     np.testing.assert_array_equal(as_list.mask, as_array.mask)
+
+
+def test_usable_keypoints_are_the_reported_ones_of_a_frame_that_is_not_dropped():
+    mask = jnp.array([True, False, True])
+    kept = detector.Measurement(jnp.zeros((3, 2)), jnp.zeros((3, 2, 2)), mask, jnp.array(True))
+    dropped = dataclasses.replace(kept, frame_ok=jnp.array(False))
+    np.testing.assert_array_equal(kept.usable, mask)
+    np.testing.assert_array_equal(dropped.usable, [False, False, False])
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), kept, dropped)  # (T, N) frames
+    np.testing.assert_array_equal(stacked.usable, [mask, [False, False, False]])

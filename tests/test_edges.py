@@ -21,7 +21,7 @@ from helpers import look_at_part, render_servo_scene  # noqa: E402
 
 from jaxvs import camera, edges, ekf, objects, se3, so3  # noqa: E402
 
-W, H = 640, 480
+W, H = camera.D435_SIZE
 
 
 @pytest.fixture(scope="module")
@@ -436,7 +436,7 @@ def test_bad_poses_and_configurations_are_refused(scene_k):
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_keypoint_covariances_are_the_pose_covariance_pushed_through_the_projection(dtype):
     X = jnp.asarray(objects.get("cat").keypoints, dtype)
-    K = jnp.asarray([[615.0, 0, 319.5], [0, 615.0, 239.5], [0, 0, 1]], dtype)
+    K = jnp.asarray(camera.D435_K, dtype)
     T = jnp.asarray(_perturbed(np.eye(4), [0.3, -0.2, 0.1], [0.01, -0.02, 0.2]), dtype)
     A = jax.random.normal(jax.random.PRNGKey(0), (6, 6), dtype)
     cov = 1e-6 * (A @ A.T + 0.1 * jnp.eye(6, dtype=dtype))

@@ -8,8 +8,8 @@ the starts) and that ``jaxvs.edges.refine`` does at least as well as ViSP on the
 (within 0.1 px of its median final error).
 
 The ViSP tests run when Debian's ViSP and nlohmann-json development packages (and cmake, g++)
-are installed, or when ``JAXVS_VISP=1`` (then they ``apt-get install`` them first: a few minutes,
-so it is opt-in). Otherwise they skip and say why. The build uses ``nice -n 10``. The tests of
+are installed, or when ``JAXVS_VISP=1`` (then they ``apt-get install`` them first, so it is
+opt-in). Otherwise they skip and say why. The build uses ``nice -n 10``. The tests of
 the cases and of the .cao model need none of it.
 """
 

@@ -60,9 +60,11 @@ def test_cli_evaluate_exits_zero_and_writes_the_summary(cli_run):
         for m in ("ekf", "pbvs"):
             entry = summary["results"][cond][m]
             assert entry["n_trials"] == 6
-            assert 0.0 <= entry["sr"] <= 1.0
-            lo, hi = entry["sr_ci"]
-            assert lo <= entry["sr"] <= hi
+            # SR and its interval are those of the successes counted
+            k = entry["n_success"]
+            assert entry["sr"] == k / 6
+            lo, hi = metrics.wilson_interval(k, 6)
+            assert entry["sr_ci"] == [pytest.approx(float(lo)), pytest.approx(float(hi))]
             assert set(entry["per_object"]) == {"gear", "zigzag"}
     assert summary["results"]["normal"]["ekf"]["sr"] > 0.0
     assert summary["v_tol_lin"] == 5e-3  # the stop tolerance it ran with (the default)
@@ -305,7 +307,7 @@ def test_sharded_over_four_cpu_devices_equals_one_device():
     for k in ("success", "converged", "steps"):
         np.testing.assert_array_equal(np.asarray(sharded[k]), one[k], err_msg=k)
     # float32 episodes of 150 steps: the two programs round differently and the closed loop
-    # carries it (seen: up to 1e-4 relative). Decisions above are exact; values agree to 10 um.
+    # carries it (up to about 1e-4 relative). Decisions above are exact; values agree to 10 um.
     for k in ("te", "add", "path"):
         np.testing.assert_allclose(np.asarray(sharded[k]), one[k], rtol=1e-3, atol=1e-5, err_msg=k)
     np.testing.assert_allclose(np.asarray(sharded["re"]), one["re"], rtol=1e-3, atol=1e-4)
@@ -416,7 +418,7 @@ def test_a_shard_needs_detectors_only_for_its_own_objects():
     assert summary["results"]["normal"]["ekf"]["n_trials"] == 1
 
 
-def test_the_ekf_method_is_initialised_robustly_and_ekf_plain_init_is_the_old_filter():
+def test_the_ekf_method_is_initialised_robustly_and_ekf_plain_init_by_the_plain_pnp():
     family, opts = evaluation.METHODS["ekf"]
     assert family == "ekf" and opts == {"gate": 0.99, "init_robust": "cauchy"}
     assert evaluation.METHODS["ekf-plain-init"] == ("ekf", {"gate": 0.99})

@@ -1,6 +1,7 @@
-"""Fig. 5 and Fig. 7: ``main(["--quick", "--out", tmp])`` exits 0 and writes its JSON with the expected keys
-and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
-steps, chunks of 4); the experiments are split over files so the test workers share them out."""
+"""Fig. 5, Fig. 6 and Fig. 7: ``main(["--quick", "--out", tmp])`` exits 0 and writes its JSON with
+the expected keys and sane values. Quick sizes share the episode configuration of
+tests/test_evaluation.py (150 steps, chunks of 4); the experiments are split over files so the
+test workers share them out."""
 
 import pathlib
 import sys
@@ -10,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, run_experiment  # noqa: E402
 
 from experiments import fig5_episode, fig6_trajectories, fig7_uncertainty  # noqa: E402
 
@@ -49,25 +50,43 @@ def test_fig5_ekf_reduces_the_pose_error(fig5):
 def test_fig5_writes_the_rendered_image_panels_and_plots(fig5):
     assert "fig5_images.png" in fig5[2]["figures"]
     for f in fig5[2]["figures"]:
-        assert (fig5[1] / f).stat().st_size > 1000
+        assert_picture(fig5[1] / f)
     import matplotlib.image
 
     img = matplotlib.image.imread(fig5[1] / "fig5_images.png")
     assert img.shape[1] > 2 * img.shape[0]  # three panels side by side
-    assert img[..., :3].std() > 0.05  # a picture, not a blank canvas
 
 
 # Fig. 7
 
 
+def _by_value(r):
+    return (r is None, r or 0.0)
+
+
 def test_fig7_reports_pearson_per_episode_and_pooled(fig7):
+    """Each condition's episodes are some of all's, with the same per-episode r; each
+    summary of the per-episode r is that of its list."""
     rc, _, d = fig7
     assert rc == 0
-    res = d["results"]["all"]
-    assert res["episodes"] == 10
-    rs = [r for r in res["per_episode_r"] if r is not None]
-    assert rs and all(-1 <= r <= 1 for r in rs)
-    assert -1 <= res["pearson_pooled"] <= 1
+    res = d["results"]
+    assert res["all"]["episodes"] == 10
+    for key in ("episodes", "steps", "steps_from_step_20"):
+        assert res["all"][key] == res["normal"][key] + res["adverse"][key], key
+    for suffix in ("", "_from_step_20"):
+        both = res["normal"][f"per_episode_r{suffix}"] + res["adverse"][f"per_episode_r{suffix}"]
+        assert sorted(res["all"][f"per_episode_r{suffix}"], key=_by_value) == sorted(
+            both, key=_by_value
+        )
+        for k in ("all", "normal", "adverse"):
+            s = res[k]
+            assert len(s[f"per_episode_r{suffix}"]) == s["episodes"]
+            rs = [r for r in s[f"per_episode_r{suffix}"] if r is not None]
+            assert rs, (k, suffix)
+            assert s[f"pearson_per_episode_median{suffix}"] == pytest.approx(np.median(rs))
+            assert s[f"pearson_per_episode_mean{suffix}"] == pytest.approx(np.mean(rs))
+            assert s[f"pearson_per_episode_min_max{suffix}"] == pytest.approx([min(rs), max(rs)])
+            assert isinstance(s[f"pearson_pooled{suffix}"], float), (k, suffix)
 
 
 def _weighted(values, n):
@@ -124,7 +143,6 @@ def test_fig7_reports_r_from_step_20_beside_r_over_all_steps(fig7):
     assert fig7[2]["r_from_step"] == fig7_uncertainty.R_FROM_STEP == 20
     assert len(s["per_episode_r_from_step_20"]) == s["episodes"]
     assert 0 < s["steps_from_step_20"] < s["steps"]
-    assert -1 <= s["pearson_pooled_from_step_20"] <= 1
     assert s["pearson_pooled_from_step_20"] != s["pearson_pooled"]
 
 
@@ -193,7 +211,7 @@ def test_fig6_has_the_papers_four_parts_with_every_method_and_its_figure(fig6):
     assert list(d["parts"]) == ["cat", "gear", "pipe", "connector"]
     for runs in d["parts"].values():
         assert list(runs) == ["ibvs", "pbvs", "ekf"]
-    assert (out / "fig6.png").stat().st_size > 10_000
+    assert_picture(out / "fig6.png")
 
 
 def test_fig6_pose_based_paths_follow_the_straight_line_closer_than_ibvs(fig6):

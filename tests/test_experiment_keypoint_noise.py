@@ -12,7 +12,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, assert_rate, run_experiment  # noqa: E402
 
 from experiments import keypoint_noise  # noqa: E402
 from jaxvs import evaluation  # noqa: E402
@@ -47,8 +47,9 @@ def test_the_sweep_covers_every_model_condition_method_and_sigma(sweep):
             for m in keypoint_noise.METHODS:
                 rows = model[cond][m]
                 assert len(rows) == len(d["sigma_px"])
-                assert all(0.0 <= r["sr"] <= 1.0 and r["n_trials"] == 5 for r in rows)
-    assert (out / "keypoint_noise.png").stat().st_size > 1000
+                for r in rows:
+                    assert_rate(r, 5)
+    assert_picture(out / "keypoint_noise.png")
 
 
 def test_the_small_noise_end_converges_in_normal_conditions(sweep):
@@ -61,9 +62,15 @@ def test_the_inflation_part_reports_sr_and_sigma_v_coverage(sweep):
     got = [(r["sigma_px"], r["q_inflation"]) for r in rows]
     assert got == [(s, k) for s in keypoint_noise.INFLATION_SIGMAS_QUICK
                    for k in keypoint_noise.INFLATIONS_QUICK]  # fmt: skip
+    sweep_sigmas = sweep[2]["sigma_px"]
+    persistent = sweep[2]["results"]["persistent"]
     for r in rows:
         for cond in ("normal", "adverse"):
-            assert 0.0 <= r[cond]["sr"] <= 1.0
-            assert 0.0 <= r[cond]["sigma_v_coverage_95"] <= 1.0
+            sr = r[cond]["sr"]
+            assert 5 * sr == pytest.approx(round(5 * sr))  # a rate of the condition's 5 trials
+            if r["q_inflation"] == 1.0 and r["sigma_px"] in sweep_sigmas:
+                # Uninflated, it is the sweep's persistent-noise EKF-PBVS at that noise.
+                same = persistent[cond]["ekf"][sweep_sigmas.index(r["sigma_px"])]
+                assert r[cond]["sr"] == same["sr"]
     # Inflating Q widens Sigma_v, so the coverage rises (full size: 9.9 -> 89.8 % at 1 px).
-    assert rows[-1]["normal"]["sigma_v_coverage_95"] >= rows[0]["normal"]["sigma_v_coverage_95"]
+    assert rows[-1]["normal"]["sigma_v_coverage_95"] > rows[0]["normal"]["sigma_v_coverage_95"]

@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, run_experiment  # noqa: E402
 
 from experiments import pnp_weighting as experiment  # noqa: E402
 from keypoint_net import evaluate, pipeline, render, voting, weights  # noqa: E402
@@ -24,7 +24,7 @@ def quick(tmp_path_factory):
 def test_quick_run_writes_every_variant_and_the_figure(quick):
     rc, out, res = quick
     assert rc == 0
-    assert (out / "pnp_weighting.png").stat().st_size > 0
+    assert_picture(out / "pnp_weighting.png")
     gear = res["parts"]["gear"]
     assert set(gear["variants"]) == set(experiment.VARIANTS)
     for v in gear["variants"].values():

@@ -1,6 +1,7 @@
-"""Table I (synthetic) and the experiments' helpers: ``main(["--quick", "--out", tmp])`` exits 0 and writes its JSON with the expected keys
-and sane values. Quick sizes share the episode configuration of tests/test_evaluation.py (150
-steps, chunks of 4); the experiments are split over files so the test workers share them out."""
+"""Table I (synthetic) and the experiments' helpers: ``main(["--quick", "--out", tmp])`` exits 0
+and writes its JSON with the expected keys and sane values. Quick sizes share the episode
+configuration of tests/test_evaluation.py (150 steps, chunks of 4); the experiments are split over
+files so the test workers share them out."""
 
 import json
 import math
@@ -12,7 +13,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, assert_wilson_interval, run_experiment  # noqa: E402
 
 from experiments import _common, table1_synthetic  # noqa: E402
 
@@ -35,16 +36,25 @@ def test_table1_exits_zero_with_every_method_and_condition(table1):
         assert set(s["results"][cond]) == {"ibvs", "pbvs", "ekf"}
 
 
-def test_table1_sr_lies_in_its_wilson_interval(table1):
+def test_table1_rates_are_the_counts_with_their_wilson_intervals(table1):
+    """Each method's SR is its successes over its trials, with the 95 % Wilson interval of
+    those counts; the per-object counts add up to the condition's."""
     for res in table1[2]["results"].values():
         for e in res.values():
             assert e["n_trials"] == 5
-            assert e["sr_ci"][0] <= e["sr"] <= e["sr_ci"][1]
+            assert e["sr"] == e["n_success"] / e["n_trials"]
+            assert_wilson_interval(e["sr_ci"], e["n_success"], e["n_trials"])
+            k_camera = round(e["sr_camera"] * e["n_trials"])
+            assert e["sr_camera"] == k_camera / e["n_trials"]
+            assert_wilson_interval(e["sr_camera_ci"], k_camera, e["n_trials"])
+            per_object = e["per_object"].values()
+            assert sum(o["n_trials"] for o in per_object) == e["n_trials"]
+            assert sum(o["n_success"] for o in per_object) == e["n_success"]
 
 
-def test_table1_carries_the_papers_numbers_with_their_source(table1):
+def test_table1_carries_the_papers_numbers(table1):
     paper = table1[2]["paper"]
-    assert "Table I" in paper["source"]
+    assert paper == json.loads(json.dumps(_common.PAPER_TABLE1))
     assert paper["adverse"]["ekf"]["sr"] == pytest.approx(0.8261)
 
 
@@ -52,7 +62,7 @@ def test_table1_errors_are_millimetres_and_degrees_scale(table1):
     e = table1[2]["results"]["normal"]["ekf"]
     assert e["sr"] > 0
     assert 0 < e["te_mean"] < 0.02 and 0 <= e["re_mean"] < math.radians(5)
-    assert (table1[1] / "table1_sr.png").stat().st_size > 1000
+    assert_picture(table1[1] / "table1_sr.png")
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +138,7 @@ def test_unreachable_counts_the_trials_the_arm_misses_and_their_successes():
 
 def test_a_network_shard_from_main_merges_into_the_table(tmp_path):
     """The rendered loop through main: one part's shard (``--run-objects``), one method (each
-    method's rendered episode is its own 20-s compile, and programs with host callbacks are
+    method's rendered episode is its own long compile, and programs with host callbacks are
     not kept by the persistent cache), merged by ``--merge`` into the quick table."""
     args = ["--detector", "network", "--refine", "none", "--quick", "--trials", "1", "--steps", "4"]
     args += ["--run-objects", "gear", "--methods", "ekf"]

@@ -2,6 +2,8 @@
 expected keys, counts and a recorded rule; the grasp planner and the grasp judgement are checked
 directly on constructed meshes and poses."""
 
+import dataclasses
+import json
 import math
 import pathlib
 import sys
@@ -13,7 +15,7 @@ import trimesh
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from helpers import run_experiment  # noqa: E402
+from helpers import assert_picture, assert_wilson_interval, run_experiment  # noqa: E402
 
 from experiments import table2_grasping as t2  # noqa: E402
 from jaxvs import evaluation, trials  # noqa: E402
@@ -72,15 +74,22 @@ def test_table2_counts_match_the_trials_asked(table2):
     )
 
 
-def test_table2_rates_are_fractions_inside_their_wilson_intervals(table2):
-    for res in table2[2]["results"].values():
+def test_table2_rates_are_the_counts_with_their_wilson_intervals(table2):
+    """Per object and pooled, each SR is its successes over its trials with the 95 % Wilson
+    interval of those counts; the successes are the per-trial verdicts'."""
+    s = table2[2]
+    for m, res in s["results"].items():
+        verdicts = np.asarray(s["per_trial"][m]["grasp_success"], bool)
+        names = np.asarray(s["per_trial"]["object"])
         entries = list(res["per_object"].values())
-        for e in entries:
-            assert 0.0 <= e["sr"] <= 1.0
-            assert e["sr_ci"][0] <= e["sr"] <= e["sr_ci"][1]
-            assert e["n_success"] == round(e["sr"] * e["n_trials"])
+        for name, e in res["per_object"].items():
+            assert e["n_success"] == int(verdicts[names == name].sum())
+            assert e["sr"] == e["n_success"] / e["n_trials"]
+            assert_wilson_interval(e["sr_ci"], e["n_success"], e["n_trials"])
         avg = res["average"]
-        assert avg["sr_ci"][0] <= avg["sr_pooled"] <= avg["sr_ci"][1]
+        assert avg["n_success"] == sum(e["n_success"] for e in entries) == int(verdicts.sum())
+        assert avg["sr_pooled"] == avg["n_success"] / avg["n_trials"]
+        assert_wilson_interval(avg["sr_ci"], avg["n_success"], avg["n_trials"])
         assert avg["sr_mean_of_objects"] == pytest.approx(np.mean([e["sr"] for e in entries]))
         sens = list(res["depth_sensitivity"].values())
         assert sens[0] == pytest.approx(avg["sr_pooled"])
@@ -90,20 +99,21 @@ def test_table2_rates_are_fractions_inside_their_wilson_intervals(table2):
 def test_table2_records_the_rule_the_setup_and_the_paper(table2):
     s = table2[2]
     rule = s["rule"]
-    assert "not MuJoCo contact physics" in rule["judgement"]
-    assert "Success needs ALL" in rule["text"] and "(80 mm - w) / 2 - 2 mm" in rule["text"]
-    assert rule["parameters"]["angle_limit_deg"] == pytest.approx(16.699, abs=1e-3)
+    assert rule["parameters"] == dict(dataclasses.asdict(t2.RULE), angle_limit_deg=16.699)
+    assert rule["criteria"] == list(t2.CRITERIA)
     assert s["gripper"]["opening_m"] == pytest.approx(0.08)
+    assert {k: s["gripper"][f"{k}_m"] for k in ("opening", "pad_width", "pad_depth")} == (
+        dataclasses.asdict(t2.GRIPPER)
+    )
     assert s["trial_config"]["max_rotation_deg"] == 105.0
-    assert s["condition"] == "normal"
-    assert "awaits trained weights" in s["detector"]
-    assert "Table II" in s["paper"]["source"]
+    assert s["condition"] == "normal" and s["world"] == "free"
+    assert s["paper"] == json.loads(json.dumps(t2.PAPER_TABLE2))
     assert s["paper"]["avg_percent"] == {"ibvs": 74.4, "pbvs": 73.7, "ekf": 89.9}
     for m, rates in s["paper"]["sr_percent"].items():  # the inferred counts give the printed rates
         for name, r in rates.items():
             k, n = s["paper"]["successes"][m][name], s["paper"]["trials"][name]
             assert abs(100 * k / n - r) < 0.1
-    assert (table2[1] / f"{t2.NAME}_sr.png").stat().st_size > 1000
+    assert_picture(table2[1] / f"{t2.NAME}_sr.png")
 
 
 def test_table2_per_trial_outcomes_follow_the_recorded_rule(table2):

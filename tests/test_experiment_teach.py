@@ -8,6 +8,8 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from helpers import assert_picture  # noqa: E402
+
 from experiments import teach_by_showing as tbs  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -16,7 +18,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """The quick run in a fresh interpreter: in a test worker that has already run many other
-    programs, loading this experiment's episodes from the persistent compile cache has crashed
+    programs, loading this experiment's episodes from the persistent compile cache can crash
     inside XLA's deserialiser (a segfault, not reproducible alone); a fresh process reads the
     same cache entries without it."""
     import json
@@ -53,7 +55,7 @@ def test_the_quick_run_covers_both_targets_for_its_methods_and_conditions(run):
                         assert e["whole_view"]["n_trials"] == d["whole_desired_view"][cond]
                         assert 0 <= e["teach_failed"] <= e["n_trials"]
     assert d["stops"]["tight"]["steps"] == 2 * d["sizes"]["steps"]
-    assert (out / "teach_by_showing.png").stat().st_size > 1000
+    assert_picture(out / "teach_by_showing.png")
 
 
 def test_teaching_shrinks_the_final_error_under_a_persistent_bias(run):

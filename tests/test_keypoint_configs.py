@@ -73,7 +73,7 @@ def test_training_defaults_and_what_the_compiled_step_ignores_are_valid():
     # compiled step: those must stay valid configurations.
     import dataclasses
 
-    dataclasses.replace(train.TrainConfig(), **train._NOT_IN_STEP)
+    dataclasses.replace(train.TrainConfig(), **train.optimiser._NOT_IN_STEP)
     train.TrainConfig(steps=0, crop=(160, 192), seconds=100.0, seed=np.int64(3))
 
 

@@ -324,7 +324,7 @@ def test_length_ratio_of_a_non_finite_input_is_nan(which):
 
 @pytest.mark.parametrize("success", [[1, 0, 0.2], [True, np.nan, False], ["yes", "no", "no"]])
 def test_summarize_refuses_successes_that_are_not_booleans(success):
-    # astype(bool) used to count 0.2 and NaN as successes.
+    # Not booleans: astype(bool) would count 0.2 and NaN as successes.
     with pytest.raises(ValueError, match=r"^success must be booleans"):
         metrics.summarize(success, np.zeros(3), np.zeros(3), np.zeros(3))
 

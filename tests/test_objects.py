@@ -177,7 +177,7 @@ def test_keypoints_are_read_only(obj):
 
 
 def test_keypoints_are_deterministic(obj):
-    rebuilt = objects._builtin.__wrapped__(obj.name)
+    rebuilt = objects.builtin._builtin.__wrapped__(obj.name)
     np.testing.assert_array_equal(rebuilt.keypoints, obj.keypoints)
     assert rebuilt.diameter == obj.diameter
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from jaxvs.cli import demo_keypoints
+from jaxvs.demo_part import demo_keypoints
 
 from jaxvs import camera, detector, panda, se3, servo, so3, trials
 

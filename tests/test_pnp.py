@@ -2,7 +2,7 @@
 
 References are independent: NumPy/SciPy projections and rotations (tests/helpers.py) and OpenCV's
 ``cv2.solvePnP`` (SOLVEPNP_ITERATIVE, the same reprojection cost for ``Q = I``). Every jitted
-variant is compiled once at module import and reused (one compile is ~5 s on a small CPU).
+variant is compiled once at module import and reused (compiling is most of the cost).
 """
 
 import itertools
@@ -604,7 +604,7 @@ def test_batched_episodes_run_their_lapack_calls_one_after_another(method):
 @pytest.mark.parametrize("method", ["ekf", "pbvs", "ibvs"])
 def test_batched_teachers_run_their_lapack_calls_one_after_another(method):
     # Teach-by-showing: a PnP of all frames, then (PBVS, IBVS) one per frame started from it.
-    # Unordered, 1024 vmapped PBVS teachers hung on this 2-core machine.
+    # Unordered, a large batch of vmapped teachers can hang a machine with few cores.
     from jaxvs import detector, servo
 
     X_o, Kf = jnp.asarray(X_O, jnp.float32), jnp.asarray(K, jnp.float32)

@@ -11,12 +11,24 @@ from helpers import T_CDO, T_CO, X_O, K
 from jaxvs import control, detector, ekf, pnp, se3, servo, so3, xla_options
 
 F32 = jnp.float32
-_DOT = re.compile(r"dot_general.*?precision = \[(\w+), (\w+)\]")
+_DOT = re.compile(r"stablehlo\.dot_general[^\n]*")
+_PRECISION = re.compile(r"precision = \[(\w+), (\w+)\]")
 
 
-def _precisions(fn, *args) -> set[str]:
+def _precisions(fn, *args) -> list[str]:
+    """The operand precisions of every matrix product ``fn`` traces, two per product
+    (``UNSPECIFIED`` for a product printed without them)."""
     text = jax.jit(fn).lower(*args).as_text()
-    return {p for pair in _DOT.findall(text) for p in pair}
+    out = []
+    for dot in _DOT.findall(text):
+        m = _PRECISION.search(dot)
+        out += list(m.groups()) if m else ["UNSPECIFIED", "UNSPECIFIED"]
+    return out
+
+
+def assert_full_precision(name, precisions) -> None:
+    assert precisions, f"{name} traces no matrix product: nothing here is checked"
+    assert set(precisions) == {"HIGHEST"}, f"{name} has products below full precision: {precisions}"
 
 
 def _state():
@@ -53,16 +65,14 @@ CASES = {
 @pytest.mark.parametrize("name", list(CASES))
 def test_public_functions_trace_their_products_at_full_precision(name):
     fn, args = CASES[name]
-    precisions = _precisions(fn, *args)
-    assert "DEFAULT" not in precisions, f"{name} has default-precision products: {precisions}"
+    assert_full_precision(name, _precisions(fn, *args))
 
 
 def test_a_users_own_product_keeps_the_users_precision():
     # Nothing global changes: only the library's own products are pinned.
-    assert _precisions(lambda a: so3.exp(a) @ so3.exp(a), jnp.ones(3, F32)) == {
-        "HIGHEST",
-        "DEFAULT",
-    }
+    precisions = _precisions(lambda a: so3.exp(a) @ so3.exp(a), jnp.ones(3, F32))
+    assert precisions.count("DEFAULT") == 2  # the user's product's two operands
+    assert set(precisions) == {"HIGHEST", "DEFAULT"}  # and so3.exp's own
 
 
 @pytest.mark.slow
@@ -77,7 +87,7 @@ def test_the_episode_engine_traces_the_controllers_products_at_full_precision():
     cfg = servo.EpisodeConfig(steps=2)
     world = worlds.free_camera(cfg.dt)
     fn = lambda k: servo.episode(k, sc, world, det, ctrl, cfg).v  # noqa: E731
-    assert "DEFAULT" not in _precisions(fn, jax.random.PRNGKey(1))
+    assert_full_precision("servo.episode", _precisions(fn, jax.random.PRNGKey(1)))
 
 
 def test_full_precision_changes_nothing_on_the_cpu():

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FunctionTable, angles, assert_close, half_turn, pose, rodrigues_ref, unit_axes
+from helpers import hat as hat_np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -23,28 +25,16 @@ SETTINGS = settings(max_examples=50, deadline=None)
 TOL = {np.float64: 1e-12, np.float32: 1e-5}
 DTYPES = [np.float64, np.float32]
 PI = math.pi
-# Rotation angles where so3 changes branch or is delicate (see test_so3.py).
-SPECIAL_ANGLES = [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.2999, 0.3, 0.3001, 0.999, 1.0, 1.001, 2.0]
-SPECIAL_ANGLES += [PI - 1e-3, PI - 1e-6, PI, 2 * PI]
 
 # ---------------------------------------------------------------------------------------------
 # Strategies and references
 # ---------------------------------------------------------------------------------------------
 
-axes = (
-    hnp.arrays(np.float64, 3, elements=st.floats(-1.0, 1.0, allow_subnormal=False))
-    .filter(lambda a: np.linalg.norm(a) > 0.1)
-    .map(lambda a: a / np.linalg.norm(a))
-)
+axes = unit_axes()
 # Components within [-2, 2], flushed to 0 below 1e-100 (XLA flushes subnormal products to zero).
 translations = hnp.arrays(
     np.float64, 3, elements=st.floats(-2.0, 2.0).map(lambda x: x if abs(x) > 1e-100 else 0.0)
 )
-
-
-def angles(max_angle: float = 3.0):
-    specials = [a for a in SPECIAL_ANGLES if a <= max_angle] + [max_angle]
-    return st.one_of(st.sampled_from(specials), st.floats(0.0, max_angle))
 
 
 def twists(max_angle: float = 3.0, dtype=np.float64):
@@ -57,41 +47,13 @@ def twists(max_angle: float = 3.0, dtype=np.float64):
     )
 
 
-def _hat_np(a):
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
-def rodrigues_ref(phi):
-    """``exp(phi^)`` in NumPy float64 with cancellation-free coefficients."""
-    t = np.linalg.norm(phi)
-    if t == 0.0:
-        return np.eye(3)
-    W = _hat_np(phi)
-    return np.eye(3) + np.sin(t) / t * W + 2.0 * (np.sin(t / 2) / t) ** 2 * W @ W
-
-
-def transform_np(C, t):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = C, t
-    return T
-
-
 # Transforms built without se3.exp: a NumPy rotation (any angle up to 2 pi) and a translation.
 transforms = st.builds(
-    lambda u, a, t: transform_np(rodrigues_ref(u * a), t),
+    lambda u, a, t: pose(rodrigues_ref(u * a), t),
     axes,
     angles(2 * PI),
     translations,
 )
-
-
-def half_turn(u):
-    u = np.asarray(u, np.float64) / np.linalg.norm(u)
-    return 2.0 * np.outer(u, u) - np.eye(3)
-
-
-def assert_close(actual, expected, tol):
-    np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), rtol=0, atol=tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -136,9 +98,7 @@ def test_exp_of_screw_quarter_turn_about_z_is_exact():
 @SETTINGS
 @given(rho=translations)
 def test_exp_of_pure_translation_is_that_translation(rho):
-    np.testing.assert_array_equal(
-        exp(np.concatenate([rho, np.zeros(3)])), transform_np(np.eye(3), rho)
-    )
+    np.testing.assert_array_equal(exp(np.concatenate([rho, np.zeros(3)])), pose(np.eye(3), rho))
 
 
 @SETTINGS
@@ -157,7 +117,7 @@ def test_exp_translation_is_exact_at_tiny_angles(angle, rho, u):
     # (I + phi^/2 + phi^2/6) rho is J_l(phi) rho to far below float64 precision at these angles.
     # The tolerance, 1e-15 |rho|, is a millionth of the first-order term phi^ rho / 2 at 1e-9 rad:
     # replacing J_l by exp(phi^) (twice that term) or by I (none of it) is caught.
-    W = _hat_np(u * angle)
+    W = hat_np(u * angle)
     expected = (np.eye(3) + W / 2 + W @ W / 6) @ rho
     t = np.asarray(exp(np.concatenate([rho, u * angle])))[:3, 3]
     assert_close(t, expected, 1e-15 * np.abs(rho).max())
@@ -233,7 +193,7 @@ def test_log_of_exp_at_exactly_pi_is_the_same_transform_up_to_sign(dtype, rho, u
     "u", [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -2, 3], [-0.3, 0.1, 0.9]]
 )
 def test_log_of_exact_half_turn_has_rotation_norm_pi_and_exp_reproduces_it(u):
-    T = transform_np(half_turn(u), [0.3, -1.2, 0.7])
+    T = pose(half_turn(u), [0.3, -1.2, 0.7])
     xi = np.asarray(log(T))
     assert abs(np.linalg.norm(xi[3:]) - PI) < 1e-14
     assert_close(exp(xi), T, 1e-14)
@@ -312,7 +272,7 @@ def test_from_rt_broadcasts_rotation_over_batched_translations():
     T = np.asarray(se3.from_rt(C, t))
     assert T.shape == (4, 4, 4)
     for i in range(4):
-        np.testing.assert_array_equal(T[i], transform_np(C, t[i]))
+        np.testing.assert_array_equal(T[i], pose(C, t[i]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,8 +305,8 @@ def test_adjoint_of_inverse_is_inverse_of_adjoint(T):
 def test_adjoint_of_pure_translation_is_exact():
     t = np.array([1.0, 2.0, 3.0])
     expected = np.eye(6)
-    expected[:3, 3:] = _hat_np(t)
-    np.testing.assert_array_equal(adjoint(transform_np(np.eye(3), t)), expected)
+    expected[:3, 3:] = hat_np(t)
+    np.testing.assert_array_equal(adjoint(pose(np.eye(3), t)), expected)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -411,7 +371,7 @@ def _xi(i):
 
 def _T(i):
     xi = _xi(i)
-    return transform_np(rodrigues_ref(xi[3:]), xi[:3])
+    return pose(rodrigues_ref(xi[3:]), xi[:3])
 
 
 # Each public function with a factory for its i-th argument tuple.
@@ -425,70 +385,33 @@ CASES = {
     "compose": (se3.compose, lambda i: (_T(i), _T(i + 10))),
     "transform": (se3.transform, lambda i: (_T(i), _xi(i + 20)[:3])),
 }
-JITTED = {name: jax.jit(fn) for name, (fn, _) in CASES.items()}
+TABLE = FunctionTable(CASES)
 
 
 def test_every_public_function_is_covered():
     assert set(CASES) == set(se3.__all__)
 
 
-def _items(name, n):
-    return [CASES[name][1](i) for i in range(n)]
-
-
-def _stack(items, shape=None):
-    """Stack per-item argument tuples into batched arguments, optionally reshaping the batch."""
-    out = [np.stack(a) for a in zip(*items, strict=True)]
-    return out if shape is None else [a.reshape(shape + a.shape[1:]) for a in out]
-
-
-def _leaves(out):
-    return [np.asarray(x) for x in jax.tree.leaves(out)]
-
-
-def _loop(name, items):
-    """Per-item results, stacked leaf by leaf (``to_rt`` returns a pair)."""
-    per_item = [_leaves(JITTED[name](*args)) for args in items]
-    return [np.stack(leaf) for leaf in zip(*per_item, strict=True)]
-
-
-def _assert_leaves_close(actual, expected, tol):
-    assert len(actual) == len(expected)
-    for a, e in zip(actual, expected, strict=True):
-        assert a.shape == e.shape
-        assert_close(a, e, tol)
-
-
 @pytest.mark.parametrize("name", CASES)
 def test_jit_matches_eager(name):
-    for args in _items(name, len(BATCH_ANGLES)):
-        _assert_leaves_close(_leaves(JITTED[name](*args)), _leaves(CASES[name][0](*args)), 1e-15)
+    TABLE.assert_jit_matches_eager(name, len(BATCH_ANGLES), atol=1e-15)
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_vmap_matches_per_item_loop(name):
-    items = _items(name, 7)
-    out = jax.jit(jax.vmap(CASES[name][0]))(*_stack(items))
-    _assert_leaves_close(_leaves(out), _loop(name, items), 1e-14)
+    TABLE.assert_vmap_matches_loop(name, 7, atol=1e-14)
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_accepts_leading_batch_dimensions(name):
-    items = _items(name, 6)
-    out = _leaves(JITTED[name](*_stack(items, shape=(2, 3))))
-    expected = _loop(name, items)
-    assert [a.shape[:2] for a in out] == [(2, 3)] * len(out)
-    _assert_leaves_close(
-        [a.reshape(e.shape) for a, e in zip(out, expected, strict=True)], expected, 1e-14
-    )
+    TABLE.assert_leading_batch_dims(name, (2, 3), atol=1e-14)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("name", CASES)
 def test_output_dtype_follows_input_dtype(name, dtype):
-    # Traced, not compiled: output dtypes are fixed at trace time.
-    out = jax.eval_shape(CASES[name][0], *(np.asarray(a, dtype) for a in CASES[name][1](3)))
-    assert all(leaf.dtype == dtype for leaf in jax.tree.leaves(out))
+    dtypes = TABLE.output_dtypes(name, dtype)
+    assert dtypes and all(d == dtype for d in dtypes)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,14 +2,14 @@
 jaxvs.worlds.free_camera.
 
 Episodes run in float32 (the default use) on the kinematic free camera with the synthetic
-detector (sigma = 1 px). Compiling one episode takes 15-30 s on a small CPU, so each method's
-batched episode is compiled once (``functools.cache``) and shared by every test that needs it; the
-batch holds a moderate hand-built trial, a trial whose object is behind the camera (it can never
+detector (sigma = 1 px). Compiling an episode is costly, so each method's batched episode is
+compiled once (``functools.cache``) and shared by every test that needs it; the batch holds a moderate hand-built trial, a trial whose object is behind the camera (it can never
 converge) and six trials from the paper's sampler.
 """
 
 import dataclasses
 import functools
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -697,11 +697,77 @@ def test_controller_factories_refuse_bad_options_when_built_not_when_traced(meth
         servo.make_controller(method, X32, K32, CFG.dt, **kw)
 
 
+def _exact_frame(T_co):
+    """The keypoints of ``T_co`` projected without noise, 0.5 px standard deviations."""
+    uv = jax.vmap(lambda X: camera.project(K32, T_co[:3, :3] @ X + T_co[:3, 3]))(X32)
+    Q = jnp.broadcast_to(0.25 * jnp.eye(2, dtype=F32), (len(X_O), 2, 2))
+    return detector.Measurement.create(uv, Q)
+
+
+def _pixel_error(T_co, T_cdo):
+    project = jax.vmap(lambda T, X: camera.project(K32, T[:3, :3] @ X + T[:3, 3]), (None, 0))
+    return float(jnp.linalg.norm(project(T_co, X32) - project(T_cdo, X32)))
+
+
 @pytest.mark.parametrize("method", servo.METHODS)
-def test_make_controller_returns_a_controller(method):
+def test_make_controller_s_first_step_is_a_finite_twist_towards_the_goal(method):
+    """Exact keypoints of the moderate trial: the first twist is a finite (6,) one from data, and
+    the free camera moved along it for a frame is nearer the goal: in the image for IBVS, in
+    pose for the PBVS laws, whose twist is then the law's at the true pose."""
+    tr = trial_at(MODERATE)
     c = servo.make_controller(method, X32, K32, CFG.dt, gain=0.5)
-    assert isinstance(c, servo.Controller)
-    assert callable(c.init) and callable(c.step)
+
+    def first(tr):
+        meas = _exact_frame(tr.T_co)
+        _, v, ex = c.step(c.init(tr.T_cdo, meas), meas)
+        return v, ex.ok, WORLD.T_co(WORLD.step(WORLD.reset(tr), v, CFG.dt))
+
+    v, ok, T1 = jax.device_get(jax.jit(first)(tr))
+    assert v.shape == (6,) and np.all(np.isfinite(v)) and np.any(v != 0) and bool(ok)
+    if method == "ibvs":
+        assert _pixel_error(T1, tr.T_cdo) < _pixel_error(tr.T_co, tr.T_cdo)
+        return
+    for error in (metrics.translation_error, metrics.rotation_error):
+        assert float(error(T1, tr.T_cdo)) < float(error(tr.T_co, tr.T_cdo))
+    np.testing.assert_allclose(v, control.pbvs_velocity(tr.T_co, tr.T_cdo, 0.5), atol=1e-4)
+
+
+def _ekf_start(T_co, T_cdo):
+    """An EKF-PBVS carry at ``T_co`` with a diagonal prior (no PnP to trace)."""
+    return servo.EKFControllerState(
+        filter=ekf.init(T_co, jnp.asarray(prior_covariance(), F32)),
+        v_prev=jnp.zeros(6, F32),
+        T_cdo=T_cdo,
+        initialised=jnp.array(True),
+    )
+
+
+def test_ekf_controller_takes_its_config_s_options_and_defaults_and_builds_its_program():
+    params = inspect.signature(servo.ekf_controller).parameters
+    fields = dataclasses.fields(servo.EKFControllerConfig)
+    assert list(params)[2:] == [f.name for f in fields]  # X_o, K, then dt and the options
+    for f in fields[1:]:
+        assert params[f.name].default == f.default, f.name
+    tr = trial_at(MODERATE)
+    kw = dict(gate=0.99, reinit_after=3, init_robust="cauchy", slowdown=servo.Slowdown(0.0))
+    by_keywords = servo.ekf_controller(X32, K32, CFG.dt, **kw)
+    by_config = servo.EKFControllerConfig(CFG.dt, **kw).controller(X32, K32)
+    meas, s0 = _exact_frame(tr.T_co), _ekf_start(tr.T_co, tr.T_cdo)
+    for name in ("step", "prior"):
+        a, b = getattr(by_keywords, name), getattr(by_config, name)
+        args = (s0, meas) if name == "step" else (s0,)
+        assert str(jax.make_jaxpr(a)(*args)) == str(jax.make_jaxpr(b)(*args))
+
+
+def test_ekf_controller_config_is_frozen_and_normalises_its_numbers_once():
+    cfg = servo.EKFControllerConfig(1 / 30, q_inflation=2, reinit_after=np.int64(3))
+    assert type(cfg.q_inflation) is float and type(cfg.reinit_after) is int
+    assert cfg.reinit_robust == "cauchy" and cfg.kernels == ("none", "cauchy")
+    assert servo.EKFControllerConfig(1 / 30, init_retry=False).kernels == ()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.gain = 2.0
+    with pytest.raises(ValueError, match=r"^iterations must be an int >= 1"):
+        servo.EKFControllerConfig(1 / 30, iterations=0)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Episodes on several XLA CPU devices: a batch split over two devices finishes (no deadlock of
 batched LAPACK calls in XLA's shared CPU pool) and matches one device. Its own file, so that the
-suite's workers (``--dist loadfile``) share its two minutes with the rest of the servo tests."""
+suite's workers (``--dist loadfile``) run this long test beside the rest of the servo tests."""
 
 import subprocess
 import sys
@@ -18,7 +18,7 @@ from jaxvs import detector, objects, servo, trials, worlds, xla_options
 
 X_o = np.asarray(objects.get("gear").keypoints, np.float32)
 K = np.asarray([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]], np.float32)
-tr = trials.sample_batch(jax.random.PRNGKey(0), 1024, X_o, K)  # hangs without the fix (2 of 2)
+tr = trials.sample_batch(jax.random.PRNGKey(0), 1024, X_o, K)  # enough for both devices' LAPACK calls to overlap
 cfg = servo.EpisodeConfig(steps=10)
 split = jax.device_put(tr, NamedSharding(Mesh(np.array(jax.devices()), ("t",)), PartitionSpec("t")))
 for method in ("ekf", "ibvs"):

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FunctionTable, angles, assert_close, half_turn, rodrigues_ref, unit_axes
+from helpers import hat as hat_np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -25,11 +27,6 @@ SETTINGS = settings(max_examples=50, deadline=None)
 TOL = {np.float64: 1e-12, np.float32: 1e-5}
 DTYPES = [np.float64, np.float32]
 
-# Angles where the implementation changes branch or is numerically delicate: 0 and tiny, both sides
-# of the Taylor-series switch (0.3 rad in float64, 1 rad in float32), near and at pi, a full turn.
-SPECIAL_ANGLES = [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.1, 0.2999, 0.3, 0.3001, 0.999, 1.0, 1.001, 2.0]
-SPECIAL_ANGLES += [PI - 1e-3, PI - 1e-6, PI, 2 * PI]
-
 
 def at_series_edge(test):
     """Always try the last angle of the float64 Taylor branch, where truncation error peaks."""
@@ -40,16 +37,7 @@ def at_series_edge(test):
 # Strategies and references
 # ---------------------------------------------------------------------------------------------
 
-axes = (
-    hnp.arrays(np.float64, 3, elements=st.floats(-1.0, 1.0, allow_subnormal=False))
-    .filter(lambda a: np.linalg.norm(a) > 0.1)
-    .map(lambda a: a / np.linalg.norm(a))
-)
-
-
-def angles(max_angle: float = 3.0):
-    specials = [a for a in SPECIAL_ANGLES if a <= max_angle] + [max_angle]
-    return st.one_of(st.sampled_from(specials), st.floats(0.0, max_angle))
+axes = unit_axes()
 
 
 def rotvecs(max_angle: float = 3.0, dtype=np.float64):
@@ -57,38 +45,14 @@ def rotvecs(max_angle: float = 3.0, dtype=np.float64):
     return st.builds(lambda u, t: (u * t).astype(dtype), axes, angles(max_angle))
 
 
-def _hat_np(a):
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
-def rodrigues_ref(phi):
-    """``exp(phi^)`` in NumPy float64 with cancellation-free coefficients (exact to a few ulps)."""
-    phi = np.asarray(phi, np.float64)
-    t = np.linalg.norm(phi)
-    if t == 0.0:
-        return np.eye(3)
-    W = _hat_np(phi)
-    return np.eye(3) + np.sin(t) / t * W + 2.0 * (np.sin(t / 2) / t) ** 2 * W @ W
-
-
 def left_jacobian_ref(phi):
     """``J_l(phi)`` in NumPy float64; ``(t - sin t)/t^3`` by its full Taylor series (t <= pi)."""
     phi = np.asarray(phi, np.float64)
     t = np.linalg.norm(phi)
-    W = _hat_np(phi)
+    W = hat_np(phi)
     b = 2.0 * (np.sin(t / 2) / t) ** 2 if t > 0 else 0.5
     c = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 3) for k in range(30))
     return np.eye(3) + b * W + c * W @ W
-
-
-def half_turn(u):
-    """The rotation by pi about the unit axis ``u``, built without ``exp``: ``2 u u^T - I``."""
-    u = np.asarray(u, np.float64) / np.linalg.norm(u)
-    return 2.0 * np.outer(u, u) - np.eye(3)
-
-
-def assert_close(actual, expected, tol):
-    np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), rtol=0, atol=tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,7 +125,7 @@ def test_vee_inverts_hat(a):
 @SETTINGS
 @given(a=vectors)
 def test_hat_inverts_vee_on_antisymmetric_matrices(a):
-    W = _hat_np(a)
+    W = hat_np(a)
     np.testing.assert_array_equal(hat(vee(W)), W)
 
 
@@ -454,7 +418,7 @@ def test_left_jacobian_inv_matches_inverse_of_reference_to_a_few_ulps(phi):
 @at_series_edge
 def test_exp_equals_identity_plus_left_jacobian_times_hat(phi):
     # exp(phi^) = I + J_l(phi) phi^ (Barfoot Eq. 7.85), independently of the series switch.
-    assert_close(exp(phi), np.eye(3) + np.asarray(J_l(phi)) @ _hat_np(phi), 1e-14)
+    assert_close(exp(phi), np.eye(3) + np.asarray(J_l(phi)) @ hat_np(phi), 1e-14)
 
 
 def test_left_jacobian_of_quarter_turn_about_z_is_exact():
@@ -478,10 +442,6 @@ def test_left_jacobian_inv_is_finite_at_pi():
     phi = PI * np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
     assert_close(J_l_inv(phi) @ J_l(phi), np.eye(3), 1e-12)
 
-
-# ---------------------------------------------------------------------------------------------
-# jit, vmap, batch dimensions, dtypes
-# ---------------------------------------------------------------------------------------------
 
 # ---------------------------------------------------------------------------------------------
 # renormalize
@@ -540,6 +500,10 @@ def test_renormalize_of_wrong_shape_raises_naming_C():
         so3.renormalize(np.zeros((3, 4)))
 
 
+# ---------------------------------------------------------------------------------------------
+# jit, vmap, batch dimensions, dtypes
+# ---------------------------------------------------------------------------------------------
+
 BATCH_ANGLES = [0.0, 1e-9, 0.1, 0.5, 1.5, 3.0, PI - 1e-6]  # a batch mixing every branch
 
 
@@ -568,55 +532,32 @@ CASES = {
 }
 
 
+TABLE = FunctionTable(CASES)
+
+
 def test_every_public_function_is_covered():
     assert set(CASES) == set(so3.__all__)
 
 
-JITTED = {name: jax.jit(fn) for name, (fn, _) in CASES.items()}
-
-
-def _items(name, n):
-    return [CASES[name][1](i) for i in range(n)]
-
-
-def _stack(items, shape=None):
-    """Stack per-item argument tuples into batched arguments, optionally reshaping the batch."""
-    out = [np.stack(a) for a in zip(*items, strict=True)]
-    return out if shape is None else [a.reshape(shape + a.shape[1:]) for a in out]
-
-
-def _loop(name, items):
-    return np.stack([np.asarray(JITTED[name](*args)) for args in items])
-
-
 @pytest.mark.parametrize("name", CASES)
 def test_jit_matches_eager(name):
-    for args in _items(name, len(BATCH_ANGLES)):
-        assert_close(JITTED[name](*args), CASES[name][0](*args), 1e-15)
+    TABLE.assert_jit_matches_eager(name, len(BATCH_ANGLES), atol=1e-15)
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_vmap_matches_per_item_loop(name):
-    items = _items(name, 7)
-    out = jax.jit(jax.vmap(CASES[name][0]))(*_stack(items))
-    assert_close(out, _loop(name, items), 1e-15)
+    TABLE.assert_vmap_matches_loop(name, 7, atol=1e-15)
 
 
 @pytest.mark.parametrize("name", CASES)
 def test_accepts_leading_batch_dimensions(name):
-    items = _items(name, 6)
-    out = np.asarray(JITTED[name](*_stack(items, shape=(2, 3))))
-    expected = _loop(name, items)
-    assert out.shape == (2, 3) + expected.shape[1:]
-    assert_close(out.reshape(expected.shape), expected, 1e-15)
+    TABLE.assert_leading_batch_dims(name, (2, 3), atol=1e-15)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("name", CASES)
 def test_output_dtype_follows_input_dtype(name, dtype):
-    # Traced, not compiled: output dtypes are fixed at trace time.
-    out = jax.eval_shape(CASES[name][0], *(np.asarray(a, dtype) for a in CASES[name][1](3)))
-    assert out.dtype == dtype
+    assert TABLE.output_dtypes(name, dtype) == [dtype]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -668,7 +609,7 @@ def test_log_inverts_exp_in_one_program_at_the_series_boundary(dtype):
     # At |phi| = the small-angle threshold, exp's series-or-closed-form predicate is decided by
     # the last bit of |phi|^2. Compiled in one program with log, every consumer must see the
     # same |phi|^2: a sum recomputed in each consumer (and contracted into FMAs differently)
-    # once mixed the series' t = 1 with the closed forms, a 15 % error in the angle.
+    # can mix the series' t = 1 with the closed forms, a 15 % error in the angle.
     rng = np.random.default_rng(0)
     u = np.array([0.00276213, 0.70710408, 0.70710408]) + rng.normal(size=(400, 3)) * 1e-8
     phi = (u / np.linalg.norm(u, axis=1, keepdims=True) * so3._small_angle(dtype)).astype(dtype)

@@ -236,7 +236,7 @@ def test_evaluate_reports_the_users_part_by_its_stem(runs, files):
         "lbracket": {"path": str(files.stl.resolve()), "units": "mm", "n_keypoints": 8,
                      "symmetric": False},
     }  # fmt: skip
-    assert "user_parts" not in runs.gear_only  # a built-in evaluation's summary is as it was
+    assert "user_parts" not in runs.gear_only  # a built-in evaluation's summary has none
 
 
 def test_evaluate_runs_the_gears_trials_whatever_part_comes_with_it(runs):

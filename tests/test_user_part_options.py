@@ -146,7 +146,7 @@ def test_a_dataset_recorded_without_options_was_made_with_the_defaults(files, tm
     out = tmp_path / "ds"
     data.generate(out, "plate", 1, 0, CFG, workers=0, progress=False, mesh=files.m)
     meta = json.loads((out / "meta.json").read_text())
-    del meta["mesh_options"]  # as written before the options existed
+    del meta["mesh_options"]  # a dataset whose record has no load options
     (out / "meta.json").write_text(json.dumps(meta))
     data.generate(out, "plate", 1, 0, CFG, workers=0, progress=False, mesh=files.m)
     assert data.mesh_of(data.load(out).meta) == objects.UserPart(files.m)

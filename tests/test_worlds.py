@@ -58,5 +58,5 @@ def test_the_evaluation_world_passes_its_saturation_to_the_free_camera():
     v = np.array([0.6, 0.15, 0.0, 0.0, 0.0, 0.5], np.float32)
     limit = evaluation.make_world("free", 1 / 30, saturation="uniform").limit
     np.testing.assert_allclose(np.asarray(limit(v)), v / 2, rtol=1e-6)
-    clip = evaluation.make_world("free", 1 / 30).limit  # the default: the committed results'
+    clip = evaluation.make_world("free", 1 / 30).limit  # the default, per axis
     np.testing.assert_allclose(np.asarray(clip(v)), [0.3, 0.15, 0, 0, 0, 0.5])

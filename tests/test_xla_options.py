@@ -13,10 +13,24 @@ from helpers import X_O, K
 from jaxvs import detector, servo, trials, worlds, xla_options
 
 
-def test_cpu_backend_gets_the_options_and_others_get_xla_defaults():
-    assert xla_options.compiler_options("cpu") == xla_options.CPU_OPTIONS
+def test_cpu_backend_gets_the_documented_options_and_others_get_xla_defaults():
+    assert xla_options.compiler_options("cpu") == {
+        "xla_cpu_experimental_ynn_fusion_type": "",
+        "xla_cpu_multi_thread_eigen": False,
+        "xla_cpu_use_fusion_emitters": False,
+    }
     assert xla_options.compiler_options("gpu") is None
     assert xla_options.compiler_options("tpu") is None
+    assert xla_options.compiler_options() == xla_options.compiler_options(jax.default_backend())
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's options")
+def test_xla_knows_every_option_and_its_value():
+    # An option XLA does not know, or a value of the wrong type, fails the compile.
+    x = jnp.arange(3.0)
+    opts = xla_options.compiler_options("cpu")
+    compiled = jax.jit(lambda a: a + 1).lower(x).compile(compiler_options=opts)
+    np.testing.assert_array_equal(compiled(x), x + 1)
 
 
 def test_options_are_a_fresh_dict_each_call():
@@ -67,22 +81,14 @@ print("ok")
 
 
 def test_sync_dispatch_applies_before_the_first_computation_and_refuses_after():
-    import subprocess
-    import sys
-
     r = subprocess.run([sys.executable, "-c", _SYNC_SCRIPT], capture_output=True, text=True,
                        timeout=120)  # fmt: skip
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
 
 
 _CACHE_SCRIPT = """
-import os, sys
-import os
-import subprocess
-import sys
-
 import jax
-from jaxvs.cli import enable_compilation_cache
+from jaxvs.cache import enable_compilation_cache
 enable_compilation_cache()
 print(jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
 """

@@ -213,6 +213,37 @@ def velocity(
       point is used when it is unmasked, ``s`` and ``s*`` are finite and the depths the mode
       uses are finite and ``> min_depth`` (``"desired"`` never reads ``Z``).
     """
+    s, s_star, Z, Z_star, mask, gain = _velocity_inputs(s, s_star, Z, Z_star, gain, mode, mask)
+    dtype = s.dtype
+    valid, used, L, e = _stacked(s, s_star, Z, Z_star, mask, mode, min_depth)
+
+    y, sig, keep = _pinv_apply(L, e, rcond)
+    v = -gain * y
+
+    n_used = jnp.sum(used)
+    ok = (n_used >= min_points) & jnp.all(jnp.isfinite(v))
+    v = jnp.where(ok, v, jnp.zeros_like(v))
+    if sig.shape[0] >= 6:
+        full = keep[5]  # rank 6: the same rcond test as ``rank``
+        cond = jnp.where(full, sig[0] / jnp.where(full, sig[5], 1.0), jnp.inf)
+    else:
+        cond = jnp.asarray(jnp.inf, dtype)
+    info = IBVSInfo(
+        ok=ok,
+        n_used=n_used,
+        n_masked=jnp.sum(~mask),
+        n_invalid=jnp.sum(mask & ~valid),
+        used=used,
+        rank=jnp.sum(keep),
+        cond=cond.astype(dtype),
+        error_norm=jnp.sqrt(jnp.sum(e * e)),
+    )
+    return v, info
+
+
+def _velocity_inputs(s, s_star, Z, Z_star, gain, mode, mask):
+    """:func:`velocity`'s arguments checked, in one dtype: ``(s, s_star, Z, Z_star, mask,
+    gain)``."""
     choice(mode, "mode", MODES)
     s = as_float(s, "s", ("N", 2))
     s_star = as_float(s_star, "s_star", ("N", 2))
@@ -230,6 +261,12 @@ def velocity(
     gain = jnp.asarray(gain, dtype)
     if gain.shape != ():
         raise ValueError(f"gain must be a scalar, got shape {tuple(gain.shape)}")
+    return s, s_star, Z, Z_star, mask, gain
+
+
+def _stacked(s, s_star, Z, Z_star, mask, mode, min_depth):
+    """The points the law uses and its stacked system: ``(valid (N,), used (N,), L (2N, 6), e
+    (2N,))``, the rows of the unused points zero."""
 
     def depth_ok(d):
         return jnp.isfinite(d) & (d > min_depth)
@@ -256,29 +293,7 @@ def velocity(
     rows = jnp.repeat(used, 2)
     L = jnp.where(rows[:, None], L, 0.0)
     e = jnp.where(col, s_u - ss_u, 0.0).reshape(-1)
-
-    y, sig, keep = _pinv_apply(L, e, rcond)
-    v = -gain * y
-
-    n_used = jnp.sum(used)
-    ok = (n_used >= min_points) & jnp.all(jnp.isfinite(v))
-    v = jnp.where(ok, v, jnp.zeros_like(v))
-    if sig.shape[0] >= 6:
-        full = keep[5]  # rank 6: the same rcond test as ``rank``
-        cond = jnp.where(full, sig[0] / jnp.where(full, sig[5], 1.0), jnp.inf)
-    else:
-        cond = jnp.asarray(jnp.inf, dtype)
-    info = IBVSInfo(
-        ok=ok,
-        n_used=n_used,
-        n_masked=jnp.sum(~mask),
-        n_invalid=jnp.sum(mask & ~valid),
-        used=used,
-        rank=jnp.sum(keep),
-        cond=cond.astype(dtype),
-        error_norm=jnp.sqrt(jnp.sum(e * e)),
-    )
-    return v, info
+    return valid, used, L, e
 
 
 @xb.full_precision

@@ -126,7 +126,7 @@ def velocity_jacobian(state: ekf.EKFState, T_cdo, gain, *, jacobian: VelocityJac
 
     since ``exp(dphi^) a = a - a^ dphi`` to first order and ``C_cdc exp(-dphi^)`` moves
     ``theta u`` by ``-J_r^-1(theta u) dphi``. The two agree to rounding (tested); the closed form
-    is cheaper (velocity and ``Sigma_v`` about 4x faster under ``vmap`` on the CPU, BENCHMARKS.md).
+    is cheaper (BENCHMARKS.md).
     """
     return _jacobian_fn(jacobian)(state, T_cdo, gain)[0]
 

@@ -21,8 +21,7 @@ of two ways (``saturation``): ``"clip"`` clamps each axis on its own, so a clamp
 towards the box's corner; ``"uniform"`` scales the whole twist by one factor and keeps its
 direction, as ViSP's ``vpRobot::saturateVelocities`` and ``jaxvs serve``
 (:func:`jaxvs.bridge.limit_velocity`) do (:func:`jaxvs.control.saturate`). The default is
-``"clip"``, with which the committed results were made (it acts in about 1 % of Table I's
-EKF-PBVS steps).
+``"clip"``, the saturation of the paper's tables (docs/results.md, "Velocity saturation").
 """
 
 from __future__ import annotations

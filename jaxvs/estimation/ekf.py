@@ -358,6 +358,35 @@ def update(
       and ``info.applied`` is False. Non-finite inputs never reach the state. The corrected
       ``C`` is pulled back onto SO(3) (:func:`jaxvs.so3.renormalize`).
     """
+    state, z, Q, X_o, K, mask = _update_inputs(state, z, Q, X_o, K, mask)
+    dtype = state.t.dtype
+    iterations = int_at_least(iterations, "iterations", 1)
+    gate_d2 = None if gate is None else chi2_2dof(gate)
+
+    uv, p_c, H = measurement_jacobian(state.t, state.C, X_o, K)
+    valid, n_masked, n_invalid = _valid_keypoints(z, Q, p_c, mask, min_depth)
+    zero2, z_s, Q_s, eps, H = _masked(z, Q, uv, H, valid)
+    maha, used, n_gated, W = _gate(H, state.P, Q_s, eps, valid, gate_d2)
+
+    # Square-root information form: with P = L L^T and M = I + L^T A L = Lm Lm^T (M >= I, so
+    # well conditioned), P+ = (P^-1 + A)^-1 = L M^-1 L^T = B B^T with B = L Lm^-T: symmetric
+    # positive semi-definite by construction, no inverse of P itself.
+    L = xb.cholesky(state.P)
+    eye6 = jnp.eye(6, dtype=dtype)
+    A, b = _normal_equations(W, H, eps)
+    P_post = _posterior(L, A, eye6)
+    dx = xb.matvec(P_post, b)
+    nis = xb.small_sum(_quad(W, eps)) - b @ dx
+    t_new, C_new = retract(state.t, state.C, dx)
+    if iterations > 1:
+        t_new, C_new, P_post = _iterate(
+            state, t_new, C_new, P_post, L, W, used, z_s, zero2, X_o, K, iterations
+        )
+    return _result(state, t_new, C_new, P_post, nis, used, n_masked, n_invalid, n_gated, maha)
+
+
+def _update_inputs(state, z, Q, X_o, K, mask):
+    """:func:`update`'s arguments checked and in the state's dtype (``mask`` (N,) bool)."""
     state = _check_state(state)
     dtype = state.t.dtype
     z = as_float(z, "z", ("N", 2)).astype(dtype)
@@ -368,56 +397,59 @@ def update(
     same_dim("z", n, "Q", Q.shape[0])
     same_dim("z", n, "X_o", X_o.shape[0])
     mask = bool_mask(mask, n)
-    iterations = int_at_least(iterations, "iterations", 1)
-    gate_d2 = None if gate is None else chi2_2dof(gate)
+    return state, z, Q, X_o, K, mask
 
-    uv, p_c, H = measurement_jacobian(state.t, state.C, X_o, K)
-    valid, n_masked, n_invalid = _valid_keypoints(z, Q, p_c, mask, min_depth)
+
+def _masked(z, Q, uv, H, valid):
+    """Harmless values where a keypoint is not ``valid`` (N,): ``(zero2 (N, 2), z_s (N, 2), Q_s
+    (N, 2, 2), eps (N, 2), H (N, 2, 6))``, the innovation ``eps = z - uv`` and ``H`` zero there,
+    ``Q_s`` the identity."""
     zero2 = jnp.zeros_like(z)
-    eye2 = jnp.broadcast_to(jnp.eye(2, dtype=dtype), Q.shape)
+    eye2 = jnp.broadcast_to(jnp.eye(2, dtype=z.dtype), Q.shape)
     z_s = jnp.where(valid[:, None], z, zero2)
     Q_s = jnp.where(valid[:, None, None], Q, eye2)
     eps = xb.materialize(jnp.where(valid[:, None], z_s - uv, zero2))
     H = xb.materialize(jnp.where(valid[:, None, None], H, 0.0))
+    return zero2, z_s, Q_s, eps, H
 
+
+def _gate(H, P, Q_s, eps, valid, gate_d2):
+    """The Mahalanobis gate: ``(maha (N,), used (N,), n_gated, W (N, 2, 2))``, ``W = Q^-1`` of the
+    used keypoints (zero for the others); every valid keypoint is used when ``gate_d2`` is None."""
     # Per-keypoint innovation covariance S_i = H_i P H_i^T + Q_i and Mahalanobis distance.
-    S = xb.matmul(xb.matmul(H, state.P[None]), jnp.swapaxes(H, -1, -2)) + Q_s
+    S = xb.matmul(xb.matmul(H, P[None]), jnp.swapaxes(H, -1, -2)) + Q_s
     S_inv, _ = xb.inv2(S)
     maha = jnp.where(valid, _quad(S_inv, eps), 0.0)
-    if gate is None:
+    if gate_d2 is None:
         used = valid
     else:
         used = valid & (maha <= gate_d2)
     n_gated = xb.small_sum(valid & ~used)
     W, _ = xb.inv2(Q_s)
     W = xb.materialize(jnp.where(used[:, None, None], W, 0.0))
+    return maha, used, n_gated, W
 
-    # Square-root information form: with P = L L^T and M = I + L^T A L = Lm Lm^T (M >= I, so
-    # well conditioned), P+ = (P^-1 + A)^-1 = L M^-1 L^T = B B^T with B = L Lm^-T: symmetric
-    # positive semi-definite by construction, no inverse of P itself.
-    L = xb.cholesky(state.P)
-    eye6 = jnp.eye(6, dtype=dtype)
 
-    def posterior(A):
-        M = eye6 + xb.matmul(xb.matmul(L.T, A), L)
-        B = xb.matmul(L, xb.tril_inverse(xb.cholesky(M)).T)
-        return xb.matmul(B, B.T)
+def _posterior(L, A, eye6):
+    """``(P^-1 + A)^-1`` (6, 6) as ``B B^T`` from ``P = L L^T`` (see :func:`update`)."""
+    M = eye6 + xb.matmul(xb.matmul(L.T, A), L)
+    B = xb.matmul(L, xb.tril_inverse(xb.cholesky(M)).T)
+    return xb.matmul(B, B.T)
 
-    def normal_equations(H, eps):
-        WH = xb.matmul(W, H)  # (N, 2, 6)
-        A = (H[:, :, :, None] * WH[:, :, None, :]).sum((0, 1))  # H^T W H
-        b = (WH * eps[:, :, None]).sum((0, 1))  # H^T W eps
-        return A, b
 
-    A, b = normal_equations(H, eps)
-    P_post = posterior(A)
-    dx = xb.matvec(P_post, b)
-    nis = xb.small_sum(_quad(W, eps)) - b @ dx
-    t_new, C_new = retract(state.t, state.C, dx)
+def _normal_equations(W, H, eps):
+    """``(H^T W H (6, 6), H^T W eps (6,))`` summed over the keypoints."""
+    WH = xb.matmul(W, H)  # (N, 2, 6)
+    A = (H[:, :, :, None] * WH[:, :, None, :]).sum((0, 1))  # H^T W H
+    b = (WH * eps[:, :, None]).sum((0, 1))  # H^T W eps
+    return A, b
 
-    if iterations > 1:
-        L_inv = xb.tril_inverse(L)
-        P_inv = xb.matmul(L_inv.T, L_inv)
+
+def _iterate(state, t_new, C_new, P_post, L, W, used, z_s, zero2, X_o, K, iterations):
+    """The iterated EKF's ``iterations - 1`` further Gauss-Newton steps from ``(t_new, C_new)``:
+    ``(t, C, P_post)``."""
+    L_inv = xb.tril_inverse(L)
+    P_inv = xb.matmul(L_inv.T, L_inv)
     for _ in range(iterations - 1):
         # Gauss-Newton on the MAP cost |z - h(x)|^2_W + e(x)^T P^-1 e(x) about the iterate x_j,
         # with e(x) = [t - t_prior, log(C C_prior^T)] and de/d(dx) = J = diag(I, J_l^-1(e_rot))
@@ -425,14 +457,18 @@ def update(
         uv_j, _, H_j = measurement_jacobian(t_new, C_new, X_o, K)
         H_j = jnp.where(used[:, None, None], H_j, 0.0)
         eps_j = jnp.where(used[:, None], z_s - uv_j, zero2)
-        A_j, b_j = normal_equations(H_j, eps_j)
+        A_j, b_j = _normal_equations(W, H_j, eps_j)
         e_prior = jnp.concatenate([t_new - state.t, so3.log(C_new @ state.C.T)])
         J = _prior_residual_jacobian(e_prior[3:])
         JtP = xb.matmul(J.T, P_inv)
         P_post = xb.spd_inverse(xb.symmetrize(A_j + xb.matmul(JtP, J)))
         step = xb.matvec(P_post, b_j - xb.matvec(JtP, e_prior))
         t_new, C_new = retract(t_new, C_new, step)
+    return t_new, C_new, P_post
 
+
+def _result(state, t_new, C_new, P_post, nis, used, n_masked, n_invalid, n_gated, maha):
+    """The corrected state and its :class:`UpdateInfo`; the state unchanged unless applied."""
     C_new = so3.renormalize(C_new)  # onto SO(3) again (float32 drifts off it in ~1e4 cycles)
     n_used = xb.small_sum(used)
     finite = (

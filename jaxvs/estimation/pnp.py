@@ -348,6 +348,23 @@ def solve(
     W, _ = xb.inv2(Q)
     xy = jnp.where(valid[:, None], camera.normalize(K, z), 0.0)
 
+    ts, Cs = _starts(xy, X_o, valid, init, canonical_starts)
+
+    run = lambda t, C: _lm(  # noqa: E731
+        t, C, z, W, X_o, K, valid, robust, robust_scale, iterations, min_depth
+    )
+    t_all, C_all, cost_all, A_all = jax.vmap(run)(ts, Cs)
+    cost_all = jnp.where(jnp.isfinite(cost_all), cost_all, jnp.inf)
+    best = jnp.argmin(cost_all)
+    t, C, cost, A = t_all[best], C_all[best], cost_all[best], A_all[best]
+    # Re-orthonormalise (LM composes many small rotations).
+    C = so3.exp(so3.log(C))
+    return _result(t, C, cost, A, z, W, X_o, K, valid, init, robust, robust_scale, min_depth)
+
+
+def _starts(xy, X_o, valid, init, canonical_starts: bool):
+    """The LM starts ``(ts (S, 3), Cs (S, 3, 3))``: ``init`` (if given), the DLT, the planar
+    homography, then (with ``canonical_starts``, or without ``init``) the four canonical ones."""
     t0, C0 = dlt(xy, X_o, valid)
     th, Ch = homography_start(xb.after(xy, C0), xb.after(X_o, C0), valid)
     ts, Cs = jnp.stack([t0, th]), jnp.stack([C0, Ch])
@@ -359,17 +376,13 @@ def solve(
         Ci, ti = se3.to_rt(init)
         ts = jnp.concatenate([ti[None], ts])
         Cs = jnp.concatenate([Ci[None], Cs])
+    return ts, Cs
 
-    run = lambda t, C: _lm(  # noqa: E731
-        t, C, z, W, X_o, K, valid, robust, robust_scale, iterations, min_depth
-    )
-    t_all, C_all, cost_all, A_all = jax.vmap(run)(ts, Cs)
-    cost_all = jnp.where(jnp.isfinite(cost_all), cost_all, jnp.inf)
-    best = jnp.argmin(cost_all)
-    t, C, cost, A = t_all[best], C_all[best], cost_all[best], A_all[best]
-    # Re-orthonormalise (LM composes many small rotations).
-    C = so3.exp(so3.log(C))
 
+def _result(t, C, cost, A, z, W, X_o, K, valid, init, robust, robust_scale, min_depth):
+    """The chosen pose ``(t, C)`` (cost ``cost``, Gauss-Newton Hessian ``A``) checked and
+    assessed: ``(T_co, PnPInfo)``, ``T_co`` the fallback (``init`` or the identity) unless ok."""
+    dtype = t.dtype
     low = xb.cholesky(A + 1e-12 * jnp.eye(6, dtype=dtype))
     li = xb.tril_inverse(low)
     cov = xb.matmul(jnp.swapaxes(li, -1, -2), li)  # xb.spd_inverse, keeping the factor

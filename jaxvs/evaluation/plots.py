@@ -8,7 +8,7 @@ panels of :func:`trajectories`, whose titles it does not see, margins set by han
 
 Each function takes ``inspect``, a callable ``inspect(fig, path)`` called with the
 :class:`matplotlib.figure.Figure` once it is saved to ``path`` and before it is closed: tests
-read titles, labels and legends there (the functions return the path, as before).
+read titles, labels and legends there (the functions return the path).
 """
 
 from __future__ import annotations
@@ -288,13 +288,21 @@ def uncertainty(
                 color=colour,
                 label=f"{m} (median {np.median(r_ep):.2f})",
             )
+    _label_uncertainty(ax)
+    fig.suptitle(_titled("Predicted velocity uncertainty vs actual velocity error", title))
+    return _finish(fig, path, inspect)
+
+
+def _label_uncertainty(ax) -> None:
+    """Titles, axis labels and legends of :func:`uncertainty`'s two panels (a note in place of
+    the legend of a panel with nothing drawn)."""
+    from matplotlib.ticker import NullFormatter
+
     ax[0].set_title("per-episode means")
     ax[0].set_xlabel(r"predicted $\sqrt{\mathrm{tr}\,\Sigma_v}$ (m/s, rad/s)")
     ax[0].set_ylabel(r"actual $|v - v_\mathrm{true}|$ (m/s, rad/s)")
     ax[0].set_xscale("log")
     ax[0].set_yscale("log")
-    from matplotlib.ticker import NullFormatter
-
     ax[0].xaxis.set_minor_formatter(NullFormatter())  # minor labels of a short decade overlap
     ax[1].set_title("correlation within each episode")
     ax[1].set_xlabel("per-episode Pearson r (unitless)")
@@ -311,8 +319,6 @@ def uncertainty(
                 va="center",
                 transform=a.transAxes,
             )
-    fig.suptitle(_titled("Predicted velocity uncertainty vs actual velocity error", title))
-    return _finish(fig, path, inspect)
 
 
 def captions(batch, objects: Sequence[str] | None = None) -> dict[str, str]:

@@ -6,17 +6,36 @@ import json
 import os
 import sys
 
+from jaxvs.cache import enable_compilation_cache
+from jaxvs.interfaces.parts import add_part_arguments, part_from_args
+
 
 def add_commands(sub) -> None:
     """Register ``serve`` and ``keys`` on an argparse subparsers object."""
-    from jaxvs.interfaces.cli import add_part_arguments
-
     s = sub.add_parser(
         "serve",
         help="the servo server a robot talks to over ZeroMQ (see PROTOCOL.md)",
         description="Serve camera velocities for keypoint (or image) frames over ZeroMQ. "
         "Loopback by default; any other address needs CURVE keys from `jaxvs keys`.",
     )
+    _add_servo_arguments(s)
+    _add_image_arguments(s)
+    _add_process_arguments(s)
+    s.set_defaults(func=cmd_serve)
+
+    k = sub.add_parser(
+        "keys",
+        help="generate ZeroMQ CURVE keypairs for the server and its clients",
+        description="Writes NAME.key (public, give it to the other side) and NAME.key_secret "
+        "(keep it) for each name.",
+    )
+    k.add_argument("--dir", default="keys", help="output folder")
+    k.add_argument("names", nargs="*", default=["server", "client"], help="keypair names")
+    k.set_defaults(func=cmd_keys)
+
+
+def _add_servo_arguments(s) -> None:
+    """``serve``'s endpoint, part, method, camera and desired pose."""
     s.add_argument("--bind", default="tcp://127.0.0.1:5555", help="ZeroMQ endpoint")
     s.add_argument(
         "--object",
@@ -46,6 +65,10 @@ def add_commands(sub) -> None:
     s.add_argument("--max-age", type=float, default=0.25, help="s; <= 0 disables the age check")
     s.add_argument("--curve-secret", default=None, help="server secret certificate (jaxvs keys)")
     s.add_argument("--curve-clients", default=None, help="folder of authorised client .key files")
+
+
+def _add_image_arguments(s) -> None:
+    """``serve``'s image frames: the detector's weights and the edge refinement."""
     s.add_argument("--keypoint-weights", default=None, help="keypoint_net weights for image frames")
     s.add_argument(
         "--refine",
@@ -57,15 +80,19 @@ def add_commands(sub) -> None:
     )
     s.add_argument(
         "--refine-paths",
-        choices=("three", "one", "tracking", "wide"),
+        choices=("three", "one", "tracking", "wide"),  # jaxvs.edges.PATHS
         default="three",
         help="--refine edges: refine each start along three paths (jaxvs.edges.RefineConfig's "
-        "defaults), one (jaxvs.edges.SINGLE_PATH: from a start a few pixels off two to three "
-        "times faster on a CPU, converges less often) or three with the finest level's accepted "
-        "where it hardly moves its start (jaxvs.edges.TRACKING: from a tracking prior about "
-        "three times faster on a CPU, converges slightly less often) or four, the fourth from "
-        "a coarser level (jaxvs.edges.WIDE: a wider basin for 1.3-1.4 times the time)",
+        "defaults), one (jaxvs.edges.SINGLE_PATH: faster from a start a few pixels off, "
+        "converges less often) or three with the finest level's accepted where it hardly moves "
+        "its start (jaxvs.edges.TRACKING: faster from a tracking prior, converges slightly less "
+        "often) or four, the fourth from a coarser level (jaxvs.edges.WIDE: a wider basin, for "
+        "one more path's time); BENCHMARKS.md, 'Edge refinement', has their times",
     )
+
+
+def _add_process_arguments(s) -> None:
+    """``serve``'s logging, CPU core and JAX dispatch."""
     s.add_argument(
         "--verbose",
         action="store_true",
@@ -88,17 +115,6 @@ def add_commands(sub) -> None:
         help="JAX's CPU dispatch: inline on the serving thread (default; "
         "jaxvs.xla_options.sync_dispatch) or JAX's asynchronous worker thread",
     )
-    s.set_defaults(func=cmd_serve)
-
-    k = sub.add_parser(
-        "keys",
-        help="generate ZeroMQ CURVE keypairs for the server and its clients",
-        description="Writes NAME.key (public, give it to the other side) and NAME.key_secret "
-        "(keep it) for each name.",
-    )
-    k.add_argument("--dir", default="keys", help="output folder")
-    k.add_argument("names", nargs="*", default=["server", "client"], help="keypair names")
-    k.set_defaults(func=cmd_keys)
 
 
 def _read_pose(path: str):
@@ -131,54 +147,68 @@ def configure_logging(verbose: bool) -> None:
     logging.getLogger("jaxvs.bridge").setLevel(logging.INFO if verbose else logging.NOTSET)
 
 
-def cmd_serve(args) -> int:
-    from jaxvs.interfaces import bridge
-    from jaxvs.interfaces.cli import enable_compilation_cache, part_from_args
+class _Refused(Exception):
+    """A ``serve`` invocation refused before it starts: one ``error:`` line, status 2."""
 
-    configure_logging(args.verbose and not args.quiet)
+
+def _curve(args):
+    """The :class:`jaxvs.bridge.Curve` of ``--curve-secret``/``--curve-clients`` (None without),
+    refused where both are missing on a non-loopback ``--bind``."""
+    from jaxvs.interfaces import bridge
+
     if (args.curve_secret is None) != (args.curve_clients is None):
-        print("error: --curve-secret and --curve-clients go together", file=sys.stderr)
-        return 2
+        raise _Refused("--curve-secret and --curve-clients go together")
     curve = None
     if args.curve_secret is not None:
         curve = bridge.Curve(server_secret=args.curve_secret, clients=args.curve_clients)
     if curve is None and not bridge.is_local_endpoint(args.bind):
-        print(
-            f"error: --bind {args.bind} is not a loopback address: serving the network needs "
+        raise _Refused(
+            f"--bind {args.bind} is not a loopback address: serving the network needs "
             "CURVE authentication; run `jaxvs keys --dir keys server robot`, then pass "
-            "--curve-secret keys/server.key_secret --curve-clients DIR (holding robot.key)",
-            file=sys.stderr,
+            "--curve-secret keys/server.key_secret --curve-clients DIR (holding robot.key)"
         )
-        return 2
+    return curve
+
+
+def _set_up_process(args) -> None:
+    """``--cpu`` (before JAX starts its thread pool) and ``--dispatch`` (before JAX's first
+    computation)."""
     if args.cpu is not None:
         cores = sorted(os.sched_getaffinity(0))
         if args.cpu not in cores:
-            print(f"error: --cpu {args.cpu} is not one of this process's cores {cores}",
-                  file=sys.stderr)  # fmt: skip
-            return 2
-        os.sched_setaffinity(0, {args.cpu})  # before JAX starts its thread pool
+            raise _Refused(f"--cpu {args.cpu} is not one of this process's cores {cores}")
+        os.sched_setaffinity(0, {args.cpu})
     from jaxvs import xla_options
 
     try:
-        xla_options.sync_dispatch(args.dispatch == "sync")  # before JAX's first computation
+        xla_options.sync_dispatch(args.dispatch == "sync")
     except RuntimeError as err:  # serve called in a process that has computed already
         print(f"warning: --dispatch {args.dispatch} not applied: {err}", file=sys.stderr)
+
+
+def _part_file(args) -> None:
+    """``--object PATH``: the same as ``--object STEM --mesh PATH`` (``args`` rewritten)."""
     from jaxvs.sensing import objects
 
-    if objects.is_path(args.object):  # --object PATH: --object STEM --mesh PATH
-        if args.mesh is not None:
-            print(
-                f"error: --object {args.object} is a file and --mesh {args.mesh} another: give "
-                "the part's file once, as --object PATH or as --object NAME --mesh PATH",
-                file=sys.stderr,
-            )
-            return 2
-        try:
-            name, _ = objects.part_source(args.object)  # a missing file, a directory, a clash
-        except (OSError, ValueError) as err:
-            print(f"error: --object: {err}", file=sys.stderr)
-            return 2
-        args.mesh, args.object = args.object, name
+    if not objects.is_path(args.object):
+        return
+    if args.mesh is not None:
+        raise _Refused(
+            f"--object {args.object} is a file and --mesh {args.mesh} another: give "
+            "the part's file once, as --object PATH or as --object NAME --mesh PATH"
+        )
+    try:
+        name, _ = objects.part_source(args.object)  # a missing file, a directory, a clash
+    except (OSError, ValueError) as err:
+        raise _Refused(f"--object: {err}") from None
+    args.mesh, args.object = args.object, name
+
+
+def _config(args):
+    """The :class:`jaxvs.bridge.ServoConfig` of the command line, checked as a ``configure``
+    request is (:func:`jaxvs.bridge.parse_configure`)."""
+    from jaxvs.interfaces import bridge
+
     fx, fy, cx, cy = args.intrinsics
     fields = {
         "object": args.object,
@@ -198,8 +228,22 @@ def cmd_serve(args) -> int:
             part = part.resolved()  # an absolute path: the server may change directory
             part.load(args.object)  # a clear error now, not at compile time
             base = bridge.ServoConfig(object=args.object, mesh=part)
-        cfg = bridge.parse_configure({"type": "configure", **fields}, base)
+        return bridge.parse_configure({"type": "configure", **fields}, base)
     except (OSError, ValueError) as err:  # ProtocolError is a ValueError naming the field
+        raise _Refused(str(err)) from None
+
+
+def cmd_serve(args) -> int:
+    """``jaxvs serve``: compile, bind, answer requests until interrupted (status 2: refused)."""
+    from jaxvs.interfaces import bridge
+
+    configure_logging(args.verbose and not args.quiet)
+    try:
+        curve = _curve(args)
+        _set_up_process(args)
+        _part_file(args)
+        cfg = _config(args)
+    except _Refused as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     enable_compilation_cache()
@@ -232,6 +276,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_keys(args) -> int:
+    """``jaxvs keys``: a CURVE keypair per name."""
     from jaxvs.interfaces import bridge
 
     for name in args.names:

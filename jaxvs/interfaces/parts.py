@@ -1,6 +1,6 @@
 """The command line's part options, shared by every ``jaxvs`` command that takes a part
 (``evaluate``, ``serve``, ``train-keypoints``): ``--units``, ``--keypoints``, ``--symmetric``
-for a part given as a CAD file, and the compilation cache the commands turn on."""
+for a part given as a CAD file, read back as :class:`jaxvs.objects.UserPart`'s options."""
 
 from __future__ import annotations
 
@@ -9,17 +9,8 @@ __all__ = [
     "part_options",
     "part_from_args",
     "check_user_part_name",
-    "enable_compilation_cache",
     "part_flags",
 ]
-
-
-def enable_compilation_cache() -> None:
-    """The persistent XLA cache in ``$JAXVS_CACHE_DIR/xla`` (:func:`jaxvs.cache.enable`)."""
-    from jaxvs import cache
-
-    cache.enable()
-
 
 # jaxvs.objects.UserPart's options -> (argparse dest, flag) of add_part_arguments
 _PART_FLAGS = {

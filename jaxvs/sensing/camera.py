@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from jaxvs import _backend as xb
 from jaxvs._checks import as_float
 
-__all__ = [
+__all__ = [  # the functions; the constants D435_K and D435_SIZE are module attributes
     "project",
     "project_jacobian",
     "normalize",
@@ -20,6 +20,14 @@ __all__ = [
     "intrinsics",
     "in_image",
 ]
+
+D435_K = ((615.0, 0.0, 320.0), (0.0, 615.0, 240.0), (0.0, 0.0, 1.0))
+"""Intel RealSense D435 colour intrinsics at 640 x 480 px (:data:`D435_SIZE`), the paper's
+camera: ``K`` (3, 3) as nested tuples (hashable, a default of frozen settings; no JAX array at
+import). ``jnp.asarray(D435_K, dtype)`` is the matrix."""
+
+D435_SIZE = (640, 480)
+"""``(width, height)`` of the D435 colour image of :data:`D435_K`, px."""
 
 
 @xb.full_precision

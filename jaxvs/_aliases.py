@@ -2,8 +2,7 @@
 
 :mod:`jaxvs` lists the names (:data:`jaxvs.MODULES`); this module makes ``import jaxvs.so3``,
 ``from jaxvs.so3 import exp`` and ``from jaxvs import so3`` resolve to the module in its layer,
-loaded on first use. A name that is only an alias of a renamed module warns
-(``DeprecationWarning``) and names the new one.
+loaded on first use.
 """
 
 from __future__ import annotations
@@ -12,38 +11,26 @@ import importlib
 import importlib.abc
 import importlib.machinery
 import sys
-import warnings
 
 
 class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds ``jaxvs.<name>`` for a name in ``modules`` and loads it as the module it names."""
 
-    def __init__(self, modules: dict[str, str], deprecated: dict[str, str]):
+    def __init__(self, modules: dict[str, str]):
         self.modules = dict(modules)
-        self.deprecated = dict(deprecated)
 
     def find_spec(self, fullname, path=None, target=None):
         pkg, _, name = fullname.rpartition(".")
         if pkg != "jaxvs" or self.modules.get(name, fullname) == fullname:
-            if name not in self.deprecated:
-                return None
+            return None
         import importlib.util
 
-        target = self.deprecated.get(name) or self.modules[name]
+        target = self.modules[name]
         origin = importlib.util.find_spec(target).origin  # python -m jaxvs.cli: sys.argv[0]
         return importlib.machinery.ModuleSpec(fullname, self, origin=origin)
 
     def create_module(self, spec):
-        name = spec.name.rpartition(".")[2]
-        if name in self.deprecated:
-            new = self.deprecated[name]
-            warnings.warn(
-                f"jaxvs.{name} is now {new}; import that (the old name will be removed)",
-                DeprecationWarning,
-                stacklevel=2,
-            )
-            return importlib.import_module(new)
-        return importlib.import_module(self.modules[name])
+        return importlib.import_module(self.modules[spec.name.rpartition(".")[2]])
 
     def exec_module(self, module):  # the module is loaded already
         pass
@@ -53,15 +40,15 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         import importlib.util
 
         name = fullname.rpartition(".")[2]
-        target = self.deprecated.get(name) or self.modules[name]
+        target = self.modules[name]
         return importlib.util.find_spec(target).loader.get_code(target)
 
 
-def install(modules: dict[str, str], deprecated: dict[str, str] | None = None) -> None:
-    """Resolve ``jaxvs.<name>`` to ``modules[name]`` (and, warning, ``deprecated[name]``)."""
+def install(modules: dict[str, str]) -> None:
+    """Resolve ``jaxvs.<name>`` to ``modules[name]``."""
     if not any(isinstance(f, _Alias) for f in sys.meta_path):
         # First: an alias is no file, and no other finder may answer for its name.
-        sys.meta_path.insert(0, _Alias(modules, deprecated or {}))
+        sys.meta_path.insert(0, _Alias(modules))
 
 
 def attribute(name: str, modules: dict[str, str]):

@@ -22,11 +22,7 @@ LONG_REASON = "Long because"  # a longer function says why in its docstring
 
 def _layer(module: str) -> int:
     parts = module.split(".")
-    if len(parts) > 2 and parts[1] in LAYERS:
-        return 1 + LAYERS.index(parts[1])
-    if len(parts) == 2 and parts[1] in LAYERS:
-        return 1 + LAYERS.index(parts[1])
-    return 0
+    return 1 + LAYERS.index(parts[1]) if len(parts) >= 2 and parts[1] in LAYERS else 0
 
 
 def _modules():
